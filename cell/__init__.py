@@ -1,0 +1,1 @@
+"""The online system: HAL interfaces, cell configuration, registration, execution, console."""

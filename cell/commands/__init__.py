@@ -1,0 +1,1 @@
+"""Subcommands of ``layup``; each module registers one parser and its handler."""
