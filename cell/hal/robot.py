@@ -1,0 +1,265 @@
+"""The ``Robot`` interface: a 7-joint arm with timed joint trajectories and impedance control.
+
+The public methods check lifecycle and every configured limit before anything moves, then call
+the driver's hook; drivers implement the hooks and never re-implement the checks.
+"""
+
+from __future__ import annotations
+
+from abc import abstractmethod
+from collections.abc import Callable
+from typing import ClassVar
+
+import numpy as np
+
+from cell.hal import kinematics
+from cell.hal.device import Device, State
+from cell.hal.errors import LimitViolation
+from cell.hal.limits import N_JOINTS, RobotLimits
+from cell.hal.trajectory import ImpedanceCommand, JointState, JointTrajectory, Wrench
+
+#: Sub-steps per trajectory segment at which the interpolated motion is checked: the cubic
+#: between samples can overshoot a bound that every sample respects.
+CHECK_SUBSTEPS = 8
+
+FlangeKinematics = Callable[[np.ndarray], np.ndarray]
+
+
+def hermite(traj: JointTrajectory, substeps: int = CHECK_SUBSTEPS) -> tuple[np.ndarray, ...]:
+    """Sample the cubic Hermite interpolation of a trajectory densely.
+
+    Args:
+        traj: The trajectory.
+        substeps: Points per segment (the end sample is added once).
+
+    Returns:
+        ``(t, q, qd)``: times (m,), positions (m, 7), velocities (m, 7), m = (n-1)*substeps+1.
+    """
+    t0, t1 = traj.times_s[:-1, None], traj.times_s[1:, None]
+    h = (t1 - t0)[:, :, None]
+    p0, p1 = traj.positions_rad[:-1, None], traj.positions_rad[1:, None]
+    v0, v1 = traj.velocities_rad_s[:-1, None] * h, traj.velocities_rad_s[1:, None] * h
+    s = np.linspace(0.0, 1.0, substeps, endpoint=False)[None, :, None]
+    s2, s3 = s * s, s * s * s
+    q = (2 * s3 - 3 * s2 + 1) * p0 + (s3 - 2 * s2 + s) * v0 + (-2 * s3 + 3 * s2) * p1
+    q = q + (s3 - s2) * v1
+    dq = (6 * s2 - 6 * s) * p0 + (3 * s2 - 4 * s + 1) * v0 + (-6 * s2 + 6 * s) * p1
+    dq = (dq + (3 * s2 - 2 * s) * v1) / h
+    t = (t0 + (t1 - t0) * s[:, :, 0]).reshape(-1)
+    q = np.vstack([q.reshape(-1, N_JOINTS), traj.positions_rad[-1:]])
+    dq = np.vstack([dq.reshape(-1, N_JOINTS), traj.velocities_rad_s[-1:]])
+    return np.append(t, traj.times_s[-1]), q, dq
+
+
+class Robot(Device):
+    """A 7-joint arm.
+
+    Args:
+        name: Device name from the cell configuration.
+        limits: The configured limits; every command is checked against them.
+        flange_kinematics: Flange positions in the base frame for joint configurations
+            (n, 7) -> (n, 3), used for the workspace check; the iiwa 14 by default.
+        start_tolerance_rad: Largest gap between the robot's position and a trajectory's first
+            sample; a larger gap would make the arm jump.
+    """
+
+    kind: ClassVar[str] = "robot"
+
+    def __init__(
+        self,
+        name: str,
+        *,
+        limits: RobotLimits,
+        flange_kinematics: FlangeKinematics = kinematics.flange_positions,
+        start_tolerance_rad: float = 0.01,
+    ) -> None:
+        super().__init__(name)
+        self.limits = limits
+        self._flange_kinematics = flange_kinematics
+        self.start_tolerance_rad = float(start_tolerance_rad)
+        self._impedance: ImpedanceCommand | None = None
+
+    # -- commands ------------------------------------------------------------------------
+
+    def execute(self, trajectory: JointTrajectory) -> None:
+        """Execute a timed joint trajectory, returning when it has finished.
+
+        Raises:
+            LifecycleError: The robot is not active.
+            LimitViolation: Some part of the motion would exceed a limit; nothing moved.
+        """
+        self._require_active("execute a trajectory")
+        self.check_trajectory(trajectory)
+        q_now = self._joint_state().positions_rad
+        gap = np.abs(trajectory.positions_rad[0] - q_now)
+        if np.any(gap > self.start_tolerance_rad):
+            j = int(np.argmax(gap))
+            raise LimitViolation(
+                f"robot {self.name!r}: trajectory starts {gap[j]:.4f} rad away from "
+                f"joint {j + 1}'s position {q_now[j]:.4f} rad "
+                f"(tolerance {self.start_tolerance_rad} rad); "
+                "plan from the measured state; refused before motion"
+            )
+        self._log.info(
+            "%s: executing %d samples over %.3f s",
+            self.name,
+            len(trajectory),
+            trajectory.duration_s,
+        )
+        self._execute(trajectory)
+
+    def set_impedance(self, command: ImpedanceCommand | None) -> None:
+        """Enter Cartesian impedance mode with ``command``, or return to position mode (None).
+
+        Raises:
+            LifecycleError: The robot is not active.
+            LimitViolation: Stiffness or contact force out of the configured range, or the
+                force would need more joint torque than allowed; the mode did not change.
+        """
+        self._require_active("change its control mode")
+        if command is not None:
+            self.check_impedance(command)
+        self._set_impedance(command)
+        self._impedance = command
+        self._log.info("%s: impedance %s", self.name, command)
+
+    @property
+    def impedance(self) -> ImpedanceCommand | None:
+        """The impedance command in force, or ``None`` in position mode."""
+        return self._impedance
+
+    def stop(self) -> None:
+        """Bring the arm to a controlled stop (allowed in error: stopping is always safe)."""
+        self._expect(State.INACTIVE, State.ACTIVE, State.ERROR, action="stop")
+        self._log.info("%s: controlled stop", self.name)
+        self._stop()
+
+    # -- measurements --------------------------------------------------------------------
+
+    def joint_state(self) -> JointState:
+        """Measured joint positions and velocities."""
+        self._require_connected("report its joint state")
+        return self._joint_state()
+
+    def joint_torques(self) -> np.ndarray:
+        """Measured joint torques, N m, shape (7,)."""
+        self._require_connected("report joint torques")
+        tau = np.asarray(self._joint_torques(), dtype=float)
+        if tau.shape != (N_JOINTS,):
+            raise ValueError(f"driver returned torques of shape {tau.shape}, expected (7,)")
+        return tau
+
+    def external_wrench(self) -> Wrench:
+        """External wrench on the tool, in the tool frame."""
+        self._require_connected("report the tool wrench")
+        return self._external_wrench()
+
+    # -- checks (public so that planners can ask before commanding) ------------------------
+
+    def check_trajectory(self, trajectory: JointTrajectory) -> None:
+        """Raise :class:`LimitViolation` if any part of ``trajectory`` exceeds a limit."""
+        lim = self.limits
+        t, q, qd = hermite(trajectory)
+        self._check_bounds("position", t, q, lim.joint_lower_rad, lim.joint_upper_rad, "rad")
+        # The interpolated speed may exceed the bound only by rounding.
+        vmax = lim.max_speed_rad_s * (1 + 1e-6)
+        self._check_bounds("speed", t, qd, -vmax, vmax, "rad/s")
+        self._check_bounds(
+            "commanded speed",
+            trajectory.times_s,
+            trajectory.velocities_rad_s,
+            -lim.max_speed_rad_s,
+            lim.max_speed_rad_s,
+            "rad/s",
+        )
+        if trajectory.efforts_nm is not None:
+            self._check_bounds(
+                "feed-forward torque",
+                trajectory.times_s,
+                trajectory.efforts_nm,
+                -lim.max_torque_nm,
+                lim.max_torque_nm,
+                "N m",
+            )
+        p = np.asarray(self._flange_kinematics(q))
+        outside = np.any((p < lim.workspace_lower_m) | (p > lim.workspace_upper_m), axis=1)
+        if np.any(outside):
+            i = int(np.argmax(outside))
+            raise LimitViolation(
+                f"robot {self.name!r}: at t={t[i]:.3f} s the flange would be at "
+                f"{np.round(p[i], 3).tolist()} m (base frame), outside the workspace "
+                f"{lim.workspace_lower_m.tolist()} .. {lim.workspace_upper_m.tolist()} m; "
+                "refused before motion"
+            )
+
+    def check_impedance(self, command: ImpedanceCommand) -> None:
+        """Raise :class:`LimitViolation` if ``command`` exceeds a limit at the current pose."""
+        lim = self.limits
+        k = command.stiffness_n_m
+        if np.any(k < lim.stiffness_min_n_m) or np.any(k > lim.stiffness_max_n_m):
+            raise LimitViolation(
+                f"robot {self.name!r}: stiffness {k.tolist()} N/m is outside "
+                f"[{lim.stiffness_min_n_m:g}, {lim.stiffness_max_n_m:g}] N/m per axis; refused"
+            )
+        if command.contact_force_n > lim.max_contact_force_n:
+            raise LimitViolation(
+                f"robot {self.name!r}: contact force {command.contact_force_n:g} N exceeds "
+                f"{lim.max_contact_force_n:g} N; refused"
+            )
+        # Bound |J^T f| by the column norms: the force direction is the tool's z axis, whose
+        # orientation the guard does not model, so it takes the worst direction.
+        q = self._joint_state().positions_rad
+        jac = kinematics.position_jacobian(q)
+        tau = np.linalg.norm(jac, axis=0) * command.contact_force_n
+        over = tau > lim.max_torque_nm
+        if np.any(over):
+            j = int(np.argmax(over))
+            raise LimitViolation(
+                f"robot {self.name!r}: a {command.contact_force_n:g} N contact force may need "
+                f"{tau[j]:.1f} N m on joint {j + 1} (limit {lim.max_torque_nm[j]:g} N m); refused"
+            )
+
+    def _check_bounds(
+        self,
+        what: str,
+        t: np.ndarray,
+        values: np.ndarray,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        unit: str,
+    ) -> None:
+        bad = (values < lower) | (values > upper)
+        if not np.any(bad):
+            return
+        i, j = np.argwhere(bad)[0]
+        raise LimitViolation(
+            f"robot {self.name!r}: joint {j + 1} {what} {values[i, j]:.4f} {unit} at "
+            f"t={t[i]:.3f} s is outside [{lower[j]:.4f}, {upper[j]:.4f}] {unit}; "
+            "refused before motion"
+        )
+
+    # -- hooks ---------------------------------------------------------------------------
+
+    @abstractmethod
+    def _joint_state(self) -> JointState:
+        """Read the joint state from the device."""
+
+    @abstractmethod
+    def _execute(self, trajectory: JointTrajectory) -> None:
+        """Run an already-checked trajectory to its end (or raise on a fault)."""
+
+    @abstractmethod
+    def _set_impedance(self, command: ImpedanceCommand | None) -> None:
+        """Switch the controller to an already-checked impedance command, or to position mode."""
+
+    @abstractmethod
+    def _joint_torques(self) -> np.ndarray:
+        """Read measured joint torques, N m, shape (7,)."""
+
+    @abstractmethod
+    def _external_wrench(self) -> Wrench:
+        """Read the external tool wrench, in the tool frame."""
+
+    @abstractmethod
+    def _stop(self) -> None:
+        """Decelerate to standstill within the joint limits and hold."""
