@@ -1,0 +1,860 @@
+"""Constrained inverse kinematics for the iiwa (paper Sec. 7.7.2, Eqs. 7-10, Table 7).
+
+A damped least-squares (Levenberg-Marquardt) solver with analytic derivatives, joint limits as
+hard bounds and the process constraints as smooth one-sided penalties, applied successively.
+Every returned configuration lies within the joint limits; a failure names the constraint.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+from scipy.linalg.lapack import dposv as _dposv
+
+from plans.errors import LayupError
+from plans.robot.model import (
+    N_JOINTS,
+    Iiwa14,
+    cross3,
+    jacobian_derivatives,
+    manipulability_gradient,
+    manipulability_single,
+)
+from plans.robot.se3 import angle_between, log3, skew
+from plans.robot.spheres import DistanceField, SphereModel
+
+
+class Constraint(enum.Enum):
+    """The constraints of Sec. 7.7.2, in the order a failure report checks them."""
+
+    JOINT_LIMITS = "joint_limits"
+    POSITION = "position"
+    ORIENTATION = "orientation"
+    TOLERANCE_CONE = "tolerance_cone"
+    SINGULARITY = "singularity"
+    CONTINUITY = "continuity"
+    TRANSITION = "transition_velocity"
+    VELOCITY = "velocity"
+    FORCE = "force"
+    COLLISION = "collision"
+
+
+_POSE = frozenset({Constraint.POSITION, Constraint.ORIENTATION, Constraint.TOLERANCE_CONE})
+_VEL_FORCE = frozenset({Constraint.VELOCITY, Constraint.TRANSITION, Constraint.FORCE})
+
+
+class ConstraintSequence(enum.Enum):
+    """How constraints are applied (paper Table 7)."""
+
+    ALL_AT_ONCE = 1  # sequence 1: p, v, f and c together
+    ALL_BUT_COLLISION = 2  # sequence 2: p, v, f; collision only checked
+    SUCCESSIVE = 3  # sequence 3: p (+ singularity, continuity), then + v f, then + c if needed
+
+
+def _stages(sequence: ConstraintSequence) -> list[frozenset[Constraint]]:
+    p = _POSE | {Constraint.SINGULARITY, Constraint.CONTINUITY}
+    if sequence is ConstraintSequence.ALL_AT_ONCE:
+        return [p | _VEL_FORCE | {Constraint.COLLISION}]
+    if sequence is ConstraintSequence.ALL_BUT_COLLISION:
+        return [p | _VEL_FORCE]
+    return [p, p | _VEL_FORCE, p | _VEL_FORCE | {Constraint.COLLISION}]
+
+
+_EYE3 = np.eye(3)
+
+
+def _rigid(name: str, T: np.ndarray) -> np.ndarray:
+    T = np.array(T, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise LayupError(f"{name} must be a finite 4x4 transform")
+    R = T[:3, :3]
+    if np.abs(R.T @ R - _EYE3).max() > 1e-6 or np.linalg.det(R) < 0.0:
+        raise LayupError(f"{name} must be a rigid transform (orthonormal, right-handed)")
+    T.setflags(write=False)
+    return T
+
+
+@dataclass(frozen=True)
+class IkTarget:
+    """One waypoint for the TCP, in the robot base frame.
+
+    Attributes:
+        T_base_target: waypoint pose (4, 4).
+        T_flange_tcp: the TCP used for this waypoint (4, 4), e.g. from the TCP assignment.
+        cone_rad: None for a full 6-D pose; otherwise the roller's 1-axis tolerance (Eq. 8):
+            the TCP y axis must equal the waypoint's y axis and the TCP z axis may deviate from
+            the waypoint's z axis by at most ``cone_rad``.
+    """
+
+    T_base_target: np.ndarray
+    T_flange_tcp: np.ndarray = field(default_factory=lambda: np.eye(4))
+    cone_rad: float | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "T_base_target", _rigid("T_base_target", self.T_base_target))
+        object.__setattr__(self, "T_flange_tcp", _rigid("T_flange_tcp", self.T_flange_tcp))
+        if self.cone_rad is not None and not 0.0 <= self.cone_rad < np.pi / 2:
+            raise LayupError(f"cone_rad must lie in [0, pi/2), got {self.cone_rad}")
+
+
+@dataclass(frozen=True)
+class IkSettings:
+    """Tolerances, process requirements and limits applied by the solver.
+
+    Attributes:
+        position_tol_m: allowed TCP position error (m).
+        orientation_tol_rad: allowed error of the aligned axis (1-axis) or of the whole
+            rotation (6-D pose) (rad).
+        min_manipulability: delta of the singularity constraint, sigma >= delta.
+        min_jacobian_correlation: continuity: Pearson correlation of the TCP Jacobians at the
+            previous and the new configuration must be at least this.
+        max_joint_step_rad: continuity: no joint may move more than this between waypoints.
+        contact_force_n: force the TCP applies along its z axis (N), e.g. the drape force.
+        clearance_m: required clearance of non-contact spheres to the mold (Eq. 10) (m).
+        velocity_ratio: share of the datasheet joint speeds the path may use, in (0, 1].
+        torque_ratio: share of the datasheet joint torques the path may use, in (0, 1].
+        max_iterations: iterations per solver attempt.
+        max_restarts: random restarts after a stalled attempt (0 keeps the warm start only).
+    """
+
+    position_tol_m: float = 1e-5
+    orientation_tol_rad: float = 1e-4
+    min_manipulability: float = 0.0
+    min_jacobian_correlation: float = 0.9
+    max_joint_step_rad: float = np.deg2rad(30.0)
+    contact_force_n: float = 0.0
+    clearance_m: float = 0.01
+    velocity_ratio: float = 1.0
+    torque_ratio: float = 1.0
+    max_iterations: int = 60
+    max_restarts: int = 10
+
+    def __post_init__(self) -> None:
+        positive = ("position_tol_m", "orientation_tol_rad", "max_joint_step_rad")
+        for name in positive:
+            if not getattr(self, name) > 0.0:
+                raise LayupError(f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("min_manipulability", "contact_force_n", "clearance_m"):
+            if not getattr(self, name) >= 0.0:
+                raise LayupError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("velocity_ratio", "torque_ratio"):
+            if not 0.0 < getattr(self, name) <= 1.0:
+                raise LayupError(f"{name} must lie in (0, 1], got {getattr(self, name)}")
+        if not -1.0 <= self.min_jacobian_correlation <= 1.0:
+            raise LayupError("min_jacobian_correlation must lie in [-1, 1]")
+        if self.max_iterations < 1 or self.max_restarts < 0:
+            raise LayupError("max_iterations must be >= 1 and max_restarts >= 0")
+
+
+@dataclass(frozen=True)
+class Violation:
+    """A violated constraint and by how much it misses its bound.
+
+    ``amount`` is in the constraint's own measure: m (position, collision), rad (orientation,
+    cone), manipulability units (singularity), correlation or rad (continuity), s (transition:
+    time needed beyond the time available), ratio to the limit minus 1 (velocity, force).
+    """
+
+    constraint: Constraint
+    amount: float
+    detail: str
+
+
+@dataclass(frozen=True)
+class IkResult:
+    """Outcome of one constrained IK solve.
+
+    ``q`` (7,) is always within the joint limits: on failure it is the best configuration found
+    and ``failed`` names the first violated constraint (in :class:`Constraint` order).
+    """
+
+    success: bool
+    q: np.ndarray
+    violations: tuple[Violation, ...]
+    iterations: int
+    restarts: int
+    position_error_m: float
+    orientation_error_rad: float
+    manipulability: float
+
+    def __post_init__(self) -> None:
+        if self.success == bool(self.violations):
+            raise LayupError("an IK result succeeds exactly when it has no violations")
+
+    @property
+    def failed(self) -> Constraint | None:
+        """The first violated constraint, or None on success."""
+        return self.violations[0].constraint if self.violations else None
+
+    @property
+    def violation(self) -> float:
+        """How far the first violated constraint misses its bound (0 on success)."""
+        return self.violations[0].amount if self.violations else 0.0
+
+
+@dataclass(frozen=True)
+class _Context:
+    q_prev: np.ndarray | None
+    J_prev: np.ndarray | None
+    twist: np.ndarray | None
+    transition_time_s: float | None
+
+
+@dataclass(frozen=True)
+class _Flags:
+    """Which penalty terms a stage evaluates (set membership is too slow for the inner loop)."""
+
+    singularity: bool
+    continuity: bool
+    velocity: bool
+    force: bool
+    collision: bool
+
+    @property
+    def pose_only(self) -> bool:
+        return not (
+            self.singularity or self.continuity or self.velocity or self.force or self.collision
+        )
+
+
+# Penalty weights of the least-squares residuals. Position is in metres; one radian of
+# orientation error counts like 0.2 m; constraint penalties are normalised violations.
+_W_ORI = 0.2
+_W_PEN = 0.2
+_MARGIN = 0.02  # constraints are driven this far (relative) inside their bound
+
+
+class ConstrainedIk:
+    """Solves Eq. 7 under the constraints of Sec. 7.7.2 for one robot, tool and environment.
+
+    Args:
+        robot: the kinematic model (its payload should be the tool's).
+        settings: tolerances, process requirements and limits.
+        spheres: the sphere model for collision; needed together with ``field``.
+        field: the mold's distance field (in the mold frame).
+        T_mold_base: pose of the robot base in the mold frame (4, 4).
+        sequence: how constraints are applied (Table 7).
+        seed: seed or generator for random restarts.
+    """
+
+    def __init__(
+        self,
+        robot: Iiwa14,
+        settings: IkSettings | None = None,
+        spheres: SphereModel | None = None,
+        field: DistanceField | None = None,
+        T_mold_base: np.ndarray | None = None,
+        sequence: ConstraintSequence = ConstraintSequence.SUCCESSIVE,
+        seed: int | np.random.Generator = 0,
+    ) -> None:
+        if (field is None) != (spheres is None):
+            raise LayupError("collision checking needs both a sphere model and a distance field")
+        if field is not None and T_mold_base is None:
+            raise LayupError("collision checking needs T_mold_base (robot base in mold frame)")
+        self.robot = robot
+        self.settings = settings or IkSettings()
+        self.spheres = spheres
+        self.field = field
+        self.T_mold_base = None if T_mold_base is None else _rigid("T_mold_base", T_mold_base)
+        self.sequence = sequence
+        self.rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+        lim = robot.limits
+        self._lo, self._hi = lim.q_min, lim.q_max
+        self._qd = lim.qd_max * self.settings.velocity_ratio
+        self._tau = lim.tau_max * self.settings.torque_ratio
+
+    # -- public API ---------------------------------------------------------------------
+
+    def solve(
+        self,
+        target: IkTarget,
+        q_guess: np.ndarray,
+        q_prev: np.ndarray | None = None,
+        twist: np.ndarray | None = None,
+        transition_time_s: float | None = None,
+    ) -> IkResult:
+        """Solve one waypoint.
+
+        Args:
+            target: the waypoint and its TCP.
+            q_guess: initial guess (7,), typically the previous waypoint's solution.
+            q_prev: previous waypoint's configuration (7,), enabling continuity and, with
+                ``transition_time_s``, the transition velocity constraint (Eq. 9).
+            twist: TCP twist (6,) (m/s, rad/s; linear then angular, base frame) the robot must
+                be able to produce here, enabling the instantaneous velocity constraint.
+            transition_time_s: time to move from the previous waypoint to this one (s).
+
+        Returns:
+            The result; ``success`` only when every enabled constraint holds.
+        """
+        ctx = self._context(q_prev, twist, transition_time_s)
+        q = np.clip(np.asarray(q_guess, dtype=float).reshape(N_JOINTS), self._lo, self._hi)
+        iterations = restarts = 0
+        for k, active in enumerate(_stages(self.sequence)):
+            if Constraint.COLLISION in active and self.field is None:
+                active = active - {Constraint.COLLISION}
+            if k == 2 and not self._collides(q):
+                break  # sequence 3 only re-solves with collision when there is one
+            q, it, rs, done = self._solve_stage(target, q, ctx, active, allow_restarts=(k == 0))
+            iterations += it
+            restarts += rs
+            # ``done`` holds with the solver's margins, so it implies the exact bounds.
+            if not done and self._violations(q, target, ctx, active):
+                break
+        return self._result(target, q, ctx, iterations, restarts)
+
+    def check(
+        self,
+        q: np.ndarray,
+        target: IkTarget,
+        q_prev: np.ndarray | None = None,
+        twist: np.ndarray | None = None,
+        transition_time_s: float | None = None,
+    ) -> tuple[Violation, ...]:
+        """Return every violated constraint at ``q`` (exact bounds, no solver margins)."""
+        ctx = self._context(q_prev, twist, transition_time_s)
+        return self._violations(np.asarray(q, dtype=float), target, ctx, None)
+
+    # -- stages --------------------------------------------------------------------------
+
+    def _context(
+        self, q_prev: np.ndarray | None, twist: np.ndarray | None, dt: float | None
+    ) -> _Context:
+        J_prev = None
+        if q_prev is not None:
+            q_prev = np.asarray(q_prev, dtype=float).reshape(N_JOINTS)
+            J_prev = self.robot.jacobian(q_prev)
+        if twist is not None:
+            twist = np.asarray(twist, dtype=float).reshape(6)
+            if not np.all(np.isfinite(twist)):
+                raise LayupError("twist must be finite")
+        if dt is not None and not dt > 0.0:
+            raise LayupError(f"transition_time_s must be positive, got {dt}")
+        return _Context(q_prev, J_prev, twist, dt)
+
+    def _bounds(self, ctx: _Context, active: frozenset[Constraint]) -> tuple[np.ndarray, ...]:
+        lo, hi = self._lo, self._hi
+        if Constraint.TRANSITION in active and ctx.q_prev is not None and ctx.transition_time_s:
+            # Eq. 9 is a box around the previous configuration: enforce it exactly.
+            reach = self._qd * ctx.transition_time_s
+            lo = np.maximum(lo, ctx.q_prev - reach)
+            hi = np.minimum(hi, ctx.q_prev + reach)
+            if np.any(lo > hi):  # previous configuration outside limits: keep limits only
+                lo, hi = self._lo, self._hi
+        return lo, hi
+
+    def _solve_stage(
+        self,
+        target: IkTarget,
+        q0: np.ndarray,
+        ctx: _Context,
+        active: frozenset[Constraint],
+        allow_restarts: bool,
+    ) -> tuple[np.ndarray, int, int, bool]:
+        s = self.settings
+        lo, hi = self._bounds(ctx, active)
+        best_q, best_cost = None, np.inf
+        iterations = 0
+        restarts = s.max_restarts if allow_restarts else 0
+        q = np.clip(q0, lo, hi)
+        flags = _Flags(
+            singularity=Constraint.SINGULARITY in active and s.min_manipulability > 0.0,
+            continuity=Constraint.CONTINUITY in active and ctx.q_prev is not None,
+            velocity=Constraint.VELOCITY in active and ctx.twist is not None,
+            force=Constraint.FORCE in active,
+            collision=Constraint.COLLISION in active and self.field is not None,
+        )
+        for attempt in range(restarts + 1):
+            if attempt > 0:
+                q = self.rng.uniform(lo, hi)
+            q, cost, it, done = self._lm(target, q, ctx, flags, lo, hi)
+            iterations += it
+            if cost < best_cost:
+                best_q, best_cost = q, cost
+            if done:
+                return q, iterations, attempt, True
+        return best_q, iterations, restarts, False
+
+    def _lm(
+        self,
+        target: IkTarget,
+        q: np.ndarray,
+        ctx: _Context,
+        active: _Flags,
+        lo: np.ndarray,
+        hi: np.ndarray,
+    ) -> tuple[np.ndarray, float, int, bool]:
+        r, Jr, done = self._residuals(target, q, ctx, active)
+        cost = float(r @ r)
+        lam = 1e-3
+        slow = 0
+        it = 0
+        for it in range(1, self.settings.max_iterations + 1):  # noqa: B007
+            if done:
+                return q, cost, it - 1, True
+            g = Jr.T @ r
+            A = Jr.T @ Jr
+            # Joints on a bound whose descent direction points outward are held (active set).
+            held = ((q <= lo) & (g > 0.0)) | ((q >= hi) & (g < 0.0))
+            if held.any():
+                A[held, :] = 0.0
+                A[:, held] = 0.0
+                A[held, held] = 1.0
+                g[held] = 0.0
+            improved = False
+            while lam < 1e6:
+                dq = _spd_solve(A + lam * _EYE7, g)
+                step = float(np.abs(dq).max())
+                if step > 0.5:  # trust region: keeps warm starts near the previous waypoint
+                    dq *= 0.5 / step
+                q_new = np.minimum(np.maximum(q - dq, lo), hi)
+                r_new, Jr_new, done_new = self._residuals(target, q_new, ctx, active)
+                cost_new = float(r_new @ r_new)
+                if cost_new < cost:
+                    slow = slow + 1 if cost - cost_new < 1e-3 * cost else 0
+                    q, r, Jr, cost, done = q_new, r_new, Jr_new, cost_new, done_new
+                    lam = max(lam * 0.2, 1e-9)
+                    improved = True
+                    break
+                lam *= 8.0
+            # A stalled descent is a local minimum: give the restart its budget instead.
+            if not improved or step < 1e-12 or (slow >= 4 and not done):
+                break
+        return q, cost, it, done
+
+    # -- residuals -------------------------------------------------------------------------
+
+    def _residuals(
+        self,
+        target: IkTarget,
+        q: np.ndarray,
+        ctx: _Context,
+        active: _Flags,
+    ) -> tuple[np.ndarray, np.ndarray, bool]:
+        """Stacked residuals, their Jacobian w.r.t. q, and whether the stage is satisfied."""
+        s = self.settings
+        T, J = self.robot.kinematics(q, target.T_flange_tcp)
+        Tt = target.T_base_target
+        R = T[:3, :3]
+        Jw = J[3:]
+        dp = T[:3, 3] - Tt[:3, 3]
+        pos_ok = math.sqrt(float(dp @ dp)) <= s.position_tol_m
+        if target.cone_rad is None:
+            E = R @ Tt[:3, :3].T
+            e = pin.log3(E)
+            r = np.empty(6)
+            Jr = np.empty((6, N_JOINTS))
+            r[:3] = dp
+            r[3:] = _W_ORI * e
+            Jr[:3] = J[:3]
+            # E is perturbed on the left by omega, i.e. on the right by E^T omega.
+            Jr[3:] = _W_ORI * (pin.Jlog3(E) @ (E.T @ Jw))
+            ok = pos_ok and math.sqrt(float(e @ e)) <= s.orientation_tol_rad
+        else:
+            y, yt = R[:, 1], Tt[:3, 1]
+            z, zt = R[:, 2], Tt[:3, 2]
+            phi = float(angle_between(z, zt))
+            limit = target.cone_rad * (1.0 - _MARGIN)
+            m = 7 if phi > limit else 6
+            r = np.empty(m)
+            Jr = np.empty((m, N_JOINTS))
+            r[:3] = dp
+            r[3:6] = _W_ORI * (y - yt)
+            Jr[:3] = J[:3]
+            Jr[3:6] = -_W_ORI * (skew(y) @ Jw)
+            ok = pos_ok and float(angle_between(y, yt)) <= s.orientation_tol_rad
+            if m == 7:
+                ok = False
+                n = cross3(z, zt)
+                n /= max(math.sqrt(float(n @ n)), 1e-12)
+                r[6] = _W_ORI * (phi - limit)
+                Jr[6] = -_W_ORI * (n @ Jw)
+        if active.pose_only:
+            return r, Jr, ok
+        rows = [r]
+        jacs = [Jr]
+        hinge_active = False
+        dJ = None
+        if active.singularity:
+            want = s.min_manipulability * (1.0 + _MARGIN)
+            if manipulability_single(J) < want:
+                dJ = jacobian_derivatives(J)
+                sigma, dsigma = manipulability_gradient(J, dJ)
+                scale = _W_PEN / s.min_manipulability
+                rows.append(np.array([scale * (want - sigma)]))
+                jacs.append(-scale * dsigma[None])
+                hinge_active = True
+        if active.continuity:
+            step = q - ctx.q_prev
+            over = np.abs(step) - s.max_joint_step_rad * (1.0 - _MARGIN)
+            bad = over > 0.0
+            if bad.any():
+                rows.append(_W_PEN * over[bad])
+                jacs.append(_W_PEN * np.diag(np.sign(step))[bad])
+                hinge_active = True
+            c_min = s.min_jacobian_correlation
+            want = min(c_min + _MARGIN * (1.0 - c_min), 1.0)
+            if _correlation(ctx.J_prev, J) < want:
+                if dJ is None:
+                    dJ = jacobian_derivatives(J)
+                corr, dcorr = _correlation_gradient(ctx.J_prev, J, dJ)
+                rows.append(np.array([_W_PEN * 10.0 * (want - corr)]))
+                jacs.append(-_W_PEN * 10.0 * dcorr[None])
+                hinge_active = True
+        if active.velocity:
+            M = np.linalg.inv(J @ J.T)
+            qd = J.T @ (M @ ctx.twist)
+            over = np.abs(qd) / self._qd - (1.0 - _MARGIN)
+            bad = over > 0.0
+            if bad.any():
+                if dJ is None:
+                    dJ = jacobian_derivatives(J)
+                qd, dqd = _pinv_velocity_gradient(J, dJ, ctx.twist)
+                rows.append(_W_PEN * over[bad])
+                jacs.append(_W_PEN * (np.sign(qd)[:, None] * dqd / self._qd[:, None])[bad])
+                hinge_active = True
+        if active.force:
+            F = np.zeros(6)
+            F[:3] = s.contact_force_n * R[:, 2]
+            tau = self.robot.gravity_torques(q) + J.T @ F
+            over = np.abs(tau) / self._tau - (1.0 - _MARGIN)
+            bad = over > 0.0
+            if bad.any():
+                if dJ is None:
+                    dJ = jacobian_derivatives(J)
+                tau, dtau = self._torque_gradient(q, J, dJ, R[:, 2])
+                rows.append(_W_PEN * over[bad])
+                jacs.append(_W_PEN * (np.sign(tau)[:, None] * dtau / self._tau[:, None])[bad])
+                hinge_active = True
+        if active.collision:
+            clr, dclr = self.spheres.clearance_and_jacobian(q, self.field, self.T_mold_base)
+            need = self._required_clearance() + 1e-3
+            over = need - clr
+            bad = over > 0.0
+            if bad.any():
+                rows.append(_W_PEN / 0.01 * over[bad])
+                jacs.append(-_W_PEN / 0.01 * dclr[bad])
+                hinge_active = True
+        if len(rows) == 1:
+            return r, Jr, ok
+        return np.concatenate(rows), np.concatenate(jacs, axis=0), ok and not hinge_active
+
+    def _required_clearance(self) -> np.ndarray:
+        return np.where(self.spheres.spheres.contact, 0.0, self.settings.clearance_m)
+
+    def _torque_gradient(
+        self, q: np.ndarray, J: np.ndarray, dJ: np.ndarray, z: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Joint torques g(q) + J^T F for the contact force along the TCP z, and d tau/dq."""
+        f = self.settings.contact_force_n
+        F = np.zeros(6)
+        F[:3] = f * z
+        tau = self.robot.gravity_torques(q) + J.T @ F
+        dtau = self.robot.gravity_torques_derivative(q)
+        if f > 0.0:
+            dtau = dtau + np.einsum("irc,r->ci", dJ, F)
+            dF = f * cross3(J[3:].T, z[None, :])  # (7, 3): dF_i = f * (z_i x z)
+            dtau = dtau + J[:3].T @ dF.T
+        return tau, dtau
+
+    def _collides(self, q: np.ndarray) -> bool:
+        if self.field is None:
+            return False
+        clr = self.spheres.clearance(q, self.field, self.T_mold_base)
+        return bool(np.any(clr < self._required_clearance()))
+
+    # -- exact evaluation ------------------------------------------------------------------
+
+    def _violations(
+        self,
+        q: np.ndarray,
+        target: IkTarget,
+        ctx: _Context,
+        only: frozenset[Constraint] | None,
+    ) -> tuple[Violation, ...]:
+        s = self.settings
+        out: list[Violation] = []
+
+        def want(c: Constraint) -> bool:
+            return only is None or c in only
+
+        lim = self.robot.limits
+        excess = np.maximum(lim.q_min - q, q - lim.q_max)
+        if np.any(excess > 1e-12):
+            j = int(np.argmax(excess))
+            out.append(Violation(Constraint.JOINT_LIMITS, float(excess[j]), f"joint {j + 1}"))
+        T, J = self.robot.kinematics(q, target.T_flange_tcp)
+        Tt = target.T_base_target
+        R = T[:3, :3]
+        perr = float(np.linalg.norm(T[:3, 3] - Tt[:3, 3]))
+        if perr > s.position_tol_m:
+            out.append(Violation(Constraint.POSITION, perr - s.position_tol_m, f"{perr:.3g} m"))
+        if target.cone_rad is None:
+            oerr = float(np.linalg.norm(pin.log3(R @ Tt[:3, :3].T)))
+        else:
+            oerr = float(angle_between(R[:, 1], Tt[:3, 1]))
+        if oerr > s.orientation_tol_rad:
+            out.append(
+                Violation(Constraint.ORIENTATION, oerr - s.orientation_tol_rad, f"{oerr:.3g} rad")
+            )
+        if target.cone_rad is not None:
+            phi = float(angle_between(R[:, 2], Tt[:3, 2]))
+            if phi > target.cone_rad + 1e-12:
+                out.append(
+                    Violation(
+                        Constraint.TOLERANCE_CONE,
+                        phi - target.cone_rad,
+                        f"z axis {np.rad2deg(phi):.2f} deg off, cone "
+                        f"{np.rad2deg(target.cone_rad):.2f} deg",
+                    )
+                )
+        if want(Constraint.SINGULARITY) and s.min_manipulability > 0.0:
+            sigma = float(manipulability_single(J))
+            if sigma < s.min_manipulability:
+                out.append(
+                    Violation(
+                        Constraint.SINGULARITY,
+                        s.min_manipulability - sigma,
+                        f"manipulability {sigma:.4g} < {s.min_manipulability:.4g}",
+                    )
+                )
+        if want(Constraint.CONTINUITY) and ctx.q_prev is not None:
+            step = float(np.max(np.abs(q - ctx.q_prev)))
+            corr = _correlation(ctx.J_prev, J)
+            if step > s.max_joint_step_rad:
+                out.append(
+                    Violation(
+                        Constraint.CONTINUITY,
+                        step - s.max_joint_step_rad,
+                        f"joint step {np.rad2deg(step):.1f} deg",
+                    )
+                )
+            elif corr < s.min_jacobian_correlation:
+                out.append(
+                    Violation(
+                        Constraint.CONTINUITY,
+                        s.min_jacobian_correlation - corr,
+                        f"Jacobian correlation {corr:.3f}",
+                    )
+                )
+        if want(Constraint.TRANSITION) and ctx.q_prev is not None and ctx.transition_time_s:
+            need = float(np.max(np.abs(q - ctx.q_prev) / self._qd))
+            if need > ctx.transition_time_s * (1.0 + 1e-9):
+                out.append(
+                    Violation(
+                        Constraint.TRANSITION,
+                        need - ctx.transition_time_s,
+                        f"needs {need:.3g} s, has {ctx.transition_time_s:.3g} s",
+                    )
+                )
+        if want(Constraint.VELOCITY) and ctx.twist is not None:
+            qd = np.linalg.lstsq(J, ctx.twist, rcond=None)[0]
+            ratio = np.abs(qd) / self._qd
+            j = int(np.argmax(ratio))
+            if ratio[j] > 1.0:
+                out.append(
+                    Violation(Constraint.VELOCITY, float(ratio[j] - 1.0), f"joint {j + 1}")
+                )
+        if want(Constraint.FORCE):
+            F = np.zeros(6)
+            F[:3] = s.contact_force_n * R[:, 2]
+            tau = self.robot.gravity_torques(q) + J.T @ F
+            ratio = np.abs(tau) / self._tau
+            j = int(np.argmax(ratio))
+            if ratio[j] > 1.0:
+                out.append(
+                    Violation(
+                        Constraint.FORCE,
+                        float(ratio[j] - 1.0),
+                        f"joint {j + 1} torque {tau[j]:.1f} N m",
+                    )
+                )
+        if want(Constraint.COLLISION) and self.field is not None:
+            clr = self.spheres.clearance(q, self.field, self.T_mold_base)
+            short = self._required_clearance() - clr
+            k = int(np.argmax(short))
+            if short[k] > 0.0:
+                out.append(
+                    Violation(
+                        Constraint.COLLISION,
+                        float(short[k]),
+                        f"sphere {k} on link {self.spheres.spheres.link[k]} "
+                        f"clearance {clr[k] * 1e3:.1f} mm",
+                    )
+                )
+        return tuple(out)
+
+    def _result(
+        self, target: IkTarget, q: np.ndarray, ctx: _Context, iterations: int, restarts: int
+    ) -> IkResult:
+        violations = self._violations(q, target, ctx, None)
+        T, J = self.robot.kinematics(q, target.T_flange_tcp)
+        Tt = target.T_base_target
+        if target.cone_rad is None:
+            oerr = float(np.linalg.norm(pin.log3(T[:3, :3] @ Tt[:3, :3].T)))
+        else:
+            oerr = float(angle_between(T[:3, 1], Tt[:3, 1]))
+        q = q.copy()
+        q.setflags(write=False)
+        return IkResult(
+            success=not violations,
+            q=q,
+            violations=violations,
+            iterations=iterations,
+            restarts=restarts,
+            position_error_m=float(np.linalg.norm(T[:3, 3] - Tt[:3, 3])),
+            orientation_error_rad=oerr,
+            manipulability=float(manipulability_single(J)),
+        )
+
+
+_EYE7 = np.eye(N_JOINTS)
+
+
+def _spd_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Solve A x = b for a symmetric positive definite 7x7 A (LAPACK Cholesky, low overhead)."""
+    _, x, info = _dposv(A, b)
+    if info != 0:
+        return np.linalg.lstsq(A, b, rcond=None)[0]
+    return x
+
+
+def _correlation(A: np.ndarray, B: np.ndarray) -> float:
+    a = A.ravel() - A.mean()
+    b = B.ravel() - B.mean()
+    return float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
+
+
+def _correlation_gradient(
+    A: np.ndarray, B: np.ndarray, dB: np.ndarray
+) -> tuple[float, np.ndarray]:
+    """Pearson correlation of two Jacobians and its gradient w.r.t. q through B = J(q)."""
+    a = A.ravel() - A.mean()
+    b = B.ravel() - B.mean()
+    na, nb = np.linalg.norm(a), np.linalg.norm(b)
+    corr = float(a @ b / (na * nb))
+    G = (a / (na * nb) - corr * b / nb**2).reshape(B.shape)
+    return corr, np.einsum("irc,rc->i", dB, G)
+
+
+def _pinv_velocity_gradient(
+    J: np.ndarray, dJ: np.ndarray, v: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Joint velocity J^+ v (7,) and its derivative w.r.t. q, (7 joints, 7 q)."""
+    M = np.linalg.inv(J @ J.T)
+    y = M @ v
+    qd = J.T @ y
+    a = np.einsum("irc,c->ir", dJ, qd)  # dJ_i qd
+    b = np.einsum("irc,r->ic", dJ, y)  # dJ_i^T y
+    dy = -(a + b @ J.T) @ M
+    dqd = b + dy @ J  # row i: d qd / d q_i
+    return qd, dqd.T
+
+
+@dataclass(frozen=True)
+class PathResult:
+    """Outcome of solving a waypoint sequence.
+
+    Attributes:
+        success: every waypoint solved under every constraint.
+        q: configurations (n, 7) of the solved prefix; rows after the first failure are NaN.
+        results: the per-waypoint results up to and including the last attempted one.
+        first_failure: index of the first failing waypoint, or None.
+    """
+
+    success: bool
+    q: np.ndarray
+    results: tuple[IkResult, ...]
+    first_failure: int | None
+
+    @property
+    def failed(self) -> Constraint | None:
+        """The constraint that failed at the first failing waypoint."""
+        if self.first_failure is None:
+            return None
+        return self.results[self.first_failure].failed
+
+
+def path_twists(
+    targets: Sequence[IkTarget], speed_mps: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Return each waypoint's TCP twist (n, 6) and transition time from its predecessor (n,).
+
+    The twist points from waypoint i to i + 1 at ``speed_mps`` (the last one repeats the
+    previous segment); transition time i is the segment length to waypoint i over the speed
+    (0 for the first waypoint).
+    """
+    if not speed_mps > 0.0:
+        raise LayupError(f"speed_mps must be positive, got {speed_mps}")
+    n = len(targets)
+    P = np.array([t.T_base_target[:3, 3] for t in targets])
+    twists = np.zeros((n, 6))
+    dts = np.zeros(n)
+    for i in range(1, n):
+        seg = float(np.linalg.norm(P[i] - P[i - 1]))
+        dts[i] = seg / speed_mps
+    for i in range(n):
+        a, b = (i, i + 1) if i + 1 < n else (i - 1, i)
+        if a < 0 or dts[b] <= 0.0:
+            continue
+        Ra, Rb = targets[a].T_base_target[:3, :3], targets[b].T_base_target[:3, :3]
+        twists[i, :3] = (P[b] - P[a]) / dts[b]
+        twists[i, 3:] = log3(Rb @ Ra.T) / dts[b]
+    return twists, dts
+
+
+def solve_path(
+    ik: ConstrainedIk,
+    targets: Sequence[IkTarget],
+    q_start: np.ndarray,
+    speed_mps: float | None = None,
+    max_failures: int = 1,
+) -> PathResult:
+    """Solve a waypoint sequence with warm starts from the previous waypoint.
+
+    Args:
+        ik: the configured solver.
+        targets: waypoints in path order.
+        q_start: initial guess for the first waypoint (7,).
+        speed_mps: Cartesian TCP speed along the path; enables the instantaneous and
+            transition velocity constraints.
+        max_failures: stop after this many failed waypoints (the paper stops a placement
+            sample after two). A failed waypoint's best configuration still seeds the next.
+
+    Returns:
+        The path result; ``first_failure`` and ``failed`` name where and why it failed.
+    """
+    if not targets:
+        raise LayupError("a path needs at least one waypoint")
+    if max_failures < 1:
+        raise LayupError("max_failures must be >= 1")
+    if speed_mps is not None:
+        twists, dts = path_twists(targets, speed_mps)
+    n = len(targets)
+    Q = np.full((n, N_JOINTS), np.nan)
+    results: list[IkResult] = []
+    first_failure = None
+    failures = 0
+    q_guess = np.asarray(q_start, dtype=float)
+    q_prev = None
+    for i, target in enumerate(targets):
+        twist = twists[i] if speed_mps is not None else None
+        dt = dts[i] if (speed_mps is not None and i > 0 and dts[i] > 0.0) else None
+        res = ik.solve(target, q_guess, q_prev=q_prev, twist=twist, transition_time_s=dt)
+        results.append(res)
+        if res.success:
+            Q[i] = res.q
+        else:
+            failures += 1
+            if first_failure is None:
+                first_failure = i
+            if failures >= max_failures:
+                break
+        q_guess = q_prev = res.q
+    Q.setflags(write=False)
+    return PathResult(first_failure is None, Q, tuple(results), first_failure)

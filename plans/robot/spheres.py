@@ -1,0 +1,178 @@
+"""Sphere model of the arm and its tool for collision checks against a mold's distance field.
+
+Spheres are fixed in link frames; world positions come from (batched) forward kinematics. It
+only measures clearance; deciding what is acceptable is the caller's (IK's) job.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from plans.errors import LayupError
+from plans.robot.model import N_JOINTS, Iiwa14, cross3
+from plans.robot.tools import Tool
+
+# Link radii (m) of the iiwa 14 housings, from base to link 7; generous by a few millimetres.
+IIWA14_LINK_RADII_M = (0.10, 0.080, 0.080, 0.075, 0.075, 0.070, 0.065, 0.050)
+
+
+@runtime_checkable
+class DistanceField(Protocol):
+    """Euclidean distance (m) to a mold's surface, queried in the mold frame."""
+
+    def distance(self, p_mold: np.ndarray) -> np.ndarray:
+        """Return the distance (n,) of points ``p_mold`` (n, 3) to the surface (0 inside)."""
+        ...
+
+
+@runtime_checkable
+class DistanceFieldWithGradient(DistanceField, Protocol):
+    """A distance field that can also give its spatial gradient."""
+
+    def gradient(self, p_mold: np.ndarray) -> np.ndarray:
+        """Return d distance / d p (n, 3) at ``p_mold`` (n, 3)."""
+        ...
+
+
+def distance_gradient(field: DistanceField, p_mold: np.ndarray, step_m: float = 1e-3) -> np.ndarray:
+    """Return the spatial gradient (n, 3) of a distance field at ``p_mold`` (n, 3).
+
+    Uses the field's own ``gradient`` when it has one; a plain sampled field is differenced
+    over ``step_m`` in space (a voxel transform's gradient is a sample difference anyway). The
+    robot's kinematic derivatives stay analytic either way.
+    """
+    if isinstance(field, DistanceFieldWithGradient):
+        return np.asarray(field.gradient(p_mold), dtype=float).reshape(-1, 3)
+    n = len(p_mold)
+    offsets = np.concatenate([np.eye(3), -np.eye(3)]) * step_m
+    pts = (p_mold[:, None, :] + offsets[None]).reshape(-1, 3)
+    d = np.asarray(field.distance(pts), dtype=float).reshape(n, 6)
+    return (d[:, :3] - d[:, 3:]) / (2.0 * step_m)
+
+
+@dataclass(frozen=True)
+class SphereSet:
+    """Spheres fixed to robot links.
+
+    Attributes:
+        link: index of the link carrying each sphere, 0 (base) .. 7 (link 7, which also
+            carries the tool), shape (m,).
+        centers_link: centres in their link frames (m), shape (m, 3).
+        radii: radii (m), shape (m,).
+        contact: True for spheres of the tool's working surface (see :class:`ToolSpheres`).
+    """
+
+    link: np.ndarray
+    centers_link: np.ndarray
+    radii: np.ndarray
+    contact: np.ndarray
+
+    def __post_init__(self) -> None:
+        link = np.asarray(self.link, dtype=int).reshape(-1)
+        c = np.asarray(self.centers_link, dtype=float).reshape(-1, 3)
+        r = np.asarray(self.radii, dtype=float).reshape(-1)
+        k = np.asarray(self.contact, dtype=bool).reshape(-1)
+        if not (len(link) == len(c) == len(r) == len(k)):
+            raise LayupError("sphere set arrays must have the same length")
+        if np.any(link < 0) or np.any(link > N_JOINTS) or np.any(r <= 0.0):
+            raise LayupError("sphere links must be 0..7 and radii positive")
+        for name, arr in (("link", link), ("centers_link", c), ("radii", r), ("contact", k)):
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+
+    def __len__(self) -> int:
+        return len(self.radii)
+
+    @staticmethod
+    def concat(*sets: SphereSet) -> SphereSet:
+        """Join sphere sets."""
+        return SphereSet(
+            np.concatenate([s.link for s in sets]),
+            np.concatenate([s.centers_link for s in sets]),
+            np.concatenate([s.radii for s in sets]),
+            np.concatenate([s.contact for s in sets]),
+        )
+
+
+def arm_spheres(robot: Iiwa14, radii: tuple[float, ...] = IIWA14_LINK_RADII_M) -> SphereSet:
+    """Cover each link's segment (its origin to the next joint, or to the flange) with spheres."""
+    link, centers, rr = [], [], []
+    ends = [robot._p_place[j] for j in range(N_JOINTS)] + [robot.T_link7_flange[:3, 3]]
+    for i in range(N_JOINTS + 1):
+        end = np.asarray(ends[i], dtype=float)
+        length = float(np.linalg.norm(end))
+        n = max(2, int(np.ceil(length / radii[i])) + 1)
+        for t in np.linspace(0.0, 1.0, n):
+            link.append(i)
+            centers.append(t * end)
+            rr.append(radii[i])
+    return SphereSet(np.array(link), np.array(centers), np.array(rr), np.zeros(len(rr), bool))
+
+
+def tool_sphere_set(robot: Iiwa14, tool: Tool) -> SphereSet:
+    """Return the tool's spheres as spheres on link 7."""
+    s = tool.spheres()
+    T = robot.T_link7_flange
+    c = s.centers_flange @ T[:3, :3].T + T[:3, 3]
+    return SphereSet(np.full(len(s.radii), N_JOINTS), c, s.radii, s.contact)
+
+
+class SphereModel:
+    """Arm (and tool) spheres with their base-frame positions and clearances to a field."""
+
+    def __init__(self, robot: Iiwa14, tool: Tool | None = None, spheres: SphereSet | None = None):
+        self.robot = robot
+        if spheres is None:
+            spheres = arm_spheres(robot)
+            if tool is not None:
+                spheres = SphereSet.concat(spheres, tool_sphere_set(robot, tool))
+        self.spheres = spheres
+
+    def centers(self, q: np.ndarray) -> np.ndarray:
+        """Return sphere centres in the base frame at ``q`` (7,): shape (m, 3)."""
+        return self.centers_batch(np.asarray(q, dtype=float)[None])[0]
+
+    def centers_batch(self, Q: np.ndarray) -> np.ndarray:
+        """Return sphere centres in the base frame for every row of ``Q`` (n, 7): (n, m, 3)."""
+        T = self.robot.fk_links_batch(Q)[:, self.spheres.link]  # (n, m, 4, 4)
+        return np.einsum("nmij,mj->nmi", T[..., :3, :3], self.spheres.centers_link) + T[..., :3, 3]
+
+    def clearance_batch(
+        self, Q: np.ndarray, field: DistanceField, T_mold_base: np.ndarray
+    ) -> np.ndarray:
+        """Return signed clearances ``d - r`` (m) of every sphere, shape (n, m).
+
+        ``T_mold_base`` is the robot base's pose in the mold frame (4, 4).
+        """
+        c = self.centers_batch(Q)
+        n, m, _ = c.shape
+        p_mold = c.reshape(-1, 3) @ T_mold_base[:3, :3].T + T_mold_base[:3, 3]
+        d = np.asarray(field.distance(p_mold), dtype=float).reshape(n, m)
+        return d - self.spheres.radii
+
+    def clearance(self, q: np.ndarray, field: DistanceField, T_mold_base: np.ndarray) -> np.ndarray:
+        """Return signed clearances ``d - r`` (m) of every sphere at ``q``, shape (m,)."""
+        return self.clearance_batch(np.asarray(q, dtype=float)[None], field, T_mold_base)[0]
+
+    def clearance_and_jacobian(
+        self, q: np.ndarray, field: DistanceField, T_mold_base: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Return clearances (m,) and their derivatives w.r.t. ``q``, shape (m, 7)."""
+        q = np.asarray(q, dtype=float)
+        T = self.robot.fk_links_batch(q[None])[0]  # (8, 4, 4)
+        Ts = T[self.spheres.link]
+        c = np.einsum("mij,mj->mi", Ts[:, :3, :3], self.spheres.centers_link) + Ts[:, :3, 3]
+        R_mb, p_mb = T_mold_base[:3, :3], T_mold_base[:3, 3]
+        p_mold = c @ R_mb.T + p_mb
+        d = np.asarray(field.distance(p_mold), dtype=float)
+        grad_base = distance_gradient(field, p_mold) @ R_mb  # d d / d c, base frame
+        z = T[1:, :3, 2]  # joint j+1 axis is link j+1's z axis
+        o = T[1:, :3, 3]
+        Jc = cross3(z[None, :, :], c[:, None, :] - o[None, :, :])  # (m, 7, 3)
+        moved = self.spheres.link[:, None] >= np.arange(1, N_JOINTS + 1)[None, :]
+        Jc = Jc * moved[..., None]
+        dd_dq = np.einsum("mk,mjk->mj", grad_base, Jc)
+        return d - self.spheres.radii, dd_dq
