@@ -14,6 +14,7 @@ from typing import ClassVar
 import numpy as np
 
 from cell.hal.device import Device
+from cell.hal.errors import HalError
 
 
 @dataclass(frozen=True)
@@ -152,6 +153,14 @@ class DepthCamera(Device):
         )
         self._log.debug("%s: frame with %d points", self.name, len(frame.points_camera))
         return frame
+
+    def _self_test(self) -> str:
+        depth, _ = self._capture()
+        depth = np.asarray(depth, dtype=np.float32)
+        n = len(backproject(depth, self.intrinsics))
+        if n == 0:
+            raise HalError(f"camera {self.name!r}: a test frame had no valid depth pixel")
+        return f"{self.intrinsics.width}x{self.intrinsics.height} frame, {n} points"
 
     @abstractmethod
     def _capture(self) -> tuple[np.ndarray, float]:

@@ -164,7 +164,7 @@ class Device(ABC):
                 return
             self._state = State.ERROR
             self._fault = error
-        self._log.error("%s: %s", self.name, error)
+        self._log.error("%s", error)
         for listener in list(self._fault_listeners):
             try:
                 listener(self, error)

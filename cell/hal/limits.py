@@ -94,25 +94,6 @@ class RobotLimits:
             **kwargs,
         )
 
-    def within(self, other: RobotLimits) -> list[str]:
-        """Return the names of the fields in which ``self`` is looser than ``other``."""
-        looser = []
-        if np.any(self.joint_lower_rad < other.joint_lower_rad - 1e-9) or np.any(
-            self.joint_upper_rad > other.joint_upper_rad + 1e-9
-        ):
-            looser.append("joint_range")
-        if np.any(self.max_speed_rad_s > other.max_speed_rad_s + 1e-9):
-            looser.append("max_speed")
-        if np.any(self.max_torque_nm > other.max_torque_nm + 1e-9):
-            looser.append("max_torque")
-        if self.stiffness_min_n_m < other.stiffness_min_n_m:
-            looser.append("stiffness_min")
-        if self.stiffness_max_n_m > other.stiffness_max_n_m:
-            looser.append("stiffness_max")
-        if self.max_contact_force_n > other.max_contact_force_n:
-            looser.append("max_contact_force")
-        return looser
-
 
 #: KUKA LBR iiwa 14 R820 datasheet values, in datasheet units (deg, deg/s, N m). The impedance
 #: bounds are the process's (paper Sec. 4.1); the contact-force ceiling leaves margin above the

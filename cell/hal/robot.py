@@ -238,6 +238,22 @@ class Robot(Device):
             "refused before motion"
         )
 
+    def _self_test(self) -> str:
+        state = self._joint_state()
+        tau = np.asarray(self._joint_torques(), dtype=float)
+        q = state.positions_rad
+        lim = self.limits
+        outside = np.flatnonzero((q < lim.joint_lower_rad) | (q > lim.joint_upper_rad))
+        if outside.size:
+            raise LimitViolation(
+                f"robot {self.name!r}: joint {int(outside[0]) + 1} is at "
+                f"{np.degrees(q[outside[0]]):.1f} deg, outside its configured range"
+            )
+        return (
+            f"q = {np.round(np.degrees(q), 1).tolist()} deg, "
+            f"max |torque| {np.max(np.abs(tau)):.1f} N m"
+        )
+
     # -- hooks ---------------------------------------------------------------------------
 
     @abstractmethod
