@@ -1,0 +1,97 @@
+"""A voxel signed-distance field of a mold, for clearance and collision queries (Sec. 6.3).
+
+Built once per mold with ``scipy.ndimage.distance_transform_edt`` and queried by trilinear
+interpolation; it knows only an occupancy grid, not the mold's shape.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+
+@dataclass(frozen=True)
+class DistanceField:
+    """Signed distance to a solid, sampled at voxel centres (positive outside, m).
+
+    Attributes:
+        origin: Mold coordinates (3,) of the centre of voxel ``[0, 0, 0]``, m.
+        resolution: Voxel edge, m.
+        sdf: Signed distances of shape ``(nx, ny, nz)``, float32, m.
+        grad: Gradient of ``sdf`` of shape ``(3, nx, ny, nz)``, float32 (unit-less).
+    """
+
+    origin: np.ndarray
+    resolution: float
+    sdf: np.ndarray
+    grad: np.ndarray
+
+    @classmethod
+    def from_occupancy(
+        cls,
+        occupied: np.ndarray,
+        origin: np.ndarray,
+        resolution: float,
+        near: np.ndarray | None = None,
+    ) -> DistanceField:
+        """Build the field from a boolean grid ``(nx, ny, nz)`` of voxels inside the solid.
+
+        The distance transform measures centre-to-centre distances; the solid's surface lies
+        about half a voxel from the first occupied centre, so half a voxel is taken off each
+        side to put the zero level on the surface (exact for a face between voxel layers,
+        within half a voxel otherwise).
+
+        Args:
+            occupied: Voxels whose centre is inside the solid.
+            origin: Mold coordinates of voxel ``[0, 0, 0]``'s centre, m.
+            resolution: Voxel edge, m.
+            near: Optional sub-voxel signed distances ``(nx, ny, nz)`` valid close to the
+                surface (for a height field, the distance to the tangent plane under each
+                centre). Where they agree with the transform to within a voxel they replace
+                it, which takes the half-voxel quantisation out of near-contact queries.
+        """
+        occupied = np.asarray(occupied, dtype=bool)
+        if not occupied.any():
+            raise ValueError("occupancy grid is empty")
+        outside = ndimage.distance_transform_edt(~occupied, sampling=resolution)
+        inside = ndimage.distance_transform_edt(occupied, sampling=resolution)
+        half = 0.5 * resolution
+        sdf = np.where(occupied, -(inside - half), outside - half)
+        if near is not None:
+            use = (np.abs(sdf) < 2.0 * resolution) & (np.abs(near - sdf) < resolution)
+            sdf = np.where(use, near, sdf)
+        sdf = sdf.astype(np.float32)
+        grad = np.stack(np.gradient(sdf, resolution), axis=0).astype(np.float32)
+        return cls(np.asarray(origin, dtype=float), float(resolution), sdf, grad)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """Grid shape ``(nx, ny, nz)``."""
+        return self.sdf.shape  # type: ignore[return-value]
+
+    def _index(self, p_mold: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return fractional voxel indices (3, n), clamped to the grid, and the clamp offset."""
+        p = np.asarray(p_mold, dtype=float).reshape(-1, 3)
+        idx = (p - self.origin) / self.resolution
+        hi = np.array(self.sdf.shape, dtype=float) - 1.0
+        clamped = np.clip(idx, 0.0, hi)
+        # Outside the grid the field is continued by the distance to the grid's boundary, so
+        # it keeps growing away from the mold.
+        extra = np.linalg.norm((idx - clamped) * self.resolution, axis=1)
+        return clamped.T, extra
+
+    def distance(self, p_mold: np.ndarray) -> np.ndarray:
+        """Return signed distances (n,) of points ``(n, 3)`` in the mold frame, m."""
+        idx, extra = self._index(p_mold)
+        d = ndimage.map_coordinates(self.sdf, idx, order=1, mode="nearest")
+        return d + extra
+
+    def gradient(self, p_mold: np.ndarray) -> np.ndarray:
+        """Return the field's gradient (n, 3) at points ``(n, 3)``."""
+        idx, _ = self._index(p_mold)
+        return np.stack(
+            [ndimage.map_coordinates(g, idx, order=1, mode="nearest") for g in self.grad],
+            axis=1,
+        )
