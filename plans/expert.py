@@ -1,0 +1,268 @@
+"""The expert input of Sec. 5 (stages, virtual partition, grasp points), from the job or made.
+
+The paper has a technician draw these; here whatever the job leaves out is generated from the
+draped net: stages as bands of geodesic distance from the seed, a partition through the seed
+along the ply's long axis, grasp points on each partition's free edges.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from plans.drape.kinematic import KinematicDrape
+from plans.errors import InfeasibleError, JobError
+from plans.job import EDGES, ROBOTS, ExpertSpec
+
+# Partition labels of nodes.
+GRASP1, GRASP2, ON_LINE = 0, 1, -1
+
+# Neighbour offsets for geodesic distances on the net: the 8 king moves and the 8 knight
+# moves. Knight moves cut Dijkstra's metric error on a grid from ~8 % to ~3 %.
+_OFFSETS = ((0, 1), (1, 0), (1, 1), (1, -1), (1, 2), (2, 1), (1, -2), (2, -1))
+
+
+@dataclass(frozen=True)
+class GraspPoint:
+    """A place a gripper can hold the ply: the midpoint of two consecutive edge nodes (Sec. 6.1).
+
+    Attributes:
+        index: Position in the plan's list of grasp points.
+        nodes: The two nodes ``((r0, c0), (r1, c1))``.
+        position: Draped midpoint in the mold frame (3,), m.
+        edge: Which ply edge: ``x_min``, ``x_max``, ``y_min`` or ``y_max``.
+        robot: 0 for grasp1, 1 for grasp2.
+        last_stage: Last stage at which both nodes are still unconformed (0 = the flat ply).
+    """
+
+    index: int
+    nodes: tuple[tuple[int, int], tuple[int, int]]
+    position: np.ndarray
+    edge: str
+    robot: int
+    last_stage: int
+
+    def available(self, stage: int) -> bool:
+        """Whether the grasp point can be held while stage ``stage`` is being draped."""
+        return stage <= self.last_stage
+
+
+@dataclass(frozen=True)
+class ExpertInput:
+    """Stages, partition and grasp points of a draped ply.
+
+    Attributes:
+        n_stages: Number of stages excluding stage 0.
+        stage: Stage at which each node is conformed, ``(rows, cols)`` ints in 1..n_stages.
+        partition: Robot side of each node, ``(rows, cols)``: 0 grasp1, 1 grasp2, -1 on the line.
+        geodesic: Geodesic distance of each node from the seed along the draped ply, m.
+        grasp_points: Every grasp point, on the edges each robot may grasp.
+        automatic: Which parts were generated (``stages``, ``partition``, ``grasp_edges``).
+    """
+
+    n_stages: int
+    stage: np.ndarray
+    partition: np.ndarray
+    geodesic: np.ndarray
+    grasp_points: tuple[GraspPoint, ...]
+    automatic: tuple[str, ...]
+
+    def grasp_points_of(self, robot: int) -> tuple[GraspPoint, ...]:
+        """The grasp points of one robot (0 or 1)."""
+        return tuple(g for g in self.grasp_points if g.robot == robot)
+
+
+def geodesic_distance(nodes: np.ndarray, seed_node: tuple[int, int]) -> np.ndarray:
+    """Shortest distances (m) along the draped net ``(rows, cols, 3)`` from the seed node."""
+    rows, cols = nodes.shape[:2]
+    idx = np.arange(rows * cols).reshape(rows, cols)
+    src, dst, w = [], [], []
+    for dr, dc in _OFFSETS:
+        r0, r1 = max(0, -dr), rows - max(0, dr)
+        c0, c1 = max(0, -dc), cols - max(0, dc)
+        a = idx[r0:r1, c0:c1]
+        b = idx[r0 + dr : r1 + dr, c0 + dc : c1 + dc]
+        d = np.linalg.norm(
+            nodes[r0 + dr : r1 + dr, c0 + dc : c1 + dc] - nodes[r0:r1, c0:c1], axis=-1
+        )
+        src.append(a.ravel())
+        dst.append(b.ravel())
+        w.append(d.ravel())
+    g = coo_matrix(
+        (np.concatenate(w), (np.concatenate(src), np.concatenate(dst))),
+        shape=(rows * cols, rows * cols),
+    ).tocsr()
+    dist = dijkstra(g, directed=False, indices=int(idx[seed_node]))
+    return dist.reshape(rows, cols)
+
+
+def band_stages(geodesic: np.ndarray, n_stages: int) -> np.ndarray:
+    """Stage of each node: equal-width bands of geodesic distance, the seed in stage 1."""
+    top = float(geodesic.max())
+    if top <= 0.0:
+        raise InfeasibleError("the ply has a single node; it cannot be staged")
+    stage = np.ceil(geodesic / top * n_stages - 1e-9).astype(int)
+    stage = np.clip(stage, 1, n_stages)
+    counts = np.bincount(stage.ravel(), minlength=n_stages + 1)[1:]
+    if (counts == 0).any():
+        empty = int(np.flatnonzero(counts == 0)[0]) + 1
+        raise InfeasibleError(
+            f"{n_stages} stages are too many for this ply: stage {empty} would hold no node; "
+            "use fewer stages or a shorter link_mm"
+        )
+    return stage
+
+
+def polygon_stages(nodes: np.ndarray, polygons) -> np.ndarray:
+    """Stage of each node from the expert's top-view polygons (the first one holding it)."""
+    from matplotlib.path import Path as MplPath
+
+    rows, cols = nodes.shape[:2]
+    xy = nodes[..., :2].reshape(-1, 2)
+    stage = np.zeros(rows * cols, dtype=int)
+    for k, poly in enumerate(polygons, start=1):
+        inside = MplPath(np.asarray(poly)).contains_points(xy, radius=1e-9)
+        stage[(stage == 0) & inside] = k
+    if (stage == 0).any():
+        j = int(np.flatnonzero(stage == 0)[0])
+        raise JobError(
+            f"'expert.stages' polygons leave {int((stage == 0).sum())} ply nodes uncovered "
+            f"(e.g. node row {j // cols}, col {j % cols} at x={xy[j, 0] * 1e3:.0f} mm, "
+            f"y={xy[j, 1] * 1e3:.0f} mm); extend the polygons to cover the whole draped ply"
+        )
+    used = np.unique(stage)
+    if len(used) != len(polygons):
+        missing = sorted(set(range(1, len(polygons) + 1)) - set(used.tolist()))
+        raise JobError(
+            f"'expert.stages' polygon {missing[0]} holds no ply node (earlier polygons cover "
+            "it or it lies off the ply); remove it or redraw the stages"
+        )
+    return stage.reshape(rows, cols)
+
+
+def axis_partition(shape: tuple[int, int], seed_node: tuple[int, int]) -> np.ndarray:
+    """Split the ply by a line through the seed along its long axis.
+
+    A ply longer along y (more rows) is split into its -x half (grasp1) and +x half (grasp2);
+    a ply longer along x into its -y half (grasp1) and +y half (grasp2).
+    """
+    rows, cols = shape
+    rr, cc = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
+    side = (cc - seed_node[1]) if rows >= cols else (rr - seed_node[0])
+    return np.where(side < 0, GRASP1, np.where(side > 0, GRASP2, ON_LINE)).astype(np.int8)
+
+
+def line_partition(nodes: np.ndarray, line, link_m: float) -> np.ndarray:
+    """Split the ply by the expert's directed line in the top view: grasp1 on its left."""
+    (ax, ay), (bx, by) = line
+    d = np.array([bx - ax, by - ay])
+    d /= np.linalg.norm(d)
+    rel = nodes[..., :2] - np.array([ax, ay])
+    side = d[0] * rel[..., 1] - d[1] * rel[..., 0]
+    tol = 0.25 * link_m
+    part = np.where(side > tol, GRASP1, np.where(side < -tol, GRASP2, ON_LINE)).astype(np.int8)
+    for label, name in ((GRASP1, "grasp1 (left)"), (GRASP2, "grasp2 (right)")):
+        if not (part == label).any():
+            raise JobError(
+                f"'expert.partition.line_mm' leaves no ply node on the {name} side; the line "
+                "must cross the draped ply"
+            )
+    return part
+
+
+def edge_pairs(rows: int, cols: int) -> list[tuple[str, tuple[int, int], tuple[int, int]]]:
+    """Consecutive node pairs along each ply edge, in a fixed order."""
+    out = []
+    for c in range(cols - 1):
+        out.append(("y_min", (0, c), (0, c + 1)))
+    for c in range(cols - 1):
+        out.append(("y_max", (rows - 1, c), (rows - 1, c + 1)))
+    for r in range(rows - 1):
+        out.append(("x_min", (r, 0), (r + 1, 0)))
+    for r in range(rows - 1):
+        out.append(("x_max", (r, cols - 1), (r + 1, cols - 1)))
+    return out
+
+
+def grasp_points(
+    drape: KinematicDrape,
+    stage: np.ndarray,
+    partition: np.ndarray,
+    edges: dict[str, tuple[str, ...]] | None,
+) -> tuple[GraspPoint, ...]:
+    """Grasp points on the free edges of each partition (Sec. 6.1).
+
+    A pair belongs to a robot when neither node is on the other robot's side; pairs on the
+    partition line itself are shared by nobody. ``edges`` restricts each robot to some edges.
+    """
+    rows, cols = drape.shape
+    allowed = {r: set(EDGES) for r in ROBOTS} if edges is None else {
+        r: set(edges.get(r, EDGES)) for r in ROBOTS
+    }
+    out: list[GraspPoint] = []
+    for edge, a, b in edge_pairs(rows, cols):
+        labels = {int(partition[a]), int(partition[b])}
+        sides = labels - {ON_LINE}
+        if len(sides) != 1:
+            continue
+        robot = sides.pop()
+        if edge not in allowed[ROBOTS[robot]]:
+            continue
+        out.append(
+            GraspPoint(
+                index=len(out),
+                nodes=(a, b),
+                position=0.5 * (drape.nodes[a] + drape.nodes[b]),
+                edge=edge,
+                robot=robot,
+                last_stage=int(min(stage[a], stage[b])) - 1,
+            )
+        )
+    for robot in (GRASP1, GRASP2):
+        if not any(g.robot == robot for g in out):
+            raise JobError(
+                f"no grasp point is left for {ROBOTS[robot]}: its partition has none of the "
+                "allowed edges; check 'expert.grasp_edges' and 'expert.partition'"
+            )
+    return tuple(out)
+
+
+def expert_input(
+    drape: KinematicDrape, spec: ExpertSpec, default_stages: int | None = None
+) -> ExpertInput:
+    """Combine the job's expert input with generated parts for what it leaves out.
+
+    Args:
+        drape: The fully draped ply.
+        spec: The job's expert input.
+        default_stages: Stage count when the job gives none (the paper's count for a
+            built-in mold); by default one band per three links of geodesic radius.
+    """
+    auto = []
+    geo = geodesic_distance(drape.nodes, drape.seed_node)
+    if spec.stage_polygons is not None:
+        stage = polygon_stages(drape.nodes, spec.stage_polygons)
+        n = len(spec.stage_polygons)
+    else:
+        n = spec.n_stages if spec.n_stages is not None else default_stages
+        if n is None:
+            n = default_stage_count(float(geo.max()), drape.link_m)
+        stage = band_stages(geo, n)
+        auto.append("stages")
+    if spec.partition_line is not None:
+        part = line_partition(drape.nodes, spec.partition_line, drape.link_m)
+    else:
+        part = axis_partition(drape.shape, drape.seed_node)
+        auto.append("partition")
+    if spec.grasp_edges is None:
+        auto.append("grasp_edges")
+    gps = grasp_points(drape, stage, part, spec.grasp_edges)
+    return ExpertInput(n, stage, part, geo, gps, tuple(auto))
+
+
+def default_stage_count(geodesic_max_m: float, link_m: float) -> int:
+    """Stages for a user mold: one band per three links of geodesic radius, 2 to 20."""
+    return int(np.clip(round(geodesic_max_m / (3.0 * link_m)), 2, 20))
