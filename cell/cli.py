@@ -19,6 +19,7 @@ from plans.errors import LayupError
 COMMAND_MODULES: tuple[str, ...] = (
     "cell.commands.molds",
     "cell.commands.drape",
+    "cell.commands.demo",
     "cell.commands.bench",
 )
 
