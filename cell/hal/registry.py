@@ -18,8 +18,8 @@ GROUP = "layup.drivers"
 #: Driver families this project ships. A name in one of them that is not registered means the
 #: package providing it is not installed (or not yet written), not a typo.
 PROJECT_FAMILIES = {
-    "can": "the layup package (drivers/can); reinstall it: pip install -e .",
-    "pybullet": "the layup package's PyBullet fakes (drivers/pybullet): pip install -e .",
+    "can": "drivers/can: pip install -e .",
+    "pybullet": "drivers/pybullet: pip install -e .",
 }
 
 
@@ -48,8 +48,8 @@ def load(name: str) -> type[Device]:
         family = name.split(".", 1)[0]
         if family in PROJECT_FAMILIES and not close:
             raise DriverNotInstalled(
-                f"driver {name!r} is not installed: no {GROUP!r} entry point provides it "
-                f"(it comes with {PROJECT_FAMILIES[family]}); installed drivers: {known}"
+                f"driver {name!r} is not installed (it comes with {PROJECT_FAMILIES[family]}); "
+                f"installed drivers: {known}"
             )
         hint = f"did you mean {close[0]!r}? " if close else ""
         raise DriverNotFound(f"unknown driver {name!r}; {hint}known drivers: {known}")
