@@ -34,6 +34,20 @@ class Material:
         shear_a, shear_b: Eq. 4 coefficients.
         bend_a1, bend_b1, bend_a2, bend_b2: Eq. 5 coefficients.
         locking_angle_rad: Shear angle beyond which the fabric locks and wrinkles, rad.
+        fit_link_length_m: Mesh link length at which the Eq. 4-5 fits are taken to hold, m.
+            The particle model rescales the fits to other link lengths so that the energy per
+            area at a given curvature and shear does not depend on the mesh.
+        shear_energy_scale_j: Joules per unit of the Eq. 4 fit, per cell corner at
+            ``fit_link_length_m`` (the fit read as N mm = mJ, as a bias-extension integral
+            of N over mm gives).
+        bend_energy_scale_j: Joules per unit of the Eq. 5 fit, per hinge at
+            ``fit_link_length_m``. The default is calibrated so that a strip of this material
+            has a cantilever bending length (ASTM D1388) of ``bending_length_m``; see
+            ``docs/drape-model.md`` and ``plans.drape.solver.calibrate_bend_scale``.
+        bend_smoothing_rad: Width of the pseudo-Huber smoothing that removes the Eq. 5 kink
+            at a straight link pair, rad; below it the hinge behaves like an elastic beam.
+        bending_length_m: Cantilever bending length the default ``bend_energy_scale_j`` was
+            calibrated for, m (documentation of the calibration; not read by the model).
     """
 
     name: str = "woven-prepreg"
@@ -47,6 +61,11 @@ class Material:
     bend_a2: float = 0.06109
     bend_b2: float = 1.1386
     locking_angle_rad: float = math.radians(45.0)
+    fit_link_length_m: float = 0.025
+    shear_energy_scale_j: float = 1.0e-3
+    bend_energy_scale_j: float = 1.0
+    bend_smoothing_rad: float = 0.05
+    bending_length_m: float = 0.065
 
     def __post_init__(self) -> None:
         _check_range("material.areal_mass_kg_m2", self.areal_mass_kg_m2, 1e-3, 10.0, "kg/m^2")
@@ -55,6 +74,11 @@ class Material:
         _check_range(
             "material.locking_angle_deg", math.degrees(self.locking_angle_rad), 1.0, 89.0, "deg"
         )
+        _check_range("material.fit_link_length_mm", self.fit_link_length_m * 1e3, 1.0, 500.0, "mm")
+        _check_range("material.shear_energy_scale_j", self.shear_energy_scale_j, 0.0, 1e3, "J")
+        _check_range("material.bend_energy_scale_j", self.bend_energy_scale_j, 0.0, 1e3, "J")
+        _check_range("material.bend_smoothing_rad", self.bend_smoothing_rad, 1e-3, 0.5, "rad")
+        _check_range("material.bending_length_mm", self.bending_length_m * 1e3, 1.0, 1e3, "mm")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,570 @@
+"""Quasi-static partial-drape solve: the minimum of Eq. 2 under fixed-particle boundary conditions.
+
+Newton's method on the free particles with the model's sparse analytic Hessian, an inertia-checked
+diagonal shift and a backtracking line search. It never raises on a solve that fails to converge:
+the result says so. It holds no mold or stage logic; callers pass the mask and the positions.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+from plans.drape.particles import DistanceField, EnergyBreakdown, PlyModel, _Terms
+from plans.errors import JobError
+
+
+@dataclass(frozen=True)
+class ContactPenalty:
+    """Optional soft contact against a mold distance field (off unless passed to a solve).
+
+    Adds ``stiffness / 2 * max(0, clearance - d(p))**2`` for every free particle, where ``d`` is
+    the field's distance. Its gradient uses ``field.gradient(p) -> (n, 3)`` when the field has
+    one, central differences of ``distance`` otherwise; its Hessian is the Gauss-Newton part
+    ``stiffness * grad_d grad_d^T`` (the field's curvature is left out). The term keeps the
+    free ply off the mold rather than reporting collisions after the fact; it changes the
+    energy the grasp cost sees, so it is reported separately as ``contact_j``.
+
+    Attributes:
+        field: The mold's distance field (mold frame, m).
+        clearance_m: Distance below which the penalty acts, m.
+        stiffness_n_m: Penalty stiffness, N/m.
+        fd_step_m: Central-difference step for the field's gradient, m.
+    """
+
+    field: DistanceField
+    clearance_m: float = 0.002
+    stiffness_n_m: float = 200.0
+    fd_step_m: float = 1e-4
+
+    def __post_init__(self) -> None:
+        if not (self.clearance_m >= 0.0 and self.stiffness_n_m > 0.0 and self.fd_step_m > 0.0):
+            raise JobError(
+                f"contact penalty needs clearance >= 0, stiffness > 0, fd step > 0; got "
+                f"{self.clearance_m}, {self.stiffness_n_m}, {self.fd_step_m}"
+            )
+
+
+@dataclass(frozen=True)
+class SolveOptions:
+    """Tuning of the Newton solve.
+
+    Attributes:
+        max_iter: Newton steps before giving up (the result then has ``converged=False``).
+        gtol_rel: Converged when the largest force component on a free particle is below
+            ``gtol_rel`` times one particle's weight.
+        max_step_links: Largest particle displacement of one Newton step, in link lengths;
+            longer steps are scaled down (a trust region in all but name).
+        contact: Optional soft contact penalty.
+    """
+
+    max_iter: int = 60
+    gtol_rel: float = 1e-4
+    max_step_links: float = 2.0
+    contact: ContactPenalty | None = None
+
+    def __post_init__(self) -> None:
+        if self.max_iter < 0 or not self.gtol_rel > 0.0 or not self.max_step_links > 0.0:
+            raise JobError(
+                f"solve options need max_iter >= 0, gtol_rel > 0, max_step_links > 0; got "
+                f"{self.max_iter}, {self.gtol_rel}, {self.max_step_links}"
+            )
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """One solved (or not) ply state.
+
+    Attributes:
+        positions: Particle positions in the mold frame, shape ``(rows, cols, 3)``, m.
+        fixed: The boundary-condition mask it was solved for, shape ``(rows, cols)``.
+        converged: True when the force tolerance was met.
+        iterations: Newton steps taken.
+        energy_j: Total energy of Eq. 2 (plus ``contact_j`` when a penalty was used), J.
+        grad_norm_n: Largest force component on a free particle at the end, N.
+        time_s: Wall time of the solve, including the start guess, s.
+        breakdown: Energy by term.
+        start: ``"cold"`` (generated guess) or ``"warm"`` (from a previous state).
+        message: Why the solve stopped.
+    """
+
+    positions: np.ndarray
+    fixed: np.ndarray
+    converged: bool
+    iterations: int
+    energy_j: float
+    grad_norm_n: float
+    time_s: float
+    breakdown: EnergyBreakdown
+    start: str
+    message: str = ""
+    n_free: int = field(default=0)
+
+
+class _BandedFactor:
+    """A banded Cholesky factor in a permuted order; ``solve(b)`` works in the original order."""
+
+    def __init__(self, chol: np.ndarray, perm: np.ndarray) -> None:
+        self.chol, self.perm = chol, perm
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """Return ``A^-1 b`` for ``b`` of shape ``(3 nf,)``."""
+        out = np.empty_like(b)
+        out[self.perm] = sla.cho_solve_banded((self.chol, False), b[self.perm], check_finite=False)
+        return out
+
+
+class _MaskPlan:
+    """Everything about one fixed mask that does not change between solves."""
+
+    def __init__(self, model: PlyModel, fixed: np.ndarray) -> None:
+        n = model.n
+        self.fixed = fixed.copy()
+        self.free_idx = np.flatnonzero(~fixed)
+        self.fixed_idx = np.flatnonzero(fixed)
+        nf = self.free_idx.size
+        self.nf = nf
+        self.free_dofs = (3 * self.free_idx[:, None] + np.arange(3)).ravel()
+        self.terms = _Terms(model, ~fixed)
+        dof_map = np.full(3 * n, -1, dtype=np.int64)
+        dof_map[self.free_dofs] = np.arange(3 * nf)
+        ndof = 3 * nf
+        # CSR pattern of the free-free Hessian and, for every entry of every term block, its
+        # slot in the CSR data (or a dump slot past the end for entries touching fixed DOFs).
+        lins, valid = [], []
+        for dofs in (self.terms.link_dofs, self.terms.hinge_dofs, self.terms.corner_dofs):
+            red = dof_map[dofs]
+            k = red.shape[1]
+            r = np.repeat(red, k, axis=1).ravel()
+            c = np.tile(red, (1, k)).ravel()
+            ok = (r >= 0) & (c >= 0)
+            lins.append(np.where(ok, r * ndof + c, -1))
+            valid.append(ok)
+        lin_all = np.concatenate(lins)
+        ok_all = np.concatenate(valid)
+        uniq, inv = np.unique(lin_all[ok_all], return_inverse=True)
+        self.nnz = uniq.size
+        pos = np.full(lin_all.size, self.nnz, dtype=np.int64)
+        pos[ok_all] = inv
+        self.pos = pos
+        self.indices = (uniq % ndof).astype(np.int32)
+        row_of = uniq // ndof
+        self.indptr = np.searchsorted(row_of, np.arange(ndof + 1)).astype(np.int32)
+        diag_lin = (3 * np.arange(nf)[:, None, None] + np.arange(3)[:, None]) * ndof + (
+            3 * np.arange(nf)[:, None, None] + np.arange(3)[None, :]
+        )
+        self.diag_block_pos = np.searchsorted(uniq, diag_lin.ravel()) if nf else np.zeros(0, int)
+        self.diag_pos = np.searchsorted(uniq, np.arange(ndof) * (ndof + 1))
+        self._band_layout(row_of.astype(np.int64), self.indices.astype(np.int64))
+        # Graph Laplacian of the grid links, for harmonic extension of fixed-node data into
+        # the free region (start guesses) and the Poisson "sag" field.
+        links = model._links
+        lap = sp.coo_matrix(
+            (np.ones(2 * len(links)), (links.ravel(), links[:, ::-1].ravel())), shape=(n, n)
+        ).tocsr()
+        lap = sp.diags(np.asarray(lap.sum(axis=1)).ravel()) - lap
+        lap = lap.tocsr()
+        self.lap_fc = lap[self.free_idx][:, self.fixed_idx]
+        if nf and self.fixed_idx.size:
+            self.lap_ff = spla.splu(lap[self.free_idx][:, self.free_idx].tocsc())
+            sag = self.lap_ff.solve(np.ones(nf))
+            self.sag = sag / sag.max()
+        else:
+            self.lap_ff = None
+            self.sag = np.zeros(nf)
+
+        self.last: tuple[np.ndarray, np.ndarray, object] | None = None
+
+    def _band_layout(self, rows: np.ndarray, cols: np.ndarray) -> None:
+        """Order the free DOFs for a banded Cholesky and map the CSR data into the band.
+
+        Reverse Cuthill-McKee on the particle graph; the hinges couple particles two apart, so
+        the band is about two grid lines of particles wide, and LAPACK's banded Cholesky of it
+        is several times faster than a general sparse LU (measured, ~500 free particles).
+        """
+        ndof = 3 * self.nf
+        if ndof == 0:
+            self.perm = np.zeros(0, np.int64)
+            self.bw, self.band_sel, self.band_flat = 0, np.zeros(0, np.int64), np.zeros(0, np.int64)
+            return
+        prow, pcol = rows // 3, cols // 3
+        graph = sp.csr_matrix((np.ones(prow.size), (prow, pcol)), shape=(self.nf, self.nf))
+        order = reverse_cuthill_mckee(graph, symmetric_mode=True).astype(np.int64)
+        self.perm = (3 * order[:, None] + np.arange(3)).ravel()  # new DOF -> old DOF
+        inv = np.empty(ndof, np.int64)
+        inv[self.perm] = np.arange(ndof)
+        r, c = inv[rows], inv[cols]
+        upper = r <= c
+        self.bw = int((c - r)[upper].max())
+        self.band_sel = np.flatnonzero(upper)
+        self.band_flat = (self.bw + r[upper] - c[upper]) * ndof + c[upper]
+
+    def factor(self, data: np.ndarray, shift: float = 0.0):
+        """Cholesky factor of the free Hessian given by its CSR data, plus ``shift * I``.
+
+        Returns None when that matrix is not positive definite (the factorisation fails).
+        """
+        ndof = 3 * self.nf
+        ab = np.zeros((self.bw + 1) * ndof)
+        ab[self.band_flat] = data[self.band_sel]
+        ab = ab.reshape(self.bw + 1, ndof)
+        if shift:
+            ab[self.bw] += shift
+        try:
+            chol = sla.cholesky_banded(ab, lower=False, check_finite=False)
+        except np.linalg.LinAlgError:
+            return None
+        return _BandedFactor(chol, self.perm)
+
+    def harmonic(self, values_fixed: np.ndarray) -> np.ndarray:
+        """Harmonic extension of per-fixed-particle values ``(n_fixed, k)`` to the free ones."""
+        return self.lap_ff.solve(-(self.lap_fc @ values_fixed))
+
+
+class DrapeSolver:
+    """Minimises Eq. 2 of a :class:`PlyModel` for given fixed particles.
+
+    Per-mask structures (term subsets, CSR pattern, Laplacian factor) are built on the first
+    solve with that mask and reused, so repeated solves on one stage cost only the Newton steps.
+
+    Args:
+        model: The ply model.
+        options: Solver tuning.
+    """
+
+    def __init__(self, model: PlyModel, options: SolveOptions | None = None) -> None:
+        self.model = model
+        self.options = options if options is not None else SolveOptions()
+        self._plans: OrderedDict[bytes, _MaskPlan] = OrderedDict()
+
+    def _plan(self, fixed: np.ndarray) -> _MaskPlan:
+        key = np.packbits(fixed).tobytes()
+        plan = self._plans.get(key)
+        if plan is None:
+            plan = _MaskPlan(self.model, fixed)
+            self._plans[key] = plan
+            if len(self._plans) > 32:
+                self._plans.popitem(last=False)
+        else:
+            self._plans.move_to_end(key)
+        return plan
+
+    def _check(self, fixed: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        m = self.model
+        fixed = np.asarray(fixed, dtype=bool)
+        if fixed.shape != m.shape:
+            raise JobError(f"fixed mask has shape {fixed.shape}; expected {m.shape}")
+        if not fixed.any():
+            raise JobError("no particle is fixed: a free ply has no equilibrium under gravity")
+        targets = np.asarray(targets, dtype=float)
+        if targets.shape != (*m.shape, 3):
+            raise JobError(f"positions have shape {targets.shape}; expected {(*m.shape, 3)}")
+        if not np.isfinite(targets[fixed]).all():
+            raise JobError("prescribed positions of fixed particles must be finite")
+        return fixed.reshape(-1), targets.reshape(-1, 3)
+
+    # -- start guesses ------------------------------------------------------------------------
+
+    def initial_guess(self, fixed: np.ndarray, targets: np.ndarray) -> np.ndarray:
+        """Cold-start guess: the flat ply mapped onto the fixed nodes, then sagged under gravity.
+
+        The flat grid is mapped by the least-squares affine map of the fixed particles' rest
+        coordinates to their targets (completed by a horizontal direction when the fixed
+        particles are collinear), the residual at the fixed particles is extended harmonically,
+        and the free particles are lowered along the Poisson sag shape by the amount that
+        minimises the energy. A straight, unsagged ply is a saddle of the energy (taut springs
+        have no transverse stiffness); the sag keeps Newton away from it.
+
+        Args:
+            fixed: Mask of fixed particles, shape ``(rows, cols)``.
+            targets: Positions with the fixed particles' prescribed values, ``(rows, cols, 3)``.
+
+        Returns:
+            Positions, shape ``(rows, cols, 3)``.
+        """
+        fixed_f, targets_f = self._check(fixed, targets)
+        plan = self._plan(fixed_f)
+        return self._cold(plan, targets_f).reshape(*self.model.shape, 3)
+
+    def _cold(self, plan: _MaskPlan, targets_f: np.ndarray) -> np.ndarray:
+        m = self.model
+        uv = m.rest_positions().reshape(-1, 3)[:, :2]
+        p_fix = targets_f[plan.fixed_idx]
+        uv_fix = uv[plan.fixed_idx]
+        uv_mean, p_mean = uv_fix.mean(axis=0), p_fix.mean(axis=0)
+        duv, dp = uv_fix - uv_mean, p_fix - p_mean
+        _, s, vt = np.linalg.svd(duv, full_matrices=False) if len(duv) > 1 else (None, [0.0], None)
+        tol = 1e-9 * m.link_m
+        if len(s) == 2 and s[1] > tol:
+            a_map = np.linalg.lstsq(duv, dp, rcond=None)[0].T  # (3, 2)
+        else:
+            # Collinear (or single) fixed particles fix the map along one direction only.
+            d = vt[0] if s[0] > tol else np.array([1.0, 0.0])
+            proj = duv @ d
+            denom = float(proj @ proj)
+            a = (dp.T @ proj) / denom if denom > tol**2 else np.array([d[0], d[1], 0.0])
+            if np.linalg.norm(a) < 1e-6:
+                a = np.array([d[0], d[1], 0.0])
+            b = np.cross([0.0, 0.0, 1.0], a)
+            if np.linalg.norm(b) < 1e-9:
+                b = np.array([0.0, 1.0, 0.0])
+            b = b / np.linalg.norm(b)
+            n_dir = np.array([-d[1], d[0]])
+            a_map = np.outer(a, d) + np.outer(b, n_dir)
+        x = p_mean + (uv - uv_mean) @ a_map.T
+        x[plan.fixed_idx] = p_fix
+        if plan.nf == 0:
+            return x
+        resid = p_fix - (p_mean + (uv_fix - uv_mean) @ a_map.T)
+        x[plan.free_idx] += plan.harmonic(resid)
+        # Energy along the sag direction: a coarse geometric scan, then golden-section refine.
+        span = max(m.rows, m.cols) * m.link_m
+        base = x.copy()
+
+        def energy_at(alpha: float) -> float:
+            x[plan.free_idx, 2] = base[plan.free_idx, 2] - alpha * plan.sag
+            return self._energy0(plan, x)
+
+        alphas = np.concatenate([[0.0], span * np.geomspace(1e-3, 1.0, 13)])
+        vals = [energy_at(a) for a in alphas]
+        k = int(np.argmin(vals))
+        lo, hi = alphas[max(k - 1, 0)], alphas[min(k + 1, len(alphas) - 1)]
+        g = (np.sqrt(5.0) - 1.0) / 2.0
+        c1, c2 = hi - g * (hi - lo), lo + g * (hi - lo)
+        f1, f2 = energy_at(c1), energy_at(c2)
+        for _ in range(10):
+            if f1 < f2:
+                hi, c2, f2 = c2, c1, f1
+                c1 = hi - g * (hi - lo)
+                f1 = energy_at(c1)
+            else:
+                lo, c1, f1 = c1, c2, f2
+                c2 = lo + g * (hi - lo)
+                f2 = energy_at(c2)
+        best = min([(vals[k], alphas[k]), (f1, c1), (f2, c2)])[1]
+        energy_at(best)
+        return x
+
+    def _warm(self, plan: _MaskPlan, targets_f: np.ndarray, prev: np.ndarray) -> np.ndarray:
+        x = np.array(prev, dtype=float).reshape(-1, 3)
+        if x.shape != targets_f.shape or not np.isfinite(x).all():
+            raise JobError(
+                f"warm start has shape {np.shape(prev)}; expected {(*self.model.shape, 3)}"
+            )
+        delta = targets_f[plan.fixed_idx] - x[plan.fixed_idx]
+        if not (plan.nf and np.any(delta)):
+            x[plan.fixed_idx] = targets_f[plan.fixed_idx]
+            return x
+        last = plan.last
+        if last is not None and np.array_equal(x, last[0]):
+            # The warm state is the last solution on this mask, whose factorised Hessian is at
+            # hand: move the free particles by the equilibrium's first-order response
+            # dx_f = -H_ff^-1 H_fc dx_c, with H_fc dx_c a directional difference of the gradient.
+            x_sol, g_sol, lu = last
+            eps = 1e-6 / max(float(np.abs(delta).max()), 1e-12)
+            probe = x_sol.copy()
+            probe[plan.fixed_idx] += eps * delta
+            _, g_probe, _ = self.model._evaluate(probe, plan.terms, order=1)
+            coupling = (g_probe[plan.free_dofs] - g_sol) / eps
+            x[plan.free_idx] += lu.solve(-coupling).reshape(-1, 3)
+        else:
+            # Spread the fixed particles' move smoothly instead of stretching the links next to
+            # them; Newton then starts close to the new minimum.
+            x[plan.free_idx] += plan.harmonic(delta)
+        x[plan.fixed_idx] = targets_f[plan.fixed_idx]
+        return x
+
+    # -- evaluation on the free particles -------------------------------------------------------
+
+    def _contact(self, plan: _MaskPlan, x: np.ndarray, order: int):
+        pen = self.options.contact
+        p = x[plan.free_idx]
+        d = np.asarray(pen.field.distance(p), float).reshape(-1)
+        gap = np.maximum(pen.clearance_m - d, 0.0)
+        e = 0.5 * pen.stiffness_n_m * float(gap @ gap)
+        if order == 0:
+            return e, None, None
+        act = gap > 0.0
+        grad_d = np.zeros_like(p)
+        if act.any():
+            pa = p[act]
+            if hasattr(pen.field, "gradient"):
+                grad_d[act] = np.asarray(pen.field.gradient(pa), float).reshape(-1, 3)
+            else:
+                h = pen.fd_step_m
+                for axis in range(3):
+                    step = np.zeros(3)
+                    step[axis] = h
+                    dp = np.asarray(pen.field.distance(pa + step), float)
+                    dm = np.asarray(pen.field.distance(pa - step), float)
+                    grad_d[act, axis] = (dp - dm) / (2.0 * h)
+        g = (-pen.stiffness_n_m * gap)[:, None] * grad_d
+        hb = pen.stiffness_n_m * (act[:, None, None] * grad_d[:, :, None] * grad_d[:, None, :])
+        return e, g.ravel(), hb
+
+    def _energy0(self, plan: _MaskPlan, x: np.ndarray) -> float:
+        parts, _, _ = self.model._evaluate(x, plan.terms, order=0)
+        e = sum(parts)
+        if self.options.contact is not None:
+            e += self._contact(plan, x, 0)[0]
+        return e
+
+    def _evaluate2(self, plan: _MaskPlan, x: np.ndarray):
+        """Energy, free gradient ``(3 nf,)``, exact Hessian CSR data and its spring clamp."""
+        parts, g, blocks = self.model._evaluate(x, plan.terms, order=3)
+        e = sum(parts)
+        gf = g[plan.free_dofs]
+        vals = np.concatenate([b.ravel() for b in blocks[:3]])
+        data = np.bincount(plan.pos, weights=vals, minlength=plan.nnz + 1)[: plan.nnz]
+        fix = blocks[3].ravel()
+        clamp = np.bincount(plan.pos[: fix.size], weights=fix, minlength=plan.nnz + 1)[: plan.nnz]
+        if self.options.contact is not None:
+            ec, gc, hc = self._contact(plan, x, 2)
+            e += ec
+            gf = gf + gc
+            np.add.at(data, plan.diag_block_pos, hc.ravel())
+        return e, gf, data, clamp
+
+    def _csr(self, plan: _MaskPlan, data: np.ndarray) -> sp.csc_matrix:
+        ndof = 3 * plan.nf
+        # The pattern is symmetric, so the CSR arrays read as CSC are the same matrix.
+        return sp.csc_matrix((data, plan.indices, plan.indptr), shape=(ndof, ndof))
+
+    def _newton_direction(self, plan: _MaskPlan, data, clamp, g, state: dict):
+        """Newton direction from the first positive-definite matrix of a sequence.
+
+        The exact Hessian (when the last step was a full one), then the Hessian with
+        compressed springs clamped, then that plus a growing multiple of the identity.
+        """
+        if state["exact"]:
+            fac = plan.factor(data)
+            if fac is not None:
+                return fac.solve(-g), fac
+            state["exact"] = False
+        base = data + clamp
+        fac = plan.factor(base)
+        if fac is not None:
+            return fac.solve(-g), fac
+        scale = float(np.abs(base[plan.diag_pos]).mean()) or 1.0
+        tau = max(0.1 * state["tau"], 1e-4 * scale)
+        for _ in range(40):
+            fac = plan.factor(base, tau)
+            if fac is not None:
+                state["tau"] = tau
+                return fac.solve(-g), fac
+            tau *= 8.0
+        return -g / scale, None
+
+    # -- the solve ------------------------------------------------------------------------------
+
+    def solve(
+        self,
+        fixed: np.ndarray,
+        targets: np.ndarray,
+        *,
+        warm: np.ndarray | SolveResult | None = None,
+        max_iter: int | None = None,
+    ) -> SolveResult:
+        """Find the equilibrium of the free particles.
+
+        Args:
+            fixed: Mask of fixed particles, shape ``(rows, cols)``: conformed particles and the
+                particles of held grasp points.
+            targets: Positions ``(rows, cols, 3)`` in the mold frame whose entries at fixed
+                particles are their prescribed positions (other entries are ignored).
+            warm: A previous state ``(rows, cols, 3)`` (or its result) to start from; the move
+                of the fixed particles since then is spread smoothly over the free ones. A cold
+                start uses :meth:`initial_guess`.
+            max_iter: Overrides ``options.max_iter``.
+
+        Returns:
+            The result; ``converged`` is False when the tolerance was not met.
+
+        Raises:
+            JobError: On inconsistent shapes, no fixed particle or non-finite input.
+        """
+        t0 = time.perf_counter()
+        fixed_f, targets_f = self._check(fixed, targets)
+        plan = self._plan(fixed_f)
+        if warm is not None:
+            prev = warm.positions if isinstance(warm, SolveResult) else warm
+            x = self._warm(plan, targets_f, prev)
+            start = "warm"
+        else:
+            x = self._cold(plan, targets_f)
+            start = "cold"
+        opts = self.options
+        limit = opts.max_iter if max_iter is None else int(max_iter)
+        gtol = opts.gtol_rel * self.model.particle_weight_n
+        max_step = opts.max_step_links * self.model.link_m
+        it, converged, message = 0, False, ""
+        gnorm = 0.0
+        state = {"exact": start == "warm", "tau": 0.0}
+        if plan.nf == 0:
+            converged, message = True, "every particle is fixed"
+        else:
+            e, g, data, clamp = self._evaluate2(plan, x)
+            lu = None
+            while True:
+                gnorm = float(np.abs(g).max())
+                if gnorm <= gtol:
+                    converged, message = True, "force tolerance met"
+                    break
+                if it >= limit:
+                    message = f"not converged after {it} Newton steps (max force {gnorm:.3g} N)"
+                    break
+                p, lu = self._newton_direction(plan, data, clamp, g, state)
+                step_len = float(np.sqrt((p.reshape(-1, 3) ** 2).sum(axis=1)).max())
+                if step_len > max_step:
+                    p *= max_step / step_len
+                slope = float(g @ p)
+                alpha, accepted = 1.0, False
+                slack = 1e-13 * max(abs(e), 1e-9)
+                x_trial = x.copy()
+                for _ in range(30):
+                    x_trial[plan.free_idx] = x[plan.free_idx] + alpha * p.reshape(-1, 3)
+                    e_trial = self._energy0(plan, x_trial)
+                    if e_trial <= e + 1e-4 * alpha * slope + slack:
+                        accepted = True
+                        break
+                    # Minimum of the quadratic through e, slope and e_trial, within [0.1, 0.5].
+                    denom = 2.0 * (e_trial - e - alpha * slope)
+                    a_new = -slope * alpha * alpha / denom if denom > 0 else 0.5 * alpha
+                    alpha = min(max(a_new, 0.1 * alpha), 0.5 * alpha)
+                it += 1
+                if not accepted:
+                    message = (
+                        f"line search failed after {it} Newton steps (max force {gnorm:.3g} N)"
+                    )
+                    break
+                # A full step means the quadratic model is good: try the exact Hessian next.
+                state["exact"] = alpha == 1.0 and step_len <= max_step
+                x = x_trial
+                e, g, data, clamp = self._evaluate2(plan, x)
+            plan.last = (x.copy(), g.copy(), lu) if converged and lu is not None else None
+        pos = x.reshape(*self.model.shape, 3)
+        bd = self.model.energy_breakdown(pos)
+        if opts.contact is not None and plan.nf:
+            bd = EnergyBreakdown(
+                bd.spring_j, bd.shear_j, bd.bending_j, bd.gravity_j, self._contact(plan, x, 0)[0]
+            )
+        return SolveResult(
+            positions=pos,
+            fixed=fixed_f.reshape(self.model.shape).copy(),
+            converged=converged,
+            iterations=it,
+            energy_j=bd.total_j,
+            grad_norm_n=gnorm,
+            time_s=time.perf_counter() - t0,
+            breakdown=bd,
+            start=start,
+            message=message,
+            n_free=plan.nf,
+        )
