@@ -11,7 +11,7 @@ from abc import abstractmethod
 from typing import ClassVar
 
 from cell.hal.device import Device
-from cell.hal.errors import LimitViolation
+from cell.hal.errors import DeviceFault, LimitViolation
 from cell.hal.limits import GripperLimits
 
 
@@ -74,6 +74,12 @@ class Gripper(Device):
             )
         self._log.info("%s: air pulse %.3f s", self.name, d)
         self._air_pulse(d)
+
+    def _self_test(self) -> str:
+        state = self._grip_state()
+        if state is GripState.UNKNOWN:
+            raise DeviceFault(f"gripper {self.name!r}: finger state unknown; check the sensor")
+        return f"fingers {state.value}"
 
     @abstractmethod
     def _open_fingers(self) -> GripState:

@@ -10,7 +10,7 @@ from abc import abstractmethod
 from typing import ClassVar
 
 from cell.hal.device import Device
-from cell.hal.errors import LimitViolation
+from cell.hal.errors import DeviceFault, LimitViolation
 from cell.hal.limits import HeaterLimits
 
 
@@ -74,6 +74,16 @@ class Heater(Device):
 
     def _on_deactivate(self) -> None:
         self._enable(False)
+
+    def _self_test(self) -> str:
+        measured = float(self._temperature_c())
+        if not -20.0 <= measured <= 150.0:
+            raise DeviceFault(
+                f"heater {self.name!r}: implausible air temperature {measured:.1f} C; "
+                "check the sensor"
+            )
+        on = "on" if self._is_enabled() else "off"
+        return f"air {measured:.1f} C, set-point {self._setpoint_c():.1f} C, output {on}"
 
     @abstractmethod
     def _set_setpoint(self, temperature_c: float) -> None:

@@ -118,8 +118,8 @@ class CanGripper(Gripper):
         self.node.link.request(p.Op.GRIPPER_AIR_PULSE, p.encode_ms(duration_s))
 
     def _self_test(self) -> str:
-        state, valve = self._read()
+        _, valve = self._read()
         return (
-            f"{self.node.describe()}; fingers {state.value}, air valve "
+            f"{self.node.describe()}; {super()._self_test()}, air valve "
             f"{'open' if valve else 'closed'}; heartbeat {self.node.options.heartbeat_period_s:g} s"
         )

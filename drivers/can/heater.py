@@ -7,7 +7,6 @@ from __future__ import annotations
 
 from typing import Any
 
-from cell.hal.errors import DeviceFault
 from cell.hal.heater import Heater
 from cell.hal.limits import HeaterLimits
 from drivers.can import protocol as p
@@ -97,13 +96,7 @@ class CanHeater(Heater):
         return self._read()[2]
 
     def _self_test(self) -> str:
-        measured, setpoint, on = self._read()
-        if not -20.0 <= measured <= 150.0:
-            raise DeviceFault(
-                f"heater {self.name!r}: implausible air temperature {measured:.1f} C; "
-                "check the sensor"
-            )
         return (
-            f"{self.node.describe()}; air {measured:.1f} C, set-point {setpoint:.1f} C, "
-            f"output {'on' if on else 'off'}; heartbeat {self.node.options.heartbeat_period_s:g} s"
+            f"{self.node.describe()}; {super()._self_test()}; "
+            f"heartbeat {self.node.options.heartbeat_period_s:g} s"
         )

@@ -1,0 +1,78 @@
+"""The Heater contract: every Heater implementation must pass these tests.
+
+Subclass ``HeaterContract`` and provide ``make_heater`` (a factory returning an unconfigured
+Heater whose air settles within ``settle_time_s``).
+"""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from cell.hal import LifecycleError, LimitViolation, State
+
+
+class HeaterContract:
+    settle_time_s = 0.0
+    tolerance_c = 0.05
+
+    @pytest.fixture
+    def heater(self, make_heater):
+        h = make_heater()
+        yield h
+        h.close()
+
+    @pytest.fixture
+    def active(self, heater):
+        heater.configure()
+        heater.activate()
+        return heater
+
+    def test_inactive_refuses_heating_but_reports(self, heater):
+        heater.configure()
+        with pytest.raises(LifecycleError, match="activate"):
+            heater.enable()
+        with pytest.raises(LifecycleError):
+            heater.set_setpoint(45.0)
+        assert not heater.is_enabled()
+        assert 0.0 < heater.temperature_c() < 40.0
+        heater.enable(False)  # switching off is always allowed
+
+    def test_unconfigured_refuses_reading(self, heater):
+        with pytest.raises(LifecycleError, match="configure"):
+            heater.temperature_c()
+
+    @pytest.mark.parametrize("setpoint_c", [61.0, 14.0, float("nan"), float("inf")])
+    def test_refuses_setpoint_outside_limits(self, active, setpoint_c):
+        before = active.setpoint_c()
+        with pytest.raises(LimitViolation, match="set-point"):
+            active.set_setpoint(setpoint_c)
+        assert active.setpoint_c() == pytest.approx(before)
+
+    def test_reaches_its_setpoint(self, active):
+        active.set_setpoint(45.0)
+        active.enable()
+        assert active.is_enabled()
+        assert active.setpoint_c() == pytest.approx(45.0)
+        deadline = time.monotonic() + self.settle_time_s + 5.0
+        while abs(active.temperature_c() - 45.0) > self.tolerance_c:
+            assert time.monotonic() < deadline, f"stuck at {active.temperature_c()} C"
+            time.sleep(0.01)
+
+    def test_deactivate_switches_the_output_off(self, active):
+        active.set_setpoint(45.0)
+        active.enable()
+        active.deactivate()
+        assert active.state is State.INACTIVE
+        assert not active.is_enabled()
+
+    def test_close_is_idempotent(self, active):
+        active.close()
+        active.close()
+        assert active.state is State.CLOSED
+        with pytest.raises(LifecycleError):
+            active.temperature_c()
+
+    def test_self_test_mentions_the_temperature(self, active):
+        assert " C" in active.self_test()

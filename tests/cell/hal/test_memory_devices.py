@@ -1,0 +1,52 @@
+"""Run every HAL contract against the in-memory reference devices."""
+
+from __future__ import annotations
+
+import pytest
+from camera_contract import CameraContract
+from gripper_contract import GripperContract
+from heater_contract import HeaterContract
+from memory_devices import MemoryCamera, MemoryGripper, MemoryHeater, MemoryRobot
+from robot_contract import RobotContract
+
+
+class TestMemoryRobot(RobotContract):
+    @pytest.fixture
+    def make_robot(self):
+        return lambda limits=None: MemoryRobot("arm", limits=limits)
+
+    def test_refused_commands_never_reach_the_driver(self, active):
+        import numpy as np
+        from robot_contract import cosine_move
+
+        from cell.hal import LimitViolation
+
+        q0 = active.joint_state().positions_rad
+        with pytest.raises(LimitViolation):
+            active.execute(cosine_move(q0, np.r_[0, 0, 0, 0, 0, 0.3, 0], 0.1))
+        assert active.calls == []
+
+
+class TestMemoryCamera(CameraContract):
+    @pytest.fixture
+    def make_camera(self):
+        return lambda: MemoryCamera("cam")
+
+
+class TestMemoryGripper(GripperContract):
+    @pytest.fixture
+    def make_gripper(self):
+        return lambda: MemoryGripper("gripper")
+
+    @pytest.fixture
+    def place_object(self):
+        def place(gripper, present):
+            gripper.object_present = present
+
+        return place
+
+
+class TestMemoryHeater(HeaterContract):
+    @pytest.fixture
+    def make_heater(self):
+        return lambda: MemoryHeater("heater")
