@@ -170,8 +170,13 @@ def test_device_refuses_a_value_beyond_its_own_range(make_heater, sim):
 def test_every_write_is_acknowledged_on_the_bus(heater, monitor):
     heater.set_setpoint(42.0)
     heater.enable()
-    reqs = [m for m in monitor.frames if m.arbitration_id == p.REQUEST_BASE + NODE]
-    resps = [m for m in monitor.frames if m.arbitration_id == p.RESPONSE_BASE + NODE]
+
+    def frames(base):
+        return [m for m in list(monitor.frames) if m.arbitration_id == base + NODE]
+
+    # The recorder runs in its own thread: let it catch up with the last answer.
+    wait_for(lambda: len(frames(p.RESPONSE_BASE)) >= len(frames(p.REQUEST_BASE)), 0.5)
+    reqs, resps = frames(p.REQUEST_BASE), frames(p.RESPONSE_BASE)
     acked = {(r.data[0], r.data[1]) for r in resps if r.data[2] == p.Status.ACK}
     assert reqs and all((r.data[0], r.data[1]) in acked for r in reqs)
 
