@@ -95,9 +95,13 @@ class IkTarget:
     T_flange_tcp: np.ndarray = field(default_factory=lambda: np.eye(4))
     cone_rad: float | None = None
 
+    _M_target_base: pin.SE3 = field(init=False, repr=False, compare=False)
+
     def __post_init__(self) -> None:
         object.__setattr__(self, "T_base_target", _rigid("T_base_target", self.T_base_target))
         object.__setattr__(self, "T_flange_tcp", _rigid("T_flange_tcp", self.T_flange_tcp))
+        T = self.T_base_target
+        object.__setattr__(self, "_M_target_base", pin.SE3(T[:3, :3], T[:3, 3]).inverse())
         if self.cone_rad is not None and not 0.0 <= self.cone_rad < np.pi / 2:
             raise LayupError(f"cone_rad must lie in [0, pi/2), got {self.cone_rad}")
 
@@ -132,7 +136,7 @@ class IkSettings:
     velocity_ratio: float = 1.0
     torque_ratio: float = 1.0
     max_iterations: int = 60
-    max_restarts: int = 10
+    max_restarts: int = 20
 
     def __post_init__(self) -> None:
         positive = ("position_tol_m", "orientation_tol_rad", "max_joint_step_rad")
@@ -225,8 +229,12 @@ class _Flags:
 # Penalty weights of the least-squares residuals. Position is in metres; one radian of
 # orientation error counts like 0.2 m; constraint penalties are normalised violations.
 _W_ORI = 0.2
+_W_TASK = np.array([1.0, 1.0, 1.0, _W_ORI, _W_ORI, _W_ORI])
 _W_PEN = 0.2
-_MARGIN = 0.02  # constraints are driven this far (relative) inside their bound
+_BAND = 0.05  # penalties start this far (relative) inside a bound ...
+_MARGIN = 0.01  # ... and a stage is done only this far inside it
+_BAND_M = 0.005  # the same for clearances (m)
+_MARGIN_M = 0.0005
 
 
 class ConstrainedIk:
@@ -300,7 +308,7 @@ class ConstrainedIk:
                 active = active - {Constraint.COLLISION}
             if k == 2 and not self._collides(q):
                 break  # sequence 3 only re-solves with collision when there is one
-            q, it, rs, done = self._solve_stage(target, q, ctx, active, allow_restarts=(k == 0))
+            q, it, rs, done = self._solve_stage(target, q, ctx, active, first=(k == 0))
             iterations += it
             restarts += rs
             # ``done`` holds with the solver's margins, so it implies the exact bounds.
@@ -354,14 +362,20 @@ class ConstrainedIk:
         q0: np.ndarray,
         ctx: _Context,
         active: frozenset[Constraint],
-        allow_restarts: bool,
+        first: bool,
     ) -> tuple[np.ndarray, int, int, bool]:
+        """Run the solver from ``q0``, then from restarts until the stage is done.
+
+        The first stage alternates restarts near ``q0`` with uniform ones over the bounds;
+        later stages refine an existing solution and restart only near it, so they keep
+        continuity. Local restarts also break symmetric saddles that stall any local method.
+        """
         s = self.settings
         lo, hi = self._bounds(ctx, active)
-        best_q, best_cost = None, np.inf
+        best_q, best_rank = None, (3, np.inf)
         iterations = 0
-        restarts = s.max_restarts if allow_restarts else 0
-        q = np.clip(q0, lo, hi)
+        restarts = s.max_restarts if first else min(s.max_restarts, 3)
+        q_start = q = np.clip(q0, lo, hi)
         flags = _Flags(
             singularity=Constraint.SINGULARITY in active and s.min_manipulability > 0.0,
             continuity=Constraint.CONTINUITY in active and ctx.q_prev is not None,
@@ -370,12 +384,14 @@ class ConstrainedIk:
             collision=Constraint.COLLISION in active and self.field is not None,
         )
         for attempt in range(restarts + 1):
-            if attempt > 0:
+            if attempt > 0 and first and attempt % 2 == 1:
                 q = self.rng.uniform(lo, hi)
-            q, cost, it, done = self._lm(target, q, ctx, flags, lo, hi)
+            elif attempt > 0:
+                q = np.clip(q_start + self.rng.normal(0.0, 0.25, N_JOINTS), lo, hi)
+            q, rank, it, done = self._lm(target, q, ctx, flags, lo, hi)
             iterations += it
-            if cost < best_cost:
-                best_q, best_cost = q, cost
+            if rank < best_rank:
+                best_q, best_rank = q, rank
             if done:
                 return q, iterations, attempt, True
         return best_q, iterations, restarts, False
@@ -388,36 +404,73 @@ class ConstrainedIk:
         active: _Flags,
         lo: np.ndarray,
         hi: np.ndarray,
-    ) -> tuple[np.ndarray, float, int, bool]:
-        r, Jr, done = self._residuals(target, q, ctx, active)
-        cost = float(r @ r)
+    ) -> tuple[np.ndarray, tuple[int, float], int, bool]:
+        """Damped least squares with task priority; returns (q, rank, iterations, done).
+
+        The pose task takes a Levenberg-Marquardt step; violated constraints are then reduced
+        within the task's (damped) null space, so a constraint that the redundancy can satisfy
+        never trades off pose accuracy, and one it cannot shows up as that constraint failing.
+        """
+        r, Jr, h, G, done, task_ok = self._residuals(target, q, ctx, active)
+        cost = float(r @ r) + float(h @ h)
+        # The descent trades pose against penalties; remember the best state visited, ranked
+        # met pose with the smallest penalty first, then the smallest error.
+        best_q, best_rank = q, ((1, float(h @ h)) if task_ok else (2, cost))
         lam = 1e-3
         slow = 0
         it = 0
         for it in range(1, self.settings.max_iterations + 1):  # noqa: B007
             if done:
-                return q, cost, it - 1, True
+                return q, (0, 0.0), it - 1, True
             g = Jr.T @ r
             A = Jr.T @ Jr
+            has_c = len(h) > 0
+            if has_c:
+                gc = G.T @ h
             # Joints on a bound whose descent direction points outward are held (active set).
-            held = ((q <= lo) & (g > 0.0)) | ((q >= hi) & (g < 0.0))
+            push = g + gc if has_c else g
+            held = ((q <= lo) & (push > 0.0)) | ((q >= hi) & (push < 0.0))
             if held.any():
                 A[held, :] = 0.0
                 A[:, held] = 0.0
                 A[held, held] = 1.0
                 g[held] = 0.0
+                if has_c:
+                    G = G.copy()
+                    G[:, held] = 0.0
             improved = False
+            N = None
             while lam < 1e6:
-                dq = _spd_solve(A + lam * _EYE7, g)
+                Ad = A + lam * _EYE7
+                dq = _spd_solve(Ad, g)
+                if has_c:
+                    if N is None:
+                        # The exact null space of the task: constraints never trade off pose.
+                        Jt = Jr.copy()
+                        Jt[:, held] = 0.0
+                        N = _EYE7 - np.linalg.pinv(Jt, rcond=1e-6) @ Jt
+                    if held.any():
+                        N[held, :] = 0.0
+                        N[:, held] = 0.0
+                    P = G @ N
+                    hc = h - G @ dq
+                    dq2 = _spd_solve(P.T @ P + (lam + 1e-6) * _EYE7, P.T @ hc)
+                    dq = dq + N @ dq2
                 step = float(np.abs(dq).max())
                 if step > 0.5:  # trust region: keeps warm starts near the previous waypoint
                     dq *= 0.5 / step
                 q_new = np.minimum(np.maximum(q - dq, lo), hi)
-                r_new, Jr_new, done_new = self._residuals(target, q_new, ctx, active)
-                cost_new = float(r_new @ r_new)
+                r_new, Jr_new, h_new, G_new, done_new, task_ok_new = self._residuals(
+                    target, q_new, ctx, active
+                )
+                cost_new = float(r_new @ r_new) + float(h_new @ h_new)
                 if cost_new < cost:
                     slow = slow + 1 if cost - cost_new < 1e-3 * cost else 0
-                    q, r, Jr, cost, done = q_new, r_new, Jr_new, cost_new, done_new
+                    q, r, Jr, h, G = q_new, r_new, Jr_new, h_new, G_new
+                    cost, done, task_ok = cost_new, done_new, task_ok_new
+                    rank = (1, float(h @ h)) if task_ok else (2, cost)
+                    if rank < best_rank:
+                        best_q, best_rank = q, rank
                     lam = max(lam * 0.2, 1e-9)
                     improved = True
                     break
@@ -425,7 +478,9 @@ class ConstrainedIk:
             # A stalled descent is a local minimum: give the restart its budget instead.
             if not improved or step < 1e-12 or (slow >= 4 and not done):
                 break
-        return q, cost, it, done
+        if done:
+            return q, (0, 0.0), it, True
+        return best_q, best_rank, it, False
 
     # -- residuals -------------------------------------------------------------------------
 
@@ -435,27 +490,36 @@ class ConstrainedIk:
         q: np.ndarray,
         ctx: _Context,
         active: _Flags,
-    ) -> tuple[np.ndarray, np.ndarray, bool]:
-        """Stacked residuals, their Jacobian w.r.t. q, and whether the stage is satisfied."""
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool, bool]:
+        """Task residuals and Jacobian, constraint penalties and Jacobian, done, task met.
+
+        The task is the pose error of Eq. 7 with the tolerance cone; the penalties are the
+        active one-sided constraint violations, normalised. ``done`` means the task is within
+        tolerance and no penalty is active.
+        """
         s = self.settings
-        T, J = self.robot.kinematics(q, target.T_flange_tcp)
+        M, J = self.robot.kinematics_se3(q, target.T_flange_tcp)
+        R = M.rotation
         Tt = target.T_base_target
-        R = T[:3, :3]
-        Jw = J[3:]
-        dp = T[:3, 3] - Tt[:3, 3]
-        pos_ok = math.sqrt(float(dp @ dp)) <= s.position_tol_m
         if target.cone_rad is None:
-            E = R @ Tt[:3, :3].T
-            e = pin.log3(E)
-            r = np.empty(6)
-            Jr = np.empty((6, N_JOINTS))
-            r[:3] = dp
-            r[3:] = _W_ORI * e
-            Jr[:3] = J[:3]
-            # E is perturbed on the left by omega, i.e. on the right by E^T omega.
-            Jr[3:] = _W_ORI * (pin.Jlog3(E) @ (E.T @ Jw))
-            ok = pos_ok and math.sqrt(float(e @ e)) <= s.orientation_tol_rad
+            # The SE(3) error in the target frame; log6 vanishes exactly at the target pose.
+            dM = target._M_target_base * M
+            e = pin.log6(dM).vector
+            Jl = pin.Jlog6(dM)
+            # Jlog6 acts on the TCP-frame twist: rotate the world-aligned Jacobian into it.
+            Jr = (Jl[:, :3] @ R.T) @ J[:3] + (Jl[:, 3:] @ R.T) @ J[3:]
+            r = e * _W_TASK
+            Jr *= _W_TASK[:, None]
+            dp = dM.translation
+            w = e[3:]
+            ok = math.sqrt(float(dp @ dp)) <= s.position_tol_m and (
+                math.sqrt(float(w @ w)) <= s.orientation_tol_rad
+            )
+            if active.pose_only:
+                return r, Jr, _NO_ROWS, _NO_JAC, ok, ok
         else:
+            Jw = J[3:]
+            dp = M.translation - Tt[:3, 3]
             y, yt = R[:, 1], Tt[:3, 1]
             z, zt = R[:, 2], Tt[:3, 2]
             phi = float(angle_between(z, zt))
@@ -467,7 +531,9 @@ class ConstrainedIk:
             r[3:6] = _W_ORI * (y - yt)
             Jr[:3] = J[:3]
             Jr[3:6] = -_W_ORI * (skew(y) @ Jw)
-            ok = pos_ok and float(angle_between(y, yt)) <= s.orientation_tol_rad
+            ok = math.sqrt(float(dp @ dp)) <= s.position_tol_m and (
+                float(angle_between(y, yt)) <= s.orientation_tol_rad
+            )
             if m == 7:
                 ok = False
                 n = cross3(z, zt)
@@ -475,74 +541,80 @@ class ConstrainedIk:
                 r[6] = _W_ORI * (phi - limit)
                 Jr[6] = -_W_ORI * (n @ Jw)
         if active.pose_only:
-            return r, Jr, ok
-        rows = [r]
-        jacs = [Jr]
-        hinge_active = False
+            return r, Jr, _NO_ROWS, _NO_JAC, ok, ok
+        # Each constraint contributes penalty rows once it comes within a band of its bound
+        # (so the solver sees it before crossing it), but only a crossing of the bound less a
+        # small margin keeps the stage from being done.
+        rows: list[np.ndarray] = []
+        jacs: list[np.ndarray] = []
+        hard = False
         dJ = None
         if active.singularity:
-            want = s.min_manipulability * (1.0 + _MARGIN)
-            if manipulability_single(J) < want:
+            sigma = manipulability_single(J)
+            want = s.min_manipulability * (1.0 + _BAND)
+            if sigma < want:
+                hard |= sigma < s.min_manipulability * (1.0 + _MARGIN)
                 dJ = jacobian_derivatives(J)
                 sigma, dsigma = manipulability_gradient(J, dJ)
                 scale = _W_PEN / s.min_manipulability
                 rows.append(np.array([scale * (want - sigma)]))
                 jacs.append(-scale * dsigma[None])
-                hinge_active = True
         if active.continuity:
             step = q - ctx.q_prev
-            over = np.abs(step) - s.max_joint_step_rad * (1.0 - _MARGIN)
-            bad = over > 0.0
+            ratio = np.abs(step) / s.max_joint_step_rad
+            bad = ratio > 1.0 - _BAND
             if bad.any():
-                rows.append(_W_PEN * over[bad])
-                jacs.append(_W_PEN * np.diag(np.sign(step))[bad])
-                hinge_active = True
+                hard |= bool(np.any(ratio > 1.0 - _MARGIN))
+                rows.append(_W_PEN * (ratio[bad] - (1.0 - _BAND)))
+                jacs.append(_W_PEN * np.diag(np.sign(step) / s.max_joint_step_rad)[bad])
             c_min = s.min_jacobian_correlation
-            want = min(c_min + _MARGIN * (1.0 - c_min), 1.0)
-            if _correlation(ctx.J_prev, J) < want:
+            want = min(c_min + _BAND * (1.0 - c_min), 1.0)
+            corr = _correlation(ctx.J_prev, J)
+            if corr < want:
+                hard |= corr < min(c_min + _MARGIN * (1.0 - c_min), 1.0)
                 if dJ is None:
                     dJ = jacobian_derivatives(J)
                 corr, dcorr = _correlation_gradient(ctx.J_prev, J, dJ)
-                rows.append(np.array([_W_PEN * 10.0 * (want - corr)]))
-                jacs.append(-_W_PEN * 10.0 * dcorr[None])
-                hinge_active = True
+                scale = _W_PEN / max(1.0 - c_min, 1e-3)
+                rows.append(np.array([scale * (want - corr)]))
+                jacs.append(-scale * dcorr[None])
         if active.velocity:
             M = np.linalg.inv(J @ J.T)
             qd = J.T @ (M @ ctx.twist)
-            over = np.abs(qd) / self._qd - (1.0 - _MARGIN)
-            bad = over > 0.0
+            ratio = np.abs(qd) / self._qd
+            bad = ratio > 1.0 - _BAND
             if bad.any():
+                hard |= bool(np.any(ratio > 1.0 - _MARGIN))
                 if dJ is None:
                     dJ = jacobian_derivatives(J)
                 qd, dqd = _pinv_velocity_gradient(J, dJ, ctx.twist)
-                rows.append(_W_PEN * over[bad])
+                rows.append(_W_PEN * (ratio[bad] - (1.0 - _BAND)))
                 jacs.append(_W_PEN * (np.sign(qd)[:, None] * dqd / self._qd[:, None])[bad])
-                hinge_active = True
         if active.force:
             F = np.zeros(6)
             F[:3] = s.contact_force_n * R[:, 2]
             tau = self.robot.gravity_torques(q) + J.T @ F
-            over = np.abs(tau) / self._tau - (1.0 - _MARGIN)
-            bad = over > 0.0
+            ratio = np.abs(tau) / self._tau
+            bad = ratio > 1.0 - _BAND
             if bad.any():
+                hard |= bool(np.any(ratio > 1.0 - _MARGIN))
                 if dJ is None:
                     dJ = jacobian_derivatives(J)
                 tau, dtau = self._torque_gradient(q, J, dJ, R[:, 2])
-                rows.append(_W_PEN * over[bad])
+                rows.append(_W_PEN * (ratio[bad] - (1.0 - _BAND)))
                 jacs.append(_W_PEN * (np.sign(tau)[:, None] * dtau / self._tau[:, None])[bad])
-                hinge_active = True
         if active.collision:
             clr, dclr = self.spheres.clearance_and_jacobian(q, self.field, self.T_mold_base)
-            need = self._required_clearance() + 1e-3
-            over = need - clr
-            bad = over > 0.0
+            need = self._required_clearance()
+            short = need + _BAND_M - clr
+            bad = short > 0.0
             if bad.any():
-                rows.append(_W_PEN / 0.01 * over[bad])
-                jacs.append(-_W_PEN / 0.01 * dclr[bad])
-                hinge_active = True
-        if len(rows) == 1:
-            return r, Jr, ok
-        return np.concatenate(rows), np.concatenate(jacs, axis=0), ok and not hinge_active
+                hard |= bool(np.any(need + _MARGIN_M - clr > 0.0))
+                rows.append(_W_PEN / _BAND_M * short[bad])
+                jacs.append(-_W_PEN / _BAND_M * dclr[bad])
+        if not rows:
+            return r, Jr, _NO_ROWS, _NO_JAC, ok, ok
+        return r, Jr, np.concatenate(rows), np.concatenate(jacs, axis=0), ok and not hard, ok
 
     def _required_clearance(self) -> np.ndarray:
         return np.where(self.spheres.spheres.contact, 0.0, self.settings.clearance_m)
@@ -722,6 +794,20 @@ def _spd_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     if info != 0:
         return np.linalg.lstsq(A, b, rcond=None)[0]
     return x
+
+
+def _spd_solve_many(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Solve A X = B for SPD A (7, 7) and several right-hand sides B (7, k)."""
+    _, X, info = _dposv(A, B)
+    if info != 0:
+        return np.linalg.lstsq(A, B, rcond=None)[0]
+    return X
+
+
+_NO_ROWS = np.zeros(0)
+_NO_ROWS.setflags(write=False)
+_NO_JAC = np.zeros((0, N_JOINTS))
+_NO_JAC.setflags(write=False)
 
 
 def _correlation(A: np.ndarray, B: np.ndarray) -> float:

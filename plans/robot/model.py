@@ -241,6 +241,17 @@ class Iiwa14:
         )
         return pin.updateFramePlacement(model, data, fid).homogeneous, J
 
+    def kinematics_se3(
+        self, q: np.ndarray, T_flange_tcp: np.ndarray | None = None
+    ) -> tuple[pin.SE3, np.ndarray]:
+        """Like :meth:`kinematics`, but the pose as a pinocchio ``SE3`` (for SE(3) solvers)."""
+        fid = self._frame_id(T_flange_tcp)
+        model, data = self._model, self._data
+        J = pin.computeFrameJacobian(
+            model, data, np.asarray(q, dtype=float), fid, pin.LOCAL_WORLD_ALIGNED
+        )
+        return pin.updateFramePlacement(model, data, fid), J
+
     def _frame_id(self, T_flange_tcp: np.ndarray | None) -> int:
         # One pinocchio frame per distinct TCP keeps the per-call cost in C++; a tool has a
         # handful of TCPs, so the cache stays small.

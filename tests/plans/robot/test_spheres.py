@@ -1,0 +1,50 @@
+import numpy as np
+
+from plans.robot.model import Iiwa14
+from plans.robot.spheres import SphereModel, distance_gradient
+from plans.robot.tools import Roller
+
+from robot_test_fields import Ball, HalfSpace
+
+
+def test_sphere_centres_batched_match_single_and_follow_links():
+    robot = Iiwa14()
+    model = SphereModel(robot, Roller())
+    rng = np.random.default_rng(0)
+    Q = robot.random_configurations(rng, 5)
+    C = model.centers_batch(Q)
+    for q, c in zip(Q, C):
+        assert np.allclose(model.centers(q), c)
+        T = robot.fk_links(q)
+        s = model.spheres
+        for k in (0, len(s) // 2, len(s) - 1):
+            T_l = T[s.link[k]]
+            assert np.allclose(T_l[:3, :3] @ s.centers_link[k] + T_l[:3, 3], c[k])
+
+
+def test_clearance_to_a_plane_and_its_jacobian():
+    robot = Iiwa14()
+    model = SphereModel(robot, Roller())
+    table = HalfSpace([0.0, 0.0, 1.0], 0.2)
+    q = np.array([0.2, 0.9, -0.3, -1.2, 0.4, 1.0, 0.1])
+    T_mold_base = np.eye(4)
+    clr, dclr = model.clearance_and_jacobian(q, table, T_mold_base)
+    c = model.centers(q)
+    expected = np.maximum(c[:, 2] - 0.2, 0.0) - model.spheres.radii
+    assert np.allclose(clr, expected)
+    eps = 1e-6
+    for i in range(7):
+        e = np.zeros(7)
+        e[i] = eps
+        fd = (model.clearance(q + e, table, T_mold_base) - model.clearance(q - e, table, T_mold_base))
+        assert np.allclose(dclr[:, i], fd / (2 * eps), atol=1e-6)
+    # The base stands on the plane's far side: lifting the table by the base height collides.
+    assert model.clearance(q, HalfSpace([0, 0, 1], 0.05), T_mold_base).min() < 0.0
+
+
+def test_distance_gradient_falls_back_to_differencing_the_field():
+    ball = Ball([0.5, 0.0, 0.3], 0.1)
+    p = np.array([[0.8, 0.1, 0.2], [0.5, 0.5, 0.3]])
+    g = distance_gradient(ball, p)
+    expect = (p - ball.c) / np.linalg.norm(p - ball.c, axis=1, keepdims=True)
+    assert np.allclose(g, expect, atol=1e-5)
