@@ -62,27 +62,91 @@ def _plateau(x: np.ndarray, a: float, w: float) -> tuple[np.ndarray, np.ndarray]
 SPECS: dict[str, BuiltinSpec] = {
     s.name: s
     for s in (
-        BuiltinSpec("A", "single curvature: tall cylindrical hump (ridge along y)",
-                    (0.500, 0.450, 0.200), 0.030, 0.032, (12, 12), 4),
-        BuiltinSpec("B", "single curvature: hat section with tight concave fillets",
-                    (0.440, 0.220, 0.140), 0.020, 0.020, (20, 8), 8),
-        BuiltinSpec("C", "double curvature: round dome with a concave rim",
-                    (0.570, 0.570, 0.110), 0.035, 0.025, (18, 18), 16),
-        BuiltinSpec("D", "double curvature: pillow with saddle-shaped corners",
-                    (0.300, 0.300, 0.056), 0.020, 0.015, (16, 16), 12),
-        BuiltinSpec("E", "double curvature: long panel with a concave stiffener channel",
-                    (0.820, 0.570, 0.075), 0.030, 0.040, (16, 10), 19),
-        BuiltinSpec("F", "tall block: flat top, rounded edge and a vertical face",
-                    (0.300, 0.350, 0.500), 0.020, 0.020, (12, 20), 8),
-        BuiltinSpec("cylinder", "reference: developable cylinder section (R 300 mm)",
-                    (0.600, 0.500, 0.120), 0.030, 0.010, (30, 30), 6),
-        BuiltinSpec("sphere", "reference: spherical cap (R 300 mm)",
-                    (0.500, 0.500, 0.100), 0.030, 0.010, (20, 20), 6),
+        BuiltinSpec(
+            "A",
+            "single curvature: tall cylindrical hump (ridge along y)",
+            (0.500, 0.450, 0.200),
+            0.030,
+            0.032,
+            (12, 12),
+            4,
+        ),
+        BuiltinSpec(
+            "B",
+            "single curvature: hat section with tight concave fillets",
+            (0.440, 0.220, 0.140),
+            0.020,
+            0.020,
+            (20, 8),
+            8,
+        ),
+        BuiltinSpec(
+            "C",
+            "double curvature: round dome with a concave rim",
+            (0.570, 0.570, 0.110),
+            0.035,
+            0.025,
+            (18, 18),
+            16,
+        ),
+        BuiltinSpec(
+            "D",
+            "double curvature: pillow with saddle-shaped corners",
+            (0.300, 0.300, 0.056),
+            0.020,
+            0.015,
+            (16, 16),
+            12,
+        ),
+        BuiltinSpec(
+            "E",
+            "double curvature: long panel with a concave stiffener channel",
+            (0.820, 0.570, 0.075),
+            0.030,
+            0.040,
+            (16, 10),
+            19,
+        ),
+        BuiltinSpec(
+            "F",
+            "tall block: flat top, rounded edge and a vertical face",
+            (0.300, 0.350, 0.500),
+            0.020,
+            0.020,
+            (12, 20),
+            8,
+        ),
+        BuiltinSpec(
+            "cylinder",
+            "reference: developable cylinder section (R 300 mm)",
+            (0.600, 0.500, 0.120),
+            0.030,
+            0.010,
+            (30, 30),
+            6,
+        ),
+        BuiltinSpec(
+            "sphere",
+            "reference: spherical cap (R 300 mm)",
+            (0.500, 0.500, 0.100),
+            0.030,
+            0.010,
+            (20, 20),
+            6,
+        ),
     )
 }
 
-_BASE = {"A": 0.020, "B": 0.020, "C": 0.020, "D": 0.010, "E": 0.015, "F": 0.0,
-         "cylinder": 0.020, "sphere": 0.020}
+_BASE = {
+    "A": 0.020,
+    "B": 0.020,
+    "C": 0.020,
+    "D": 0.010,
+    "E": 0.015,
+    "F": 0.0,
+    "cylinder": 0.020,
+    "sphere": 0.020,
+}
 
 
 def _height_fn(name: str):
@@ -94,14 +158,23 @@ def _height_fn(name: str):
     half_x = lx / 2 - spec.flange
     half_y = ly / 2 - spec.flange
 
+    # The extruded profiles (A, B, cylinder) end in vertical faces at the flange, like a
+    # profile bonded to a base plate: sloping them down would make them doubly curved.
+    def ends(y):
+        return (np.abs(y) <= half_y).astype(float)
+
     if name == "A":
+
         def fn(x, y):
             g, dg = _bump(x / half_x)
-            return zf + rise * g, rise * dg / half_x, np.zeros_like(y)
+            k = rise * ends(y)
+            return zf + k * g, k * dg / half_x, np.zeros_like(y)
     elif name == "B":
+
         def fn(x, y):
             p, dp = _plateau(x, 0.090, 0.090)
-            return zf + rise * p, rise * dp, np.zeros_like(y)
+            k = rise * ends(y)
+            return zf + k * p, k * dp, np.zeros_like(y)
     elif name == "C":
         a = 0.250
 
@@ -111,6 +184,7 @@ def _height_fn(name: str):
             rs = np.where(r > 1e-12, r, 1.0)
             return zf + rise * g, rise * dg / a * x / rs, rise * dg / a * y / rs
     elif name == "D":
+
         def fn(x, y):
             gx, dgx = _bump(x / half_x)
             gy, dgy = _bump(y / half_y)
@@ -142,7 +216,7 @@ def _height_fn(name: str):
         xc = np.sqrt(big_r**2 - (big_r - cap) ** 2)
 
         def fn(x, y):
-            inside = np.abs(x) < xc
+            inside = (np.abs(x) < xc) & (np.abs(y) <= half_y)
             root = np.sqrt(np.maximum(big_r**2 - x * x, 1e-18))
             z = np.where(inside, zf + root - (big_r - cap), zf)
             return z, np.where(inside, -x / root, 0.0), np.zeros_like(y)
@@ -195,6 +269,7 @@ def builtin_surface(name: str) -> tuple[AnalyticHeightField, Surface]:
         v, w, rect = _f_profile()
         return solid, Surface(ProfileHeightField(v, w), rect, R_MOLD_SURFACE_F)
     lx, ly, _ = spec.size
-    rect = Rect(-lx / 2 + spec.flange, lx / 2 - spec.flange,
-                -ly / 2 + spec.flange, ly / 2 - spec.flange)
+    rect = Rect(
+        -lx / 2 + spec.flange, lx / 2 - spec.flange, -ly / 2 + spec.flange, ly / 2 - spec.flange
+    )
     return solid, Surface(solid, rect)

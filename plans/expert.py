@@ -199,9 +199,11 @@ def grasp_points(
     partition line itself are shared by nobody. ``edges`` restricts each robot to some edges.
     """
     rows, cols = drape.shape
-    allowed = {r: set(EDGES) for r in ROBOTS} if edges is None else {
-        r: set(edges.get(r, EDGES)) for r in ROBOTS
-    }
+    allowed = (
+        {r: set(EDGES) for r in ROBOTS}
+        if edges is None
+        else {r: set(edges.get(r, EDGES)) for r in ROBOTS}
+    )
     out: list[GraspPoint] = []
     for edge, a, b in edge_pairs(rows, cols):
         labels = {int(partition[a]), int(partition[b])}

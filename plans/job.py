@@ -355,7 +355,9 @@ def _parse_expert(r: _Reader) -> ExpertSpec:
         pr.only({"line_mm"})
         pts = pr.data.get("line_mm")
         if not isinstance(pts, list) or len(pts) != 2:
-            raise pr.fail("line_mm", "'expert.partition.line_mm' must be two points [[x, y], [x, y]]")
+            raise pr.fail(
+                "line_mm", "'expert.partition.line_mm' must be two points [[x, y], [x, y]]"
+            )
         a, b = pr.point(pts[0], "line_mm"), pr.point(pts[1], "line_mm")
         if math.dist(a, b) < 1e-3:
             raise pr.fail("line_mm", "the partition line's two points coincide")
@@ -389,8 +391,10 @@ def _parse_expert(r: _Reader) -> ExpertSpec:
                     if need not in sr.data:
                         raise JobError(f"{r.doc.where(sr.path)}: missing key '{sr.key(need)}'")
                 out.append(
-                    StrokeSpec(sr.point(sr.data["start_mm"], "start_mm"),
-                               sr.point(sr.data["end_mm"], "end_mm"))
+                    StrokeSpec(
+                        sr.point(sr.data["start_mm"], "start_mm"),
+                        sr.point(sr.data["end_mm"], "end_mm"),
+                    )
                 )
             stages.append(tuple(out))
         paths = tuple(stages)

@@ -275,8 +275,7 @@ def load_mesh_mold(
     if 2 * f >= min(ext[0], ext[1]):
         raise MoldError(f"flange of {f * 1e3:.0f} mm leaves no drapable area on '{p.name}'")
     drapable = Rect(lo[0] + f, hi[0] - f, lo[1] + f, hi[1] - f)
-    log.info("loaded mold %s: %d triangles, grid %s at %.1f mm", p, len(tri), top.shape,
-             step * 1e3)
+    log.info("loaded mold %s: %d triangles, grid %s at %.1f mm", p, len(tri), top.shape, step * 1e3)
     return Mold(
         name=p.stem,
         description=f"mesh {p.name} ({len(tri)} triangles)",
@@ -338,10 +337,12 @@ def rasterize_top(
         cj = j0[tid] + local // wi[tid]
         px = x0 + ci * step
         py = y0 + cj * step
-        l1 = ((b[tid, 1] - c[tid, 1]) * (px - c[tid, 0]) + (c[tid, 0] - b[tid, 0])
-              * (py - c[tid, 1])) / den[tid]
-        l2 = ((c[tid, 1] - a[tid, 1]) * (px - c[tid, 0]) + (a[tid, 0] - c[tid, 0])
-              * (py - c[tid, 1])) / den[tid]
+        l1 = (
+            (b[tid, 1] - c[tid, 1]) * (px - c[tid, 0]) + (c[tid, 0] - b[tid, 0]) * (py - c[tid, 1])
+        ) / den[tid]
+        l2 = (
+            (c[tid, 1] - a[tid, 1]) * (px - c[tid, 0]) + (a[tid, 0] - c[tid, 0]) * (py - c[tid, 1])
+        ) / den[tid]
         l3 = 1.0 - l1 - l2
         inside = (l1 >= -1e-9) & (l2 >= -1e-9) & (l3 >= -1e-9)
         z = l1 * a[tid, 2] + l2 * b[tid, 2] + l3 * c[tid, 2]
@@ -363,7 +364,9 @@ def rasterize_top(
         last = np.ones(len(cell), dtype=bool)
         last[:-1] = cell[1:] != cell[:-1]
         top[cell[last]] = zs[last]
-    rect = Rect(x0, x0 + (nx - 1) * step, y0, y0 + (ny - 1) * step) if nx > 1 and ny > 1 else (
-        footprint
+    rect = (
+        Rect(x0, x0 + (nx - 1) * step, y0, y0 + (ny - 1) * step)
+        if nx > 1 and ny > 1
+        else (footprint)
     )
     return top.reshape(ny, nx), layers.reshape(ny, nx), rect

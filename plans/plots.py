@@ -25,9 +25,7 @@ _ROBOT_COLOURS = ("tab:orange", "tab:purple")
 
 def _cells(nodes: np.ndarray) -> np.ndarray:
     """Quads ``(cells, 4, 3)`` of a net ``(rows, cols, 3)``."""
-    q = np.stack(
-        [nodes[:-1, :-1], nodes[:-1, 1:], nodes[1:, 1:], nodes[1:, :-1]], axis=2
-    )
+    q = np.stack([nodes[:-1, :-1], nodes[:-1, 1:], nodes[1:, 1:], nodes[1:, :-1]], axis=2)
     return q.reshape(-1, 4, 3)
 
 
@@ -40,8 +38,9 @@ def plot_drape(mold: Mold, result: DrapeResult, path: str | Path) -> None:
     nodes = result.drape.nodes
     shear_deg = np.degrees(np.abs(result.drape.shear)).ravel()
     # Scale to the shear present (the locking angle would wash out a mild drape).
-    vmax = min(math.degrees(result.locking_angle_rad),
-               max(5.0, 1.1 * float(shear_deg.max(initial=0.0))))
+    vmax = min(
+        math.degrees(result.locking_angle_rad), max(5.0, 1.1 * float(shear_deg.max(initial=0.0)))
+    )
     cmap = plt.get_cmap("viridis")
     norm = matplotlib.colors.Normalize(0.0, vmax)
     fig = plt.figure(figsize=(15, 6.5), dpi=110)
@@ -56,42 +55,66 @@ def plot_drape(mold: Mold, result: DrapeResult, path: str | Path) -> None:
     # --- top view -----------------------------------------------------------------------
     ax = fig.add_subplot(1, 2, 1)
     fp = mold.footprint
-    gx, gy = np.meshgrid(np.linspace(fp.u_min, fp.u_max, 240),
-                         np.linspace(fp.v_min, fp.v_max, 240))
+    gx, gy = np.meshgrid(np.linspace(fp.u_min, fp.u_max, 240), np.linspace(fp.v_min, fp.v_max, 240))
     gz = mold.height(np.column_stack([gx.ravel(), gy.ravel()])).reshape(gx.shape)
     ax.contourf(gx * 1e3, gy * 1e3, gz * 1e3, levels=20, cmap="Greys", alpha=0.55)
     ax.contour(gx * 1e3, gy * 1e3, gz * 1e3, levels=10, colors="0.55", linewidths=0.4)
     cells = _cells(nodes)
-    ax.add_collection(PolyCollection(cells[:, :, :2] * 1e3, array=shear_deg, cmap=cmap,
-                                     norm=norm, edgecolors="0.25", linewidths=0.3, alpha=0.85))
+    ax.add_collection(
+        PolyCollection(
+            cells[:, :, :2] * 1e3,
+            array=shear_deg,
+            cmap=cmap,
+            norm=norm,
+            edgecolors="0.25",
+            linewidths=0.3,
+            alpha=0.85,
+        )
+    )
     # Stage boundaries: the half-way levels of the stage number over the (curvilinear) net.
     n_st = result.expert.n_stages
     if n_st > 1:
-        ax.contour(nodes[..., 0] * 1e3, nodes[..., 1] * 1e3, result.expert.stage,
-                   levels=np.arange(1, n_st) + 0.5, colors="k", linewidths=1.2)
+        ax.contour(
+            nodes[..., 0] * 1e3,
+            nodes[..., 1] * 1e3,
+            result.expert.stage,
+            levels=np.arange(1, n_st) + 0.5,
+            colors="k",
+            linewidths=1.2,
+        )
     # Nodes on the partition line, in grid order (along a row or column of the net).
     line = nodes[result.expert.partition == -1]
     if len(line):
         ax.plot(line[:, 0] * 1e3, line[:, 1] * 1e3, "w--", lw=2.0, label="virtual partition")
     stage_cmap = plt.get_cmap("turbo")
     for p in result.paths:
-        ax.plot(p.positions[:, 0] * 1e3, p.positions[:, 1] * 1e3, lw=0.8,
-                color=stage_cmap(p.stage / max(1, result.expert.n_stages)))
+        ax.plot(
+            p.positions[:, 0] * 1e3,
+            p.positions[:, 1] * 1e3,
+            lw=0.8,
+            color=stage_cmap(p.stage / max(1, result.expert.n_stages)),
+        )
     for robot in (0, 1):
         g = np.array([gp.position for gp in result.expert.grasp_points_of(robot)])
         if len(g):
-            ax.plot(g[:, 0] * 1e3, g[:, 1] * 1e3, "o", ms=4, color=_ROBOT_COLOURS[robot],
-                    label=f"grasp points, grasp{robot + 1}")
+            ax.plot(
+                g[:, 0] * 1e3,
+                g[:, 1] * 1e3,
+                "o",
+                ms=4,
+                color=_ROBOT_COLOURS[robot],
+                label=f"grasp points, grasp{robot + 1}",
+            )
     ax.set_xlim(fp.u_min * 1e3, fp.u_max * 1e3)
     ax.set_ylim(fp.v_min * 1e3, fp.v_max * 1e3)
     ax.set_aspect("equal")
     ax.set_xlabel("x (mm)")
     ax.set_ylabel("y (mm)")
-    ax.set_title("top view: shear, stages (black), partition, drape paths (by stage)",
-                 fontsize=9)
+    ax.set_title("top view: shear, stages (black), partition, drape paths (by stage)", fontsize=9)
     ax.legend(loc="lower left", fontsize=7, framealpha=0.8)
-    fig.colorbar(matplotlib.cm.ScalarMappable(norm=norm, cmap=cmap), ax=ax,
-                 label="|shear| (deg)", shrink=0.8)
+    fig.colorbar(
+        matplotlib.cm.ScalarMappable(norm=norm, cmap=cmap), ax=ax, label="|shear| (deg)", shrink=0.8
+    )
 
     # --- 3-D view -------------------------------------------------------------------------
     ax3 = fig.add_subplot(1, 2, 2, projection="3d")
@@ -100,11 +123,17 @@ def plot_drape(mold: Mold, result: DrapeResult, path: str | Path) -> None:
     sz = mold.height(np.column_stack([sx.ravel(), sy.ravel()])).reshape(sx.shape)
     ax3.plot_surface(sx * 1e3, sy * 1e3, sz * 1e3, color="0.75", alpha=0.35, linewidth=0)
     lifted = cells * 1e3 + np.array([0.0, 0.0, 0.6])
-    ax3.add_collection3d(Poly3DCollection(lifted, facecolors=cmap(norm(shear_deg)),
-                                          edgecolors="0.2", linewidths=0.2, alpha=0.95))
+    ax3.add_collection3d(
+        Poly3DCollection(
+            lifted, facecolors=cmap(norm(shear_deg)), edgecolors="0.2", linewidths=0.2, alpha=0.95
+        )
+    )
     for p in result.paths[:: max(1, len(result.paths) // 60)]:
-        ax3.plot(*(p.positions.T * 1e3), lw=0.7,
-                 color=stage_cmap(p.stage / max(1, result.expert.n_stages)))
+        ax3.plot(
+            *(p.positions.T * 1e3),
+            lw=0.7,
+            color=stage_cmap(p.stage / max(1, result.expert.n_stages)),
+        )
     ax3.set_xlim(fp.u_min * 1e3, fp.u_max * 1e3)
     ax3.set_ylim(fp.v_min * 1e3, fp.v_max * 1e3)
     ax3.set_zlim(0, max(mold.height_m, 1e-3) * 1e3)

@@ -55,38 +55,91 @@ class DrapePath:
         return float(np.linalg.norm(np.diff(self.positions, axis=0), axis=1).sum())
 
 
-def geodesic(
-    surface: Surface, start: np.ndarray, end: np.ndarray, spacing: float
-) -> np.ndarray:
+def geodesic(surface: Surface, start: np.ndarray, end: np.ndarray, spacing: float) -> np.ndarray:
     """Shortest curve on ``surface`` between two surface-frame points, as ``(n, 3)`` points.
+
+    See :func:`geodesics`, which solves many at once.
+    """
+    return geodesics(
+        surface, np.asarray(start, float)[None], np.asarray(end, float)[None], spacing
+    )[0]
+
+
+def geodesics(
+    surface: Surface, starts: np.ndarray, ends: np.ndarray, spacing: float
+) -> list[np.ndarray]:
+    """Shortest curves on ``surface`` between pairs of surface-frame points ``(k, 3)``.
 
     Minimises the discrete energy ``sum |P[i+1] - P[i]|**2`` over the interior points with
     ``P = (u, v, f(u, v))``; its minimisers are geodesics with evenly spaced points. The
-    gradient is analytic. ``spacing`` (m) bounds the distance between points.
+    gradient is analytic, and all curves are solved as one separable problem (one solver
+    call instead of one per stroke). ``spacing`` (m) bounds the distance between points.
     """
-    start = np.asarray(start, float)
-    end = np.asarray(end, float)
-    chord = float(np.linalg.norm(end - start))
-    n = max(2, int(math.ceil(chord * 1.15 / spacing)))
-    if n == 2:
-        return np.stack([start, end])
-    t = np.linspace(0.0, 1.0, n + 1)[1:-1, None]
-    uv0 = (1.0 - t) * start[None, :2] + t * end[None, :2]
+    starts = np.asarray(starts, float).reshape(-1, 3)
+    ends = np.asarray(ends, float).reshape(-1, 3)
+    chord = np.linalg.norm(ends - starts, axis=1)
+    n_seg = np.maximum(1, np.ceil(chord * 1.1 / spacing).astype(int))  # the arc is longer
+    curves: list[np.ndarray] = [np.zeros((0, 3))] * len(starts)
+    todo = np.arange(len(starts))
+    while len(todo):
+        solved = _shortest_batch(surface, starts[todo], ends[todo], n_seg[todo])
+        again = []
+        for k, curve in zip(todo, solved, strict=False):
+            longest = float(np.linalg.norm(np.diff(curve, axis=0), axis=1).max())
+            if longest <= spacing * (1 + 1e-9):
+                curves[k] = curve
+            else:
+                n_seg[k] = int(math.ceil(n_seg[k] * longest / spacing)) + 1
+                again.append(k)
+        todo = np.array(again, dtype=int)
+    return curves
+
+
+def _shortest_batch(
+    surface: Surface, starts: np.ndarray, ends: np.ndarray, n_seg: np.ndarray
+) -> list[np.ndarray]:
+    """Minimise the discrete path energy of several curves with ``n_seg`` segments each."""
+    n_pts = n_seg + 1
+    first = np.concatenate([[0], np.cumsum(n_pts)[:-1]])
+    total = int(n_pts.sum())
+    curve_of = np.repeat(np.arange(len(n_seg)), n_pts)
+    t = (np.arange(total) - first[curve_of]) / n_seg[curve_of]
+    P0 = (1.0 - t)[:, None] * starts[curve_of] + t[:, None] * ends[curve_of]
+    last = first + n_seg
+    free = np.ones(total, dtype=bool)
+    free[first] = False
+    free[last] = False
+    is_last = np.zeros(total, dtype=bool)
+    is_last[last] = True
+    seg_a = np.flatnonzero(~is_last)  # segment i joins point seg_a[i] to the next point
+    seg_b = seg_a + 1
+    P = P0.copy()
+    P[first] = starts
+    P[last] = ends
 
     def energy(x: np.ndarray) -> tuple[float, np.ndarray]:
         uv = x.reshape(-1, 2)
         w, wu, wv = surface.field.eval(uv[:, 0], uv[:, 1])
-        P = np.vstack([start, np.column_stack([uv, w]), end])
-        d = np.diff(P, axis=0)
-        dE = 2.0 * (d[:-1] - d[1:])  # dE/dP for the interior points
-        g = np.column_stack([dE[:, 0] + dE[:, 2] * wu, dE[:, 1] + dE[:, 2] * wv])
+        P[free, :2] = uv
+        P[free, 2] = w
+        d = P[seg_b] - P[seg_a]
+        dE = np.zeros_like(P)
+        np.add.at(dE, seg_b, 2.0 * d)
+        np.add.at(dE, seg_a, -2.0 * d)
+        dEf = dE[free]
+        g = np.column_stack([dEf[:, 0] + dEf[:, 2] * wu, dEf[:, 1] + dEf[:, 2] * wv])
         return float((d * d).sum()), g.ravel()
 
-    res = minimize(energy, uv0.ravel(), jac=True, method="L-BFGS-B",
-                   options={"maxiter": 500, "gtol": 1e-12, "ftol": 1e-15})
-    uv = res.x.reshape(-1, 2)
-    w, _, _ = surface.field.eval(uv[:, 0], uv[:, 1])
-    return np.vstack([start, np.column_stack([uv, w]), end])
+    if free.any():
+        res = minimize(
+            energy,
+            P0[free, :2].ravel(),
+            jac=True,
+            method="L-BFGS-B",
+            options={"maxiter": 5000, "gtol": 1e-13, "ftol": 1e-16},
+        )
+        energy(res.x)
+    return [P[a : a + n].copy() for a, n in zip(first, n_pts, strict=False)]
 
 
 def frames_along(surface: Surface, p_surface: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -128,7 +181,9 @@ def auto_drape_paths(
     Stage ``s`` is the band of geodesic distance between the largest distance of stage
     ``s - 1`` and that of stage ``s``. Its strokes run radially across the band (in the ply's
     material directions, straight out of the seed), as many as keep neighbouring strokes one
-    roller width apart at the band's outer edge.
+    roller width apart at the band's outer edge. Any node of the stage still farther than half
+    a roller width from every stroke (where the ply's edge clips the band) gets a stroke of
+    its own through it, so the roller passes over every node of the stage.
     """
     rows, cols = drape.shape
     rs, cs = drape.seed_node
@@ -137,32 +192,79 @@ def auto_drape_paths(
     inner = np.concatenate([[0.0], outer[:-1]])
     surface = mold.surface
     nodes_s = surface.to_surface(drape.nodes)
-    paths: list[DrapePath] = []
+    half_width = 0.5 * process.roller_width_m
+    min_len = half_width / drape.link_m  # in links
+
+    def ray_stroke(theta: float, r_in: float, r_out: float, t_reach: float = 0.0):
+        dr, dc = math.sin(theta), math.cos(theta)
+        # Walk the material ray from the seed to the ply's boundary, in 1/8 links.
+        t_r = np.inf if abs(dr) < 1e-12 else ((rows - 1 - rs) / dr if dr > 0 else -rs / dr)
+        t_c = np.inf if abs(dc) < 1e-12 else ((cols - 1 - cs) / dc if dc > 0 else -cs / dc)
+        t_max = float(min(t_r, t_c))
+        t = np.linspace(0.0, t_max, max(2, int(t_max * 8) + 1))
+        g = np.maximum.accumulate(_bilinear_grid(geodesic_m, rs + t * dr, cs + t * dc))
+        if g[-1] <= r_in:
+            return None  # the band does not reach this far in this direction
+        t_in = float(np.interp(r_in, g, t)) if r_in > 0 else 0.0
+        t_out = float(np.interp(r_out, g, t)) if r_out < g[-1] else t_max
+        # A band thinner than half a roller width still gets strokes of that length (the
+        # roller cannot press a shorter stroke sensibly), starting a little inside the band
+        # if the ply's edge is near: rolling over conformed ply again does no harm.
+        t_out = min(t_max, max(t_out, t_in + min_len, t_reach))
+        t_in = max(0.0, min(t_in, t_out - min_len))
+        if t_out - t_in < 0.25:
+            return None
+        ends = _bilinear_grid(
+            nodes_s,
+            np.array([rs + t_in * dr, rs + t_out * dr]),
+            np.array([cs + t_in * dc, cs + t_out * dc]),
+        )
+        # The ray mapped through the net is close to the stroke's geodesic: good enough to
+        # decide coverage before the exact curves are solved, all at once, at the end.
+        tt = np.linspace(t_in, t_out, max(2, int((t_out - t_in) * 4) + 1))
+        trace = _bilinear_grid(drape.nodes, rs + tt * dr, cs + tt * dc)
+        return surface.project_surface(ends), trace
+
+    rr, cc = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
+    planned: list[tuple[int, np.ndarray]] = []  # (stage, end points in the surface frame)
     for s in range(1, n_stages + 1):
         r_in, r_out = inner[s - 1], outer[s - 1]
         n_dir = max(4, int(math.ceil(2.0 * math.pi * r_out / process.roller_width_m)))
+        strokes = []
         for theta in np.arange(n_dir) * (2.0 * math.pi / n_dir):
-            dr, dc = math.sin(theta), math.cos(theta)
-            # Walk the material ray from the seed to the ply's boundary, in 1/8 links.
-            t_r = np.inf if dr == 0 else ((rows - 1 - rs) / dr if dr > 0 else -rs / dr)
-            t_c = np.inf if dc == 0 else ((cols - 1 - cs) / dc if dc > 0 else -cs / dc)
-            t_max = float(min(t_r, t_c))
-            t = np.linspace(0.0, t_max, max(2, int(t_max * 8) + 1))
-            rr, cc = rs + t * dr, cs + t * dc
-            g = _bilinear_grid(geodesic_m, rr, cc)
-            if g[-1] <= r_in + 0.5 * drape.link_m:
-                continue  # the band does not reach this far in this direction
-            t_in = float(np.interp(r_in, g, t)) if r_in > 0 else 0.0
-            t_out = float(np.interp(r_out, g, t)) if r_out < g[-1] else t_max
-            if t_out - t_in < 0.5:
-                continue
-            ends = _bilinear_grid(nodes_s, np.array([rs + t_in * dr, rs + t_out * dr]),
-                                  np.array([cs + t_in * dc, cs + t_out * dc]))
-            ends = surface.project_surface(ends)
-            curve = geodesic(surface, ends[0], ends[1], process.waypoint_spacing_m)
-            pos, rot = frames_along(surface, curve)
-            paths.append(DrapePath(s, pos, rot))
-    return tuple(paths)
+            st = ray_stroke(float(theta), r_in, r_out)
+            if st is not None:
+                strokes.append(st)
+        members = stage == s
+        for _ in range(4 * rows * cols):  # each pass covers at least the node it aims at
+            pts = np.concatenate([tr for _, tr in strokes]) if strokes else np.zeros((0, 3))
+            nodes = drape.nodes[members]
+            if len(pts):
+                d = np.sqrt(((nodes[:, None, :] - pts[None, :, :]) ** 2).sum(-1)).min(1)
+            else:
+                d = np.full(len(nodes), np.inf)
+            far = d > half_width
+            if not far.any():
+                break
+            k = int(np.argmax(np.where(far, d, -1.0)))
+            r, c = rr[members][k], cc[members][k]
+            theta = math.atan2(r - rs, c - cs)
+            st = ray_stroke(theta, r_in, r_out, t_reach=math.hypot(r - rs, c - cs) + 0.25)
+            if st is None:
+                raise InfeasibleError(  # pragma: no cover - the node lies on its own ray
+                    f"cannot route a drape path over node (row {r}, col {c}) of stage {s}"
+                )
+            strokes.append(st)
+        planned.extend((s, ends) for ends, _ in strokes)
+    curves = geodesics(
+        surface,
+        np.array([e[0] for _, e in planned]),
+        np.array([e[1] for _, e in planned]),
+        process.waypoint_spacing_m,
+    )
+    return tuple(
+        DrapePath(s, *frames_along(surface, c)) for (s, _), c in zip(planned, curves, strict=False)
+    )
 
 
 def stroke_paths(

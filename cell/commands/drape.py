@@ -53,12 +53,17 @@ def print_summary(m: dict) -> None:
     t = Table(title=f"drape of {m['job']} on mold {m['mold']}", show_header=False)
     t.add_row("nodes", f"{m['nodes']} ({m['rows']} x {m['cols']}, link {m['link_mm']:g} mm)")
     t.add_row("shear max / mean", f"{m['max_shear_deg']:.2f} / {m['mean_shear_deg']:.2f} deg")
-    t.add_row("cells past locking", f"{m['cells_over_locking']} (locking {m['locking_angle_deg']:g} deg)")
+    t.add_row(
+        "cells past locking", f"{m['cells_over_locking']} (locking {m['locking_angle_deg']:g} deg)"
+    )
     t.add_row("max surface gap", f"{m['max_surface_gap_mm']:.2e} mm")
     t.add_row("max link error", f"{m['max_link_error']:.2e}")
     t.add_row("stages", str(m["stages"]))
-    t.add_row("grasp points", f"{m['grasp_points']} (grasp1 {m['grasp_points_per_robot'][0]}, "
-              f"grasp2 {m['grasp_points_per_robot'][1]})")
+    t.add_row(
+        "grasp points",
+        f"{m['grasp_points']} (grasp1 {m['grasp_points_per_robot'][0]}, "
+        f"grasp2 {m['grasp_points_per_robot'][1]})",
+    )
     t.add_row("drape paths", f"{m['drape_paths']} ({m['waypoints']} waypoints)")
     t.add_row("generated", ", ".join(m["automatic"]) or "nothing (all from the job)")
     t.add_row("written", f"{m['out']}/drape.npz, {m['out']}/drape.png")

@@ -24,8 +24,10 @@ def run(args: argparse.Namespace) -> int:
         spec = builtin_molds.SPECS[name]
         info.update(
             link_mm=spec.link * 1e3,
-            ply_mm=[round(spec.ply_links[0] * spec.link * 1e3, 1),
-                    round(spec.ply_links[1] * spec.link * 1e3, 1)],
+            ply_mm=[
+                round(spec.ply_links[0] * spec.link * 1e3, 1),
+                round(spec.ply_links[1] * spec.link * 1e3, 1),
+            ],
             stages=spec.stages,
         )
         rows.append(info)

@@ -155,7 +155,8 @@ def drape_net(
     Args:
         surface: The drapable skin.
         seed_uv: Seed point in surface coordinates (m); the seed node lands on the skin there.
-        rows, cols: Net size in nodes (along the ply's length and across its width).
+        rows: Nodes along the ply's length.
+        cols: Nodes across the ply's width.
         link_m: Link length, m.
         fiber_angle_rad: Warp direction, measured from the surface frame's u axis about w.
         seed_node: The node placed on the seed; the ply's centre node by default.
@@ -241,9 +242,10 @@ def drape_net(
         u = _unit(md - np.einsum("ij,ij->i", md, e)[:, None] * e)
         v = np.cross(e, u)
         n_m = surface.normal_surface(M[:, 0], M[:, 1])
-        v *= np.sign(np.einsum("ij,ij->i", v, n_m))[:, None] + (
-            np.einsum("ij,ij->i", v, n_m) == 0
-        )[:, None]
+        v *= (
+            np.sign(np.einsum("ij,ij->i", v, n_m))[:, None]
+            + (np.einsum("ij,ij->i", v, n_m) == 0)[:, None]
+        )
         rho = np.sqrt(rho2)
         theta, found = _nearest_roots(_circle_residual(surface, M, u, v, rho), len(r))
         if not found.all():

@@ -72,9 +72,7 @@ class DrapeResult:
             "max_link_error": float(np.abs(self.drape.link_errors()).max()),
             "stages": self.expert.n_stages,
             "grasp_points": len(self.expert.grasp_points),
-            "grasp_points_per_robot": [
-                len(self.expert.grasp_points_of(r)) for r in (0, 1)
-            ],
+            "grasp_points_per_robot": [len(self.expert.grasp_points_of(r)) for r in (0, 1)],
             "drape_paths": len(self.paths),
             "waypoints": int(sum(len(p.positions) for p in self.paths)),
             "automatic": list(self.expert.automatic)
@@ -158,7 +156,7 @@ class DrapeResult:
             off = z["path_offsets"]
             paths = tuple(
                 DrapePath(int(s), z["path_positions"][a:b], z["path_rotations"][a:b])
-                for s, a, b in zip(z["path_stage"], off[:-1], off[1:])
+                for s, a, b in zip(z["path_stage"], off[:-1], off[1:], strict=False)
             )
             return cls(
                 job_name=meta["job"],
@@ -173,8 +171,11 @@ class DrapeResult:
 
 
 def resolve_seed(mold: Mold, seed_xy: tuple[float, float] | None) -> tuple[float, float]:
-    """Seed point in surface coordinates: the job's (x, y) on the mold's top, or by default
-    the top of the mold under the centre of its drapable area."""
+    """Return the seed point in surface coordinates.
+
+    It is the job's (x, y) on the mold's top or, by default, the top of the mold under the
+    centre of its drapable area.
+    """
     surface = mold.surface
     rect = surface.drapable
     if seed_xy is None:
@@ -210,8 +211,12 @@ def drape_job(job: Job, mold: Mold | None = None) -> tuple[Mold, DrapeResult]:
     outside = ~rect.contains(p_s[..., 0], p_s[..., 1], tol=1e-6)
     if outside.any():
         r, c = np.argwhere(outside)[0]
-        over = max(rect.u_min - p_s[r, c, 0], p_s[r, c, 0] - rect.u_max,
-                   rect.v_min - p_s[r, c, 1], p_s[r, c, 1] - rect.v_max)
+        over = max(
+            rect.u_min - p_s[r, c, 0],
+            p_s[r, c, 0] - rect.u_max,
+            rect.v_min - p_s[r, c, 1],
+            p_s[r, c, 1] - rect.v_max,
+        )
         raise InfeasibleError(
             f"ply {ply.width_m * 1e3:.0f} x {ply.length_m * 1e3:.0f} mm does not fit the "
             f"drapable area of mold '{mold.name}' (flange excluded): {int(outside.sum())} "
@@ -233,7 +238,8 @@ def drape_job(job: Job, mold: Mold | None = None) -> tuple[Mold, DrapeResult]:
         log.warning(
             "%d cells shear past the locking angle of %.0f deg (max %.1f deg): the ply will "
             "wrinkle there; consider darts, another fibre angle or another seed",
-            int(over.sum()), math.degrees(job.material.locking_angle_rad),
+            int(over.sum()),
+            math.degrees(job.material.locking_angle_rad),
             math.degrees(float(np.abs(drape.shear).max())),
         )
     return mold, DrapeResult(
