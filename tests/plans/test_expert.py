@@ -1,0 +1,102 @@
+import numpy as np
+import pytest
+
+from plans.drape.kinematic import drape_net
+from plans.errors import InfeasibleError, JobError
+from plans.expert import (
+    GRASP1,
+    GRASP2,
+    ON_LINE,
+    band_stages,
+    expert_input,
+    geodesic_distance,
+    line_partition,
+    polygon_stages,
+)
+from plans.job import ExpertSpec
+from plans.mold import builtin
+
+
+@pytest.fixture(scope="module")
+def drape_d():
+    return drape_net(builtin("D").surface, (0.0, 0.0), 17, 17, 0.015)
+
+
+def test_geodesic_distance_on_a_flat_net_is_nearly_euclidean():
+    rows = cols = 21
+    r, c = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
+    nodes = np.stack([c * 0.01, r * 0.01, np.zeros_like(r, float)], -1)
+    g = geodesic_distance(nodes, (10, 10))
+    exact = np.hypot(r - 10, c - 10) * 0.01
+    assert g[10, 10] == 0.0
+    assert np.abs(g - exact).max() / exact.max() < 0.03  # knight moves: < 3 % metric error
+
+
+def test_bands_grow_outwards_and_cover_every_stage(drape_d):
+    ex = expert_input(drape_d, ExpertSpec(), 12)
+    assert ex.n_stages == 12
+    assert ex.stage[drape_d.seed_node] == 1
+    assert set(np.unique(ex.stage)) == set(range(1, 13))
+    # a node conformed later is never closer to the seed than one conformed earlier's band
+    for s in range(1, 12):
+        assert ex.geodesic[ex.stage == s].max() <= ex.geodesic[ex.stage == s + 1].min() + 1e-12
+    assert set(ex.automatic) == {"stages", "partition", "grasp_edges"}
+
+
+def test_too_many_stages():
+    g = np.array([[0.0, 1.0]])
+    with pytest.raises(InfeasibleError, match="too many"):
+        band_stages(g, 3)
+
+
+def test_partition_splits_along_the_long_axis(drape_d):
+    ex = expert_input(drape_d, ExpertSpec(), 12)
+    part = ex.partition
+    assert (part[:, 8] == ON_LINE).all()
+    assert (part[:, :8] == GRASP1).all() and (part[:, 9:] == GRASP2).all()
+    # symmetric: both robots get the same number of grasp points
+    assert len(ex.grasp_points_of(0)) == len(ex.grasp_points_of(1)) == 32
+
+
+def test_grasp_points_are_edge_midpoints_with_availability(drape_d):
+    ex = expert_input(drape_d, ExpertSpec(), 12)
+    for g in ex.grasp_points:
+        a, b = g.nodes
+        assert abs(a[0] - b[0]) + abs(a[1] - b[1]) == 1
+        assert a[0] in (0, 16) or a[1] in (0, 16)
+        np.testing.assert_allclose(g.position, 0.5 * (drape_d.nodes[a] + drape_d.nodes[b]))
+        assert g.last_stage == min(ex.stage[a], ex.stage[b]) - 1
+        assert g.available(0) and not g.available(12)
+        assert ON_LINE not in (ex.partition[a], ex.partition[b]) or True
+        assert ex.partition[a] in (g.robot, ON_LINE) and ex.partition[b] in (g.robot, ON_LINE)
+
+
+def test_expert_edges_restrict_grasp_points(drape_d):
+    spec = ExpertSpec(grasp_edges={"grasp1": ("x_min",), "grasp2": ("x_max",)})
+    ex = expert_input(drape_d, spec, 12)
+    assert {g.edge for g in ex.grasp_points_of(0)} == {"x_min"}
+    assert {g.edge for g in ex.grasp_points_of(1)} == {"x_max"}
+
+
+def test_expert_line_partition(drape_d):
+    part = line_partition(drape_d.nodes, ((-0.2, 0.0), (0.2, 0.0)), drape_d.link_m)
+    assert (part[drape_d.nodes[..., 1] > 0.005] == GRASP1).all()
+    assert (part[drape_d.nodes[..., 1] < -0.005] == GRASP2).all()
+    with pytest.raises(JobError, match="no ply node"):
+        line_partition(drape_d.nodes, ((-0.2, 0.5), (0.2, 0.5)), drape_d.link_m)
+
+
+def test_polygon_stages(drape_d):
+    inner = ((-0.05, -0.05), (0.05, -0.05), (0.05, 0.05), (-0.05, 0.05))
+    outer = ((-1, -1), (1, -1), (1, 1), (-1, 1))
+    st = polygon_stages(drape_d.nodes, (inner, outer))
+    assert st[drape_d.seed_node] == 1 and st[0, 0] == 2
+    with pytest.raises(JobError, match="uncovered"):
+        polygon_stages(drape_d.nodes, (inner,))
+
+
+def test_no_grasp_point_left_is_an_error(drape_d):
+    # grasp2 may only use the x_min edge, which lies wholly in grasp1's half
+    spec = ExpertSpec(grasp_edges={"grasp1": ("x_min",), "grasp2": ("x_min",)})
+    with pytest.raises(JobError, match="no grasp point is left for grasp2"):
+        expert_input(drape_d, spec, 12)

@@ -1,0 +1,167 @@
+import math
+import textwrap
+
+import pytest
+
+from plans.errors import JobError
+from plans.job import builtin_job, load_job, parse_job
+
+
+def parse(text):
+    return parse_job(textwrap.dedent(text), "job.yaml")
+
+
+def test_minimal_job():
+    job = parse("""
+        mold: {builtin: D}
+        ply: {width_mm: 240, length_mm: 180, link_mm: 15}
+    """)
+    assert job.mold.builtin == "D"
+    assert (job.ply.cols, job.ply.rows) == (17, 13)
+    assert job.ply.link_m == pytest.approx(0.015)
+    assert job.process.drape_force_n == 20.0
+    assert job.expert.n_stages is None
+
+
+def test_full_job_converts_units_once():
+    job = parse("""
+        name: bracket-ply-3
+        mold: {file: molds/bracket.stl, units: mm, flange_mm: 25}
+        ply: {width_mm: 375, length_mm: 375, link_mm: 18.75, fiber_angle_deg: 45}
+        drape: {seed_mm: [10, -5]}
+        material: {areal_mass_kg_m2: 0.4, thickness_mm: 0.3, locking_angle_deg: 50}
+        process:
+          drape_force_n: 25
+          roller_speed_mm_s: 40
+          impedance_stiffness_n_m: [3000, 3000, 2000]
+          roller_width_mm: 50
+        expert:
+          stages: 6
+          partition: {line_mm: [[0, -200], [0, 200]]}
+          grasp_edges: {grasp1: [x_min, y_min], grasp2: [x_max]}
+          drape_paths:
+            - [{start_mm: [0, 0], end_mm: [50, 0]}]
+            - [{start_mm: [0, 0], end_mm: [-50, 0]}]
+            - [{start_mm: [0, 0], end_mm: [0, 50]}]
+            - [{start_mm: [0, 0], end_mm: [0, -50]}]
+            - [{start_mm: [50, 0], end_mm: [100, 0]}]
+            - [{start_mm: [-50, 0], end_mm: [-100, 0]}]
+    """)
+    assert job.name == "bracket-ply-3"
+    assert job.mold.flange_m == pytest.approx(0.025)
+    assert job.ply.fiber_angle_rad == pytest.approx(math.pi / 4)
+    assert job.seed_xy == pytest.approx((0.010, -0.005))
+    assert job.material.thickness_m == pytest.approx(0.3e-3)
+    assert job.material.locking_angle_rad == pytest.approx(math.radians(50))
+    assert job.process.roller_speed_mps == pytest.approx(0.04)
+    assert job.process.roller_width_m == pytest.approx(0.05)
+    assert job.expert.grasp_edges == {"grasp1": ("x_min", "y_min"), "grasp2": ("x_max",)}
+    assert len(job.expert.drape_paths) == 6
+    assert job.expert.drape_paths[0][0].end_xy == pytest.approx((0.05, 0.0))
+
+
+def test_relative_mold_path_is_resolved_against_the_job(tmp_path):
+    f = tmp_path / "sub" / "job.yaml"
+    f.parent.mkdir()
+    f.write_text("mold: {file: m.stl}\nply: {width_mm: 100, length_mm: 100, link_mm: 10}\n")
+    assert load_job(f).mold.file == tmp_path / "sub" / "m.stl"
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        (
+            "mold: {builtin: D}\nply: {width_mm: 240, length_mm: 240, link_mm: 15}\ncolour: red\n",
+            r"line 3: unknown key 'colour'",
+        ),
+        (
+            "mold: {builtin: D}\nply:\n  width_mm: 240\n  length_mm: 240\n  link_mm: 15\n"
+            "  widht_mm: 3\n",
+            r"line 6: unknown key 'ply.widht_mm'",
+        ),
+        (
+            "mold: {builtin: D}\nply: {width_mm: wide, length_mm: 240, link_mm: 15}\n",
+            r"line 2: 'ply.width_mm' must be a number",
+        ),
+        (
+            "mold: {builtin: D}\nply: {width_mm: 240, length_mm: 240, link_mm: 15}\n"
+            "process: {drape_force_n: 45}\n",
+            r"line 3: process.drape_force_n = 45 N is out of range",
+        ),
+        (
+            "mold: {builtin: D}\nply: {width_mm: 240, length_mm: 240, link_mm: 15}\n"
+            "process: {roller_speed_mm_s: 80}\n",
+            r"roller_speed_mm_s = 80 mm/s is out of range",
+        ),
+        (
+            "mold: {builtin: D}\nply: {width_mm: 240, length_mm: 240, link_mm: 15}\n"
+            "process: {impedance_stiffness_n_m: [1000, 3000, 3000]}\n",
+            r"\(x\) = 1000 N/m",
+        ),
+        (
+            "mold: {builtin: D}\nply: {width_mm: 250, length_mm: 240, link_mm: 15}\n",
+            r"not a whole number of links",
+        ),
+        (
+            "mold: {builtin: Q}\nply: {width_mm: 240, length_mm: 240, link_mm: 15}\n",
+            r"line 1: unknown built-in mold 'Q'; choose one of A, B",
+        ),
+        (
+            "mold: {file: m.stl, units: furlong}\n"
+            "ply: {width_mm: 240, length_mm: 240, link_mm: 15}\n",
+            r"'mold.units' = 'furlong' is not a unit",
+        ),
+        (
+            "mold: {builtin: D, file: m.stl}\nply: {width_mm: 240, length_mm: 240, link_mm: 15}\n",
+            r"exactly one of 'builtin'",
+        ),
+        ("ply: {width_mm: 240, length_mm: 240, link_mm: 15}\n", r"missing section 'mold'"),
+        (
+            "mold: {builtin: D}\nply: {width_mm: 240, length_mm: 240}\n",
+            r"missing key 'ply.link_mm'",
+        ),
+        ("mold: {builtin: D\nply: [\n", r"malformed YAML"),
+        ("", r"empty"),
+        (
+            "mold: {builtin: D}\nply: {width_mm: 240, length_mm: 240, link_mm: 15}\n"
+            "expert: {grasp_edges: {grasp1: [top]}}\n",
+            r"must be a list of: x_min",
+        ),
+        (
+            "mold: {builtin: D}\nply: {width_mm: 240, length_mm: 240, link_mm: 15}\n"
+            "expert: {stages: 3, drape_paths: [[{start_mm: [0, 0], end_mm: [1, 1]}]]}\n",
+            r"has 1 stages but 'expert.stages' is 3",
+        ),
+        (
+            "mold: {builtin: D}\nply: {width_mm: 240, length_mm: 240, link_mm: 15}\n"
+            "drape: {seed_mm: [0]}\n",
+            r"must be a point \[x, y\]",
+        ),
+        (
+            "mold: {builtin: D}\nply: {width_mm: 240, length_mm: 240, link_mm: 15}\n"
+            "material: {areal_mass_kg_m2: -1}\n",
+            r"areal_mass_kg_m2 = -1",
+        ),
+        (
+            "mold: {builtin: D}\nply: {width_mm: 240, length_mm: 240, link_mm: 15}\n"
+            "ply: {width_mm: 240, length_mm: 240, link_mm: 15}\n",
+            r"given twice",
+        ),
+    ],
+)
+def test_bad_jobs_name_key_and_line(text, match):
+    with pytest.raises(JobError, match=match):
+        parse_job(text, "job.yaml")
+
+
+def test_missing_job_file(tmp_path):
+    with pytest.raises(JobError, match="not found"):
+        load_job(tmp_path / "nope.yaml")
+
+
+def test_builtin_jobs_use_the_papers_link_and_stages():
+    expected = {"A": (32, 4), "B": (20, 8), "C": (25, 16), "D": (15, 12), "E": (40, 19)}
+    for name, (link_mm, stages) in expected.items():
+        job = builtin_job(name)
+        assert job.ply.link_m == pytest.approx(link_mm * 1e-3)
+        assert job.expert.n_stages == stages
