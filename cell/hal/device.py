@@ -59,7 +59,11 @@ class Device(ABC):
         self.name = name
         self._state = State.UNCONFIGURED
         self._fault: HalError | None = None
-        self._lock = threading.RLock()
+        # Two locks: transitions (which do I/O) are serialised by the first; the state itself
+        # is guarded by the second, held only briefly, so that a supervision thread reporting
+        # a fault never waits behind a transition that is waiting for that same thread.
+        self._transition_lock = threading.RLock()
+        self._state_lock = threading.Lock()
         self._fault_listeners: list[FaultListener] = []
         self._log = logging.getLogger(f"{type(self).__module__}.{name}")
 
@@ -77,51 +81,66 @@ class Device(ABC):
 
     def configure(self) -> None:
         """Connect to the device: UNCONFIGURED -> INACTIVE."""
-        with self._lock:
+        with self._transition_lock:
             self._expect(State.UNCONFIGURED, action="configure")
+            self._fault = None
             try:
                 self._on_configure()
+                with self._state_lock:
+                    fault = self._fault
+                    if fault is None:
+                        self._state = State.INACTIVE
+                if fault is not None:  # reported by a driver thread while connecting
+                    raise fault
             except BaseException:
                 # A half-made connection is torn down so that configure() can be retried.
                 self._on_shutdown()
                 raise
-            self._state = State.INACTIVE
             self._log.info("%s: configured -> inactive", self.name)
 
     def activate(self) -> None:
         """Allow motion (or heating): INACTIVE -> ACTIVE."""
-        with self._lock:
+        with self._transition_lock:
             self._expect(State.INACTIVE, action="activate")
             self._run_transition("activate", self._on_activate, State.ACTIVE)
 
     def deactivate(self) -> None:
         """Bring the device to a safe standstill: ACTIVE -> INACTIVE."""
-        with self._lock:
+        with self._transition_lock:
             self._expect(State.ACTIVE, action="deactivate")
             self._run_transition("deactivate", self._on_deactivate, State.INACTIVE)
 
     def recover(self) -> None:
         """Clear a fault after its cause is fixed: ERROR -> INACTIVE."""
-        with self._lock:
+        with self._transition_lock:
             self._expect(State.ERROR, action="recover")
-            self._run_transition("recover", self._on_recover, State.INACTIVE)
-            self._fault = None
+            try:
+                self._on_recover()
+            except HalError as exc:
+                with self._state_lock:
+                    self._fault = exc  # the newest reason it is still in error
+                raise
+            with self._state_lock:
+                self._state = State.INACTIVE
+                self._fault = None
+            self._log.info("%s: recovered -> inactive", self.name)
 
     def close(self) -> None:
         """Release the device; calling it again, or on a faulted device, is harmless."""
-        with self._lock:
-            if self._state is State.CLOSED:
-                return
-            previous = self._state
-            self._state = State.CLOSED
-        try:
-            if previous is State.ACTIVE:
-                self._on_deactivate()
-        except Exception:  # closing must go on: the device is released either way
-            self._log.exception("%s: deactivate during close failed", self.name)
-        finally:
-            self._on_shutdown()
-            self._log.info("%s: closed (was %s)", self.name, previous.value)
+        with self._transition_lock:
+            with self._state_lock:
+                if self._state is State.CLOSED:
+                    return
+                previous = self._state
+                self._state = State.CLOSED
+            try:
+                if previous is State.ACTIVE:
+                    self._on_deactivate()
+            except Exception:  # closing must go on: the device is released either way
+                self._log.exception("%s: deactivate during close failed", self.name)
+            finally:
+                self._on_shutdown()
+                self._log.info("%s: closed (was %s)", self.name, previous.value)
 
     def __enter__(self: _D) -> _D:
         if self._state is State.UNCONFIGURED:
@@ -144,8 +163,7 @@ class Device(ABC):
         Returns:
             A one-line human-readable summary of what was checked.
         """
-        with self._lock:
-            self._expect(State.INACTIVE, State.ACTIVE, action="self-test")
+        self._expect(State.INACTIVE, State.ACTIVE, action="self-test")
         return self._self_test()
 
     # -- faults --------------------------------------------------------------------------
@@ -155,15 +173,18 @@ class Device(ABC):
         self._fault_listeners.append(listener)
 
     def _enter_error(self, error: HalError) -> None:
-        """Put the device in ERROR; drivers call this from their supervision threads.
+        """Put the device in ERROR; drivers call this from any thread, never blocking long.
 
-        Only the first fault is kept and reported: later ones are consequences of it.
+        Only the first fault is kept and reported: later ones are consequences of it. While
+        connecting, the fault is kept for ``configure()`` to raise instead.
         """
-        with self._lock:
-            if self._state in (State.ERROR, State.CLOSED, State.UNCONFIGURED):
+        with self._state_lock:
+            if self._state in (State.ERROR, State.CLOSED) or self._fault is not None:
+                return
+            self._fault = error
+            if self._state is State.UNCONFIGURED:
                 return
             self._state = State.ERROR
-            self._fault = error
         self._log.error("%s", error)
         for listener in list(self._fault_listeners):
             try:
@@ -207,7 +228,14 @@ class Device(ABC):
         except HalError as exc:
             self._enter_error(exc)
             raise
-        self._state = target
+        with self._state_lock:
+            faulted = self._state is State.ERROR
+            if not faulted:
+                self._state = target
+        if faulted:  # a driver thread reported a fault while the hook ran
+            raise LifecycleError(
+                f"{self.kind} {self.name!r}: {what} did not complete: {self._fault}"
+            ) from self._fault
         self._log.info("%s: %s -> %s", self.name, what, target.value)
 
     # -- options -------------------------------------------------------------------------

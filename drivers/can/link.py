@@ -299,12 +299,15 @@ class CanLink:
                 raise self._fault_copy()
             try:
                 self._bus.send(msg, timeout=self.response_timeout_s)
+                return
             except can.CanError as exc:
                 err = BusError(
                     f"{self.label}: send failed on {self.interface}:{self.channel}: {exc}"
                 )
-                self._declare_locked(err)
-                raise err from exc
+                first = self._silence_locked(err)
+        if first:
+            self._on_fault(err)
+        raise err
 
     def _fault_copy(self) -> HalError:
         fault = self._fault
@@ -317,16 +320,20 @@ class CanLink:
 
     def _declare(self, err: HalError) -> None:
         with self._send_lock:
-            self._declare_locked(err)
+            first = self._silence_locked(err)
+        # The owner is told outside the send lock: it may take its own locks, and a thread
+        # waiting to send under them must not be able to block this one.
+        if first:
+            self._on_fault(err)
 
-    def _declare_locked(self, err: HalError) -> None:
+    def _silence_locked(self, err: HalError) -> bool:
         # Under the send lock: once silenced is set, no frame can be on its way out.
         if self._silenced and self._fault is not None:
-            return
+            return False
         self._silenced = True
         self._fault = err
         self._response_ready.set()  # a waiting request fails now, not at its timeout
-        self._on_fault(err)
+        return True
 
     # -- the thread ----------------------------------------------------------------------
 

@@ -143,3 +143,34 @@ def test_from_options():
     assert d.rate_hz == 5.0
     with pytest.raises(DriverOptionError, match="no option 'rate'.*valid options: fail, rate_hz"):
         Probe.from_options("p", {"rate": 5.0})
+
+
+class Supervised(Probe):
+    """Its activate hook waits for a supervision thread that reports a fault meanwhile."""
+
+    def _on_activate(self):
+        t = threading.Thread(target=self._enter_error, args=(DeviceTimeout("lost"),))
+        t.start()
+        t.join(timeout=1.0)
+        self.reported_without_blocking = not t.is_alive()
+
+
+def test_fault_during_a_transition_neither_deadlocks_nor_is_overwritten():
+    d = Supervised("p")
+    d.configure()
+    with pytest.raises(LifecycleError, match="activate did not complete: lost"):
+        d.activate()
+    assert d.reported_without_blocking
+    assert d.state is State.ERROR and isinstance(d.fault, DeviceTimeout)
+
+
+class LostWhileConnecting(Probe):
+    def _on_configure(self):
+        self._enter_error(DeviceTimeout("gone during handshake"))
+
+
+def test_fault_while_connecting_fails_configure():
+    d = LostWhileConnecting("p")
+    with pytest.raises(DeviceTimeout, match="gone during handshake"):
+        d.configure()
+    assert d.state is State.UNCONFIGURED and d.hooks == ["shutdown"]
