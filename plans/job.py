@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,6 +20,7 @@ from plans.errors import JobError, LayupError
 from plans.material import Material, Process
 
 EDGES = ("x_min", "x_max", "y_min", "y_max")
+_YAML11_FLOAT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?")
 ROBOTS = ("grasp1", "grasp2")
 
 
@@ -181,6 +183,9 @@ class _Reader:
                 raise JobError(f"{self.doc.where(self.path)}: missing key '{self.key(k)}'")
             return default
         v = self.data[k]
+        if isinstance(v, str) and _YAML11_FLOAT.fullmatch(v.strip()):
+            # YAML 1.1 reads 1.124e10 (no '.', no sign in the exponent) as a string.
+            v = float(v)
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise self.fail(k, f"'{self.key(k)}' must be a number, not {v!r}")
         v = float(v)

@@ -165,3 +165,32 @@ def test_builtin_jobs_use_the_papers_link_and_stages():
         job = builtin_job(name)
         assert job.ply.link_m == pytest.approx(link_mm * 1e-3)
         assert job.expert.n_stages == stages
+
+
+def test_the_documented_full_job_parses():
+    from pathlib import Path
+
+    doc = (Path(__file__).parents[2] / "docs" / "job.md").read_text()
+    block = doc.split("## A full job", 1)[1].split("```yaml", 1)[1].split("```", 1)[0]
+    job = parse_job(block, "docs/job.md")
+    assert job.name == "bracket-ply-3"
+    assert job.expert.n_stages == 6 and len(job.expert.drape_paths) == 6
+    assert job.process.impedance_stiffness_n_m == (3000.0, 3000.0, 2000.0)
+
+
+def test_the_documented_full_job_drapes_on_a_builtin():
+    from pathlib import Path
+
+    from plans.drape.result import drape_job
+
+    doc = (Path(__file__).parents[2] / "docs" / "job.md").read_text()
+    block = doc.split("## A full job", 1)[1].split("```yaml", 1)[1].split("```", 1)[0]
+    block = block.replace("file: molds/bracket.stl", "builtin: C")
+    block = "\n".join(
+        line for line in block.splitlines() if not line.startswith(("  units:", "  flange_mm:"))
+    )
+    job = parse_job(block, "docs/job.md")
+    mold, res = drape_job(job)
+    assert res.expert.automatic == ("stages",)  # a count: the bands are still generated
+    assert {p.stage for p in res.paths} == set(range(1, 7))
+    assert {g.edge for g in res.expert.grasp_points_of(1)} <= {"x_max", "y_min", "y_max"}
