@@ -63,7 +63,7 @@ class Material:
     locking_angle_rad: float = math.radians(45.0)
     fit_link_length_m: float = 0.025
     shear_energy_scale_j: float = 1.0e-3
-    bend_energy_scale_j: float = 1.0
+    bend_energy_scale_j: float = 0.1203
     bend_smoothing_rad: float = 0.05
     bending_length_m: float = 0.065
 
@@ -99,9 +99,7 @@ class Process:
     drape_force_n: float = 20.0
     roller_speed_mps: float = 0.03
     air_temperature_c: float = 45.0
-    impedance_stiffness_n_m: tuple[float, float, float] = field(
-        default=(3000.0, 3000.0, 2000.0)
-    )
+    impedance_stiffness_n_m: tuple[float, float, float] = field(default=(3000.0, 3000.0, 2000.0))
     roller_width_m: float = 0.04
     roller_diameter_m: float = 0.05
     waypoint_spacing_m: float = 0.01
@@ -112,10 +110,8 @@ class Process:
         _check_range("process.air_temperature_c", self.air_temperature_c, 20.0, 60.0, "C")
         if len(self.impedance_stiffness_n_m) != 3:
             raise JobError("process.impedance_stiffness_n_m needs three values (x, y, z)")
-        for axis, k in zip("xyz", self.impedance_stiffness_n_m):
+        for axis, k in zip("xyz", self.impedance_stiffness_n_m, strict=True):
             _check_range(f"process.impedance_stiffness_n_m ({axis})", k, 1500.0, 3000.0, "N/m")
         _check_range("process.roller_width_mm", self.roller_width_m * 1e3, 5.0, 200.0, "mm")
         _check_range("process.roller_diameter_mm", self.roller_diameter_m * 1e3, 5.0, 200.0, "mm")
-        _check_range(
-            "process.waypoint_spacing_mm", self.waypoint_spacing_m * 1e3, 1.0, 50.0, "mm"
-        )
+        _check_range("process.waypoint_spacing_mm", self.waypoint_spacing_m * 1e3, 1.0, 50.0, "mm")

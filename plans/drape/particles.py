@@ -48,7 +48,7 @@ _B_HINGE = np.array([[-1.0, 1.0, 0.0], [0.0, -1.0, 1.0]])  # hinge at p1 between
 
 
 @runtime_checkable
-class DistanceField(Protocol):
+class DistanceQuery(Protocol):
     """What the collision query needs from a mold: a distance to its surface."""
 
     def distance(self, p_mold: np.ndarray) -> np.ndarray:
@@ -267,7 +267,8 @@ def _grid_terms(rows: int, cols: int):
 
 def _dofs(particles: np.ndarray) -> np.ndarray:
     """DOF indices ``(t, 3 * k)`` of the particles ``(t, k)``, particle-major."""
-    return (3 * particles[:, :, None] + np.arange(3)).reshape(particles.shape[0], -1)
+    t, k = particles.shape
+    return (3 * particles[:, :, None] + np.arange(3)).reshape(t, 3 * k)
 
 
 class _Terms:
@@ -470,7 +471,7 @@ class PlyModel:
     def collisions(
         self,
         x: np.ndarray,
-        field: DistanceField,
+        field: DistanceQuery,
         threshold_m: float | np.ndarray,
         free: np.ndarray | None = None,
     ) -> CollisionReport:

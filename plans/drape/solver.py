@@ -17,7 +17,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 
-from plans.drape.particles import DistanceField, EnergyBreakdown, PlyModel, _Terms
+from plans.drape.particles import DistanceQuery, EnergyBreakdown, PlyModel, _Terms
 from plans.errors import JobError
 
 
@@ -39,7 +39,7 @@ class ContactPenalty:
         fd_step_m: Central-difference step for the field's gradient, m.
     """
 
-    field: DistanceField
+    field: DistanceQuery
     clearance_m: float = 0.002
     stiffness_n_m: float = 200.0
     fd_step_m: float = 1e-4
