@@ -308,13 +308,25 @@ class ConstrainedIk:
                 active = active - {Constraint.COLLISION}
             if k == 2 and not self._collides(q):
                 break  # sequence 3 only re-solves with collision when there is one
-            q, it, rs, done = self._solve_stage(target, q, ctx, active, first=(k == 0))
+            q_stage, it, rs, done = self._solve_stage(target, q, ctx, active, first=(k == 0))
             iterations += it
             restarts += rs
             # ``done`` holds with the solver's margins, so it implies the exact bounds.
-            if not done and self._violations(q, target, ctx, active):
-                break
+            if done or not self._violations(q_stage, target, ctx, active):
+                q = q_stage
+                continue
+            # A later stage that loses the pose (e.g. the transition box of Eq. 9 excludes
+            # it) is reported from the previous stage's pose-meeting configuration, so the
+            # failure names the added constraint rather than the pose.
+            if k == 0 or not self._pose_met(q, target) or self._pose_met(q_stage, target):
+                q = q_stage
+            break
         return self._result(target, q, ctx, iterations, restarts)
+
+    def _pose_met(self, q: np.ndarray, target: IkTarget) -> bool:
+        pose = {Constraint.POSITION, Constraint.ORIENTATION, Constraint.TOLERANCE_CONE}
+        none = _Context(None, None, None, None)
+        return not any(v.constraint in pose for v in self._violations(q, target, none, _POSE))
 
     def check(
         self,

@@ -1,10 +1,9 @@
 import numpy as np
+from robot_test_fields import Ball, HalfSpace
 
 from plans.robot.model import Iiwa14
 from plans.robot.spheres import SphereModel, distance_gradient
 from plans.robot.tools import Roller
-
-from robot_test_fields import Ball, HalfSpace
 
 
 def test_sphere_centres_batched_match_single_and_follow_links():
@@ -13,7 +12,7 @@ def test_sphere_centres_batched_match_single_and_follow_links():
     rng = np.random.default_rng(0)
     Q = robot.random_configurations(rng, 5)
     C = model.centers_batch(Q)
-    for q, c in zip(Q, C):
+    for q, c in zip(Q, C, strict=True):
         assert np.allclose(model.centers(q), c)
         T = robot.fk_links(q)
         s = model.spheres
@@ -36,7 +35,7 @@ def test_clearance_to_a_plane_and_its_jacobian():
     for i in range(7):
         e = np.zeros(7)
         e[i] = eps
-        fd = (model.clearance(q + e, table, T_mold_base) - model.clearance(q - e, table, T_mold_base))
+        fd = model.clearance(q + e, table, T_mold_base) - model.clearance(q - e, table, T_mold_base)
         assert np.allclose(dclr[:, i], fd / (2 * eps), atol=1e-6)
     # The base stands on the plane's far side: lifting the table by the base height collides.
     assert model.clearance(q, HalfSpace([0, 0, 1], 0.05), T_mold_base).min() < 0.0

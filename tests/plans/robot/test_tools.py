@@ -11,7 +11,7 @@ def test_roller_candidates_every_10_degrees_on_the_contact_circle():
     assert len(theta) == 19
     assert np.allclose(np.diff(np.rad2deg(theta)), 10.0)
     axle = roller.T_flange_axle[:3, 3]
-    for t, Tc in zip(theta, T):
+    for t, Tc in zip(theta, T, strict=True):
         R = Tc[:3, :3]
         assert np.allclose(R.T @ R, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
         radial = Tc[:3, 3] - axle
