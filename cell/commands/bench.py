@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 
-BENCH_MODULES: tuple[str, ...] = ()
+BENCH_MODULES: tuple[str, ...] = ("cell.bench.ik", "cell.bench.drape")
 
 
 def register(sub: argparse._SubParsersAction) -> None:

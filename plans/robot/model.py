@@ -331,37 +331,47 @@ class Iiwa14:
     def _chain_batch(
         self, Q: np.ndarray, keep_all: bool
     ) -> tuple[np.ndarray, np.ndarray]:
+        """Chain the joint transforms for every row of Q; returns (R (n[, 8], 3, 3), p)."""
         if Q.ndim != 2 or Q.shape[1] != N_JOINTS:
             raise LayupError(f"joint batch must have shape (n, {N_JOINTS}), got {Q.shape}")
         n = Q.shape[0]
-        c, s = np.cos(Q), np.sin(Q)
-        R = np.broadcast_to(np.eye(3), (n, 3, 3))
-        p = np.zeros((n, 3))
+        # Structure of arrays: every entry of R and p is one contiguous length-n vector, so
+        # each step is a few dozen vector operations instead of n small matrix products.
+        c, s = np.cos(Q.T), np.sin(Q.T)
+        one, zero = np.ones(n), np.zeros(n)
+        R = [[one, zero, zero], [zero, one, zero], [zero, zero, one]]
+        p = [zero, zero, zero]
         if keep_all:
             R_all = np.empty((n, N_JOINTS + 1, 3, 3))
             p_all = np.empty((n, N_JOINTS + 1, 3))
             R_all[:, 0] = np.eye(3)
             p_all[:, 0] = 0.0
         for j in range(N_JOINTS):
-            p = p + R @ self._p_place[j]
-            A = R @ self._R_place[j]
-            # Right-multiplying by Rz(q) mixes only the first two columns.
-            cj = c[:, j, None]
-            sj = s[:, j, None]
-            R = np.empty((n, 3, 3))
-            R[:, :, 0] = cj * A[:, :, 0] + sj * A[:, :, 1]
-            R[:, :, 1] = cj * A[:, :, 1] - sj * A[:, :, 0]
-            R[:, :, 2] = A[:, :, 2]
+            Rp, pp = self._R_place[j], self._p_place[j]
+            p = [p[i] + _lin(R[i], pp) for i in range(3)]
+            A = [[_lin(R[i], Rp[:, k]) for k in range(3)] for i in range(3)]
+            cj, sj = c[j], s[j]
+            R = [[cj * a[0] + sj * a[1], cj * a[1] - sj * a[0], a[2]] for a in A]
             if keep_all:
-                R_all[:, j + 1] = R
-                p_all[:, j + 1] = p
+                R_all[:, j + 1] = np.array(R).transpose(2, 0, 1)
+                p_all[:, j + 1] = np.array(p).T
         if keep_all:
             return R_all, p_all
-        return R, p
+        return np.array(R).transpose(2, 0, 1), np.array(p).T
 
     def random_configurations(self, rng: np.random.Generator, n: int) -> np.ndarray:
         """Return ``n`` joint vectors drawn uniformly within the position limits, (n, 7)."""
         return rng.uniform(self.limits.q_min, self.limits.q_max, size=(n, N_JOINTS))
+
+
+def _lin(row: list[np.ndarray], w: np.ndarray) -> np.ndarray:
+    """Return sum_k row[k] * w[k] over length-n vectors, skipping exact zeros of ``w``."""
+    out = None
+    for k in range(3):
+        if w[k] != 0.0:
+            term = row[k] * w[k]
+            out = term if out is None else out + term
+    return np.zeros_like(row[0]) if out is None else out
 
 
 def link_transform(R: np.ndarray, p: np.ndarray) -> np.ndarray:

@@ -133,7 +133,11 @@ class SphereModel:
 
     def centers(self, q: np.ndarray) -> np.ndarray:
         """Return sphere centres in the base frame at ``q`` (7,): shape (m, 3)."""
-        return self.centers_batch(np.asarray(q, dtype=float)[None])[0]
+        return self._centers_from_links(self.robot.fk_links(np.asarray(q, dtype=float)))
+
+    def _centers_from_links(self, T: np.ndarray) -> np.ndarray:
+        Ts = T[self.spheres.link]
+        return np.einsum("mij,mj->mi", Ts[:, :3, :3], self.spheres.centers_link) + Ts[:, :3, 3]
 
     def centers_batch(self, Q: np.ndarray) -> np.ndarray:
         """Return sphere centres in the base frame for every row of ``Q`` (n, 7): (n, m, 3)."""
@@ -155,16 +159,16 @@ class SphereModel:
 
     def clearance(self, q: np.ndarray, field: DistanceField, T_mold_base: np.ndarray) -> np.ndarray:
         """Return signed clearances ``d - r`` (m) of every sphere at ``q``, shape (m,)."""
-        return self.clearance_batch(np.asarray(q, dtype=float)[None], field, T_mold_base)[0]
+        c = self.centers(q)
+        p_mold = c @ T_mold_base[:3, :3].T + T_mold_base[:3, 3]
+        return np.asarray(field.distance(p_mold), dtype=float) - self.spheres.radii
 
     def clearance_and_jacobian(
         self, q: np.ndarray, field: DistanceField, T_mold_base: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """Return clearances (m,) and their derivatives w.r.t. ``q``, shape (m, 7)."""
-        q = np.asarray(q, dtype=float)
-        T = self.robot.fk_links_batch(q[None])[0]  # (8, 4, 4)
-        Ts = T[self.spheres.link]
-        c = np.einsum("mij,mj->mi", Ts[:, :3, :3], self.spheres.centers_link) + Ts[:, :3, 3]
+        T = self.robot.fk_links(np.asarray(q, dtype=float))  # (8, 4, 4)
+        c = self._centers_from_links(T)
         R_mb, p_mb = T_mold_base[:3, :3], T_mold_base[:3, 3]
         p_mold = c @ R_mb.T + p_mb
         d = np.asarray(field.distance(p_mold), dtype=float)
