@@ -385,12 +385,12 @@ class _Parser:
             raise self.fail(f"{where}.model", f"unknown robot model {model!r}; known: iiwa14_r820")
         sheet = _DATASHEETS[model]
         for k in ("joint_range_deg", "max_speed_deg_s", "max_torque_nm"):
+            ceiling = np.array(getattr(sheet, k))
             if k not in merged:
                 raise self.fail(
-                    f"{where}.{k}", f"missing; the {model} datasheet gives {list(sheet[k])}"
+                    f"{where}.{k}", f"missing; the {model} datasheet gives {ceiling.tolist()}"
                 )
             values = self.numbers(f"{where}.{k}", merged[k], N_JOINTS)
-            ceiling = np.array(sheet[k])
             for j in range(N_JOINTS):
                 if not 0 < values[j] <= ceiling[j]:
                     raise self.fail(
@@ -409,7 +409,7 @@ class _Parser:
         upper = self.numbers(f"{where}.workspace_m.upper", ws.get("upper"), 3)
         if np.any(lower >= upper):
             raise self.fail(f"{where}.workspace_m", "lower must be below upper on every axis")
-        k_lo, k_hi = sheet["stiffness_n_m"]
+        k_lo, k_hi = sheet.stiffness_n_m
         stiff = self.numbers(f"{where}.stiffness_n_m", merged.get("stiffness_n_m", [k_lo, k_hi]), 2)
         if not (k_lo <= stiff[0] <= stiff[1] <= k_hi):
             raise self.fail(
@@ -418,8 +418,8 @@ class _Parser:
             )
         fmax = self.number(
             f"{where}.max_contact_force_n",
-            merged.get("max_contact_force_n", sheet["max_contact_force_n"]),
-            1.0, float(sheet["max_contact_force_n"]), "N",
+            merged.get("max_contact_force_n", sheet.max_contact_force_n),
+            1.0, sheet.max_contact_force_n, "N",
         )  # fmt: skip
         return RobotLimits.from_degrees(
             self.numbers("joint_range_deg", merged["joint_range_deg"], N_JOINTS),

@@ -146,7 +146,11 @@ class Device(ABC):
         if self._state is State.UNCONFIGURED:
             self.configure()
         if self._state is State.INACTIVE:
-            self.activate()
+            try:
+                self.activate()
+            except BaseException:
+                self.close()  # __exit__ will not run: release the connection here
+                raise
         return self
 
     def __exit__(

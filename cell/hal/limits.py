@@ -95,16 +95,35 @@ class RobotLimits:
         )
 
 
-#: KUKA LBR iiwa 14 R820 datasheet values, in datasheet units (deg, deg/s, N m). The impedance
-#: bounds are the process's (paper Sec. 4.1); the contact-force ceiling leaves margin above the
-#: 30 N upper drape force for the force controller's overshoot.
-IIWA14_R820_DATASHEET = {
-    "joint_range_deg": (170.0, 120.0, 170.0, 120.0, 170.0, 120.0, 175.0),
-    "max_speed_deg_s": (85.0, 85.0, 100.0, 75.0, 130.0, 135.0, 135.0),
-    "max_torque_nm": (320.0, 320.0, 176.0, 176.0, 110.0, 40.0, 40.0),
-    "stiffness_n_m": (1500.0, 3000.0),
-    "max_contact_force_n": 40.0,
-}
+@dataclass(frozen=True)
+class RobotDatasheet:
+    """A robot model's datasheet limits, in datasheet units (deg, deg/s, N m).
+
+    Attributes:
+        joint_range_deg: Symmetric joint range, +- deg per joint.
+        max_speed_deg_s: Maximum joint speeds, deg/s.
+        max_torque_nm: Maximum joint torques, N m.
+        stiffness_n_m: Cartesian impedance stiffness range per axis (min, max), N/m.
+        max_contact_force_n: Largest contact force the process may command, N.
+    """
+
+    joint_range_deg: tuple[float, ...]
+    max_speed_deg_s: tuple[float, ...]
+    max_torque_nm: tuple[float, ...]
+    stiffness_n_m: tuple[float, float]
+    max_contact_force_n: float
+
+
+#: KUKA LBR iiwa 14 R820. The impedance bounds are the process's (paper Sec. 4.1); the
+#: contact-force ceiling leaves margin above the 30 N upper drape force for the force
+#: controller's overshoot.
+IIWA14_R820_DATASHEET = RobotDatasheet(
+    joint_range_deg=(170.0, 120.0, 170.0, 120.0, 170.0, 120.0, 175.0),
+    max_speed_deg_s=(85.0, 85.0, 100.0, 75.0, 130.0, 135.0, 135.0),
+    max_torque_nm=(320.0, 320.0, 176.0, 176.0, 110.0, 40.0, 40.0),
+    stiffness_n_m=(1500.0, 3000.0),
+    max_contact_force_n=40.0,
+)
 
 
 def iiwa14_datasheet_limits() -> RobotLimits:
@@ -113,14 +132,14 @@ def iiwa14_datasheet_limits() -> RobotLimits:
     # The flange is at most 0.946 m from the shoulder (0.36 m above the base): this box holds
     # every pose the arm can reach, so the datasheet workspace never refuses a reachable one.
     return RobotLimits.from_degrees(
-        d["joint_range_deg"],
-        d["max_speed_deg_s"],
-        d["max_torque_nm"],
+        d.joint_range_deg,
+        d.max_speed_deg_s,
+        d.max_torque_nm,
         workspace_lower_m=(-1.0, -1.0, -0.6),
         workspace_upper_m=(1.0, 1.0, 1.35),
-        stiffness_min_n_m=d["stiffness_n_m"][0],  # type: ignore[index]
-        stiffness_max_n_m=d["stiffness_n_m"][1],  # type: ignore[index]
-        max_contact_force_n=float(d["max_contact_force_n"]),  # type: ignore[arg-type]
+        stiffness_min_n_m=d.stiffness_n_m[0],
+        stiffness_max_n_m=d.stiffness_n_m[1],
+        max_contact_force_n=d.max_contact_force_n,
     )
 
 

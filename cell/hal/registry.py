@@ -7,7 +7,6 @@ driver is asked for, so a cell without PyBullet can still load its CAN drivers.
 from __future__ import annotations
 
 import difflib
-import importlib
 from importlib.metadata import EntryPoint, entry_points
 
 from cell.hal.device import Device
@@ -65,9 +64,3 @@ def load(name: str) -> type[Device]:
             f"driver {name!r} ({ep.value}) is not a HAL device class; its package is broken"
         )
     return obj
-
-
-def import_object(path: str) -> object:
-    """Import ``"module:attr"`` (for drivers given by path instead of by name)."""
-    module, _, attr = path.partition(":")
-    return getattr(importlib.import_module(module), attr)

@@ -203,17 +203,16 @@ class CanLink:
 
     def _identify(self, expected: p.DeviceType) -> Identity:
         r = self.request(p.Op.IDENTIFY)
-        try:
-            dtype = p.DeviceType(r.payload[0])
-        except ValueError:
-            dtype = None
-        ident = Identity(dtype, r.payload[1], int.from_bytes(r.payload[2:4], "little"))  # type: ignore[arg-type]
-        if dtype is not expected:
+        if r.payload[0] != expected:
+            try:
+                what = p.DeviceType(r.payload[0]).name.lower()
+            except ValueError:
+                what = f"unknown (type {r.payload[0]})"
             raise HalError(
-                f"{self.label}: node {self.node_id:#04x} is a {r.payload[0]} device "
-                f"({dtype.name.lower() if dtype else 'unknown'}), not a {expected.name.lower()}; "
-                "check the node_id"
+                f"{self.label}: node {self.node_id:#04x} is a {what} device, not a "
+                f"{expected.name.lower()}; check the node_id"
             )
+        ident = Identity(expected, r.payload[1], int.from_bytes(r.payload[2:4], "little"))
         if ident.protocol_version != p.PROTOCOL_VERSION:
             raise HalError(
                 f"{self.label}: device speaks protocol version {ident.protocol_version}, this "

@@ -6,7 +6,7 @@ from __future__ import annotations
 import time
 
 import pytest
-from conftest import HB_S, FaultRecorder, wait_for
+from can_helpers import HB_S, FaultRecorder, wait_for
 from gripper_contract import GripperContract
 
 from cell.hal import CommandRejected, DeviceTimeout, GripperLimits, GripState, State

@@ -7,7 +7,7 @@ import math
 import time
 
 import pytest
-from conftest import HB_S, FaultRecorder, wait_for
+from can_helpers import HB_S, FaultRecorder, wait_for
 from heater_contract import HeaterContract
 
 from cell.hal import (
