@@ -218,6 +218,7 @@ class _Flags:
     velocity: bool
     force: bool
     collision: bool
+    max_step: float
 
     @property
     def pose_only(self) -> bool:
@@ -230,11 +231,14 @@ class _Flags:
 # orientation error counts like 0.2 m; constraint penalties are normalised violations.
 _W_ORI = 0.2
 _W_TASK = np.array([1.0, 1.0, 1.0, _W_ORI, _W_ORI, _W_ORI])
+_W_TASK_COL = _W_TASK[:, None]
 _W_PEN = 0.2
 _BAND = 0.05  # penalties start this far (relative) inside a bound ...
 _MARGIN = 0.01  # ... and a stage is done only this far inside it
 _BAND_M = 0.005  # the same for clearances (m)
 _MARGIN_M = 0.0005
+_MAX_STEP = 1.0  # rad per iteration and joint
+_MAX_STEP_WARM = 0.3  # the same when a previous waypoint's configuration is known
 
 
 class ConstrainedIk:
@@ -394,6 +398,9 @@ class ConstrainedIk:
             velocity=Constraint.VELOCITY in active and ctx.twist is not None,
             force=Constraint.FORCE in active,
             collision=Constraint.COLLISION in active and self.field is not None,
+            # Long steps reach a far target sooner; near a previous waypoint short ones keep
+            # the solver on the same branch.
+            max_step=_MAX_STEP if ctx.q_prev is None else _MAX_STEP_WARM,
         )
         for attempt in range(restarts + 1):
             if attempt > 0 and first and attempt % 2 == 1:
@@ -420,14 +427,15 @@ class ConstrainedIk:
         """Damped least squares with task priority; returns (q, rank, iterations, done).
 
         The pose task takes a Levenberg-Marquardt step; violated constraints are then reduced
-        within the task's (damped) null space, so a constraint that the redundancy can satisfy
-        never trades off pose accuracy, and one it cannot shows up as that constraint failing.
+        within the task's null space, so a constraint that the redundancy can satisfy never
+        trades off pose accuracy, and one it cannot shows up as that constraint failing.
         """
         r, Jr, h, G, done, task_ok = self._residuals(target, q, ctx, active)
-        cost = float(r @ r) + float(h @ h)
+        hh = float(h @ h) if len(h) else 0.0
+        cost = float(r @ r) + hh
         # The descent trades pose against penalties; remember the best state visited, ranked
         # met pose with the smallest penalty first, then the smallest error.
-        best_q, best_rank = q, ((1, float(h @ h)) if task_ok else (2, cost))
+        best_q, best_rank = q, ((1, hh) if task_ok else (2, cost))
         lam = 1e-3
         slow = 0
         it = 0
@@ -440,9 +448,12 @@ class ConstrainedIk:
             if has_c:
                 gc = G.T @ h
             # Joints on a bound whose descent direction points outward are held (active set).
-            push = g + gc if has_c else g
-            held = ((q <= lo) & (push > 0.0)) | ((q >= hi) & (push < 0.0))
-            if held.any():
+            at_lo, at_hi = q <= lo, q >= hi
+            held = _NONE_HELD
+            if at_lo.any() or at_hi.any():
+                push = g + gc if has_c else g
+                held = (at_lo & (push > 0.0)) | (at_hi & (push < 0.0))
+            if held is not _NONE_HELD and held.any():
                 A[held, :] = 0.0
                 A[:, held] = 0.0
                 A[held, held] = 1.0
@@ -461,7 +472,7 @@ class ConstrainedIk:
                         Jt = Jr.copy()
                         Jt[:, held] = 0.0
                         N = _EYE7 - np.linalg.pinv(Jt, rcond=1e-6) @ Jt
-                    if held.any():
+                    if held is not _NONE_HELD and held.any():
                         N[held, :] = 0.0
                         N[:, held] = 0.0
                     P = G @ N
@@ -469,18 +480,19 @@ class ConstrainedIk:
                     dq2 = _spd_solve(P.T @ P + (lam + 1e-6) * _EYE7, P.T @ hc)
                     dq = dq + N @ dq2
                 step = float(np.abs(dq).max())
-                if step > 0.5:  # trust region: keeps warm starts near the previous waypoint
-                    dq *= 0.5 / step
+                if step > active.max_step:  # trust region
+                    dq *= active.max_step / step
                 q_new = np.minimum(np.maximum(q - dq, lo), hi)
                 r_new, Jr_new, h_new, G_new, done_new, task_ok_new = self._residuals(
                     target, q_new, ctx, active
                 )
-                cost_new = float(r_new @ r_new) + float(h_new @ h_new)
+                hh_new = float(h_new @ h_new) if len(h_new) else 0.0
+                cost_new = float(r_new @ r_new) + hh_new
                 if cost_new < cost:
                     slow = slow + 1 if cost - cost_new < 1e-3 * cost else 0
                     q, r, Jr, h, G = q_new, r_new, Jr_new, h_new, G_new
                     cost, done, task_ok = cost_new, done_new, task_ok_new
-                    rank = (1, float(h @ h)) if task_ok else (2, cost)
+                    rank = (1, hh_new) if task_ok else (2, cost)
                     if rank < best_rank:
                         best_q, best_rank = q, rank
                     lam = max(lam * 0.2, 1e-9)
@@ -510,26 +522,27 @@ class ConstrainedIk:
         tolerance and no penalty is active.
         """
         s = self.settings
-        M, J = self.robot.kinematics_se3(q, target.T_flange_tcp)
-        R = M.rotation
-        Tt = target.T_base_target
         if target.cone_rad is None:
+            M, J_local = self.robot.kinematics_local(q, target.T_flange_tcp)
             # The SE(3) error in the target frame; log6 vanishes exactly at the target pose.
             dM = target._M_target_base * M
             e = pin.log6(dM).vector
-            Jl = pin.Jlog6(dM)
-            # Jlog6 acts on the TCP-frame twist: rotate the world-aligned Jacobian into it.
-            Jr = (Jl[:, :3] @ R.T) @ J[:3] + (Jl[:, 3:] @ R.T) @ J[3:]
             r = e * _W_TASK
-            Jr *= _W_TASK[:, None]
+            Jr = _W_TASK_COL * (pin.Jlog6(dM) @ J_local)
             dp = dM.translation
-            w = e[3:]
             ok = math.sqrt(float(dp @ dp)) <= s.position_tol_m and (
-                math.sqrt(float(w @ w)) <= s.orientation_tol_rad
+                math.sqrt(float(e[3:] @ e[3:])) <= s.orientation_tol_rad
             )
             if active.pose_only:
                 return r, Jr, _NO_ROWS, _NO_JAC, ok, ok
+            R = M.rotation
+            J = np.empty((6, N_JOINTS))
+            J[:3] = R @ J_local[:3]
+            J[3:] = R @ J_local[3:]
         else:
+            M, J = self.robot.kinematics_se3(q, target.T_flange_tcp)
+            R = M.rotation
+            Tt = target.T_base_target
             Jw = J[3:]
             dp = M.translation - Tt[:3, 3]
             y, yt = R[:, 1], Tt[:3, 1]
@@ -816,6 +829,8 @@ def _spd_solve_many(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return X
 
 
+_NONE_HELD = np.zeros(N_JOINTS, dtype=bool)
+_NONE_HELD.setflags(write=False)
 _NO_ROWS = np.zeros(0)
 _NO_ROWS.setflags(write=False)
 _NO_JAC = np.zeros((0, N_JOINTS))

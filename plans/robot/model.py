@@ -252,6 +252,20 @@ class Iiwa14:
         )
         return pin.updateFramePlacement(model, data, fid), J
 
+    def kinematics_local(
+        self, q: np.ndarray, T_flange_tcp: np.ndarray | None = None
+    ) -> tuple[pin.SE3, np.ndarray]:
+        """Return the TCP pose (``SE3``) and the Jacobian in the TCP frame (pinocchio ``LOCAL``).
+
+        Rows are the TCP's linear and angular velocity expressed in the TCP frame.
+        """
+        fid = self._frame_id(T_flange_tcp)
+        model, data = self._model, self._data
+        q = np.asarray(q, dtype=float)
+        pin.forwardKinematics(model, data, q)
+        J = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL)
+        return pin.updateFramePlacement(model, data, fid), J
+
     def _frame_id(self, T_flange_tcp: np.ndarray | None) -> int:
         # One pinocchio frame per distinct TCP keeps the per-call cost in C++; a tool has a
         # handful of TCPs, so the cache stays small.

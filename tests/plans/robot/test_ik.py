@@ -295,3 +295,38 @@ def test_gripper_against_an_analytic_wall_plane():
     res = ik.solve(facing_wall(0.90), q0)  # fingertips at the wall
     assert res.failed is Constraint.COLLISION and res.violation > 0.0
     assert res.position_error_m <= 1e-5
+
+
+def test_solver_residual_jacobians_match_finite_differences(roller_robot, roller):
+    """The analytic derivatives the solver descends on (pose, cone and constraint rows)."""
+    from plans.robot.ik import _Flags
+
+    q = Q_ROLL + np.array([0.1, -0.05, 0.2, 0.1, -0.1, 0.05, 0.1])
+    q_prev = q - 0.3
+    spheres = SphereModel(roller_robot, roller)
+    z, p = roller_robot.kinematics(q, roller.T_flange_tcp)[0][:3, 2:4].T
+    settings = IkSettings(
+        min_manipulability=0.5,  # every penalty is active at q
+        min_jacobian_correlation=0.9999,
+        max_joint_step_rad=0.1,
+        contact_force_n=2000.0,
+        velocity_ratio=0.01,
+    )
+    ik = ConstrainedIk(roller_robot, settings, spheres, Ball(p + 0.28 * z, 0.3), np.eye(4))
+    ctx = ik._context(q_prev, np.array([0.2, 0.1, 0.0, 0.0, 0.3, 0.0]), None)
+    flags = _Flags(True, True, True, True, True, 1.0)
+    T_tilted = roller_robot.kinematics(q + 0.2, roller.T_flange_tcp)[0]
+    for target in (
+        IkTarget(T_tilted, roller.T_flange_tcp),
+        IkTarget(T_tilted, roller.T_flange_tcp, np.deg2rad(5.0)),
+    ):
+        r, Jr, h, G, _, _ = ik._residuals(target, q, ctx, flags)
+        assert len(h) >= 5
+        eps = 1e-7
+        for i in range(7):
+            e = np.zeros(7)
+            e[i] = eps
+            rp, _, hp, _, _, _ = ik._residuals(target, q + e, ctx, flags)
+            rm, _, hm, _, _, _ = ik._residuals(target, q - e, ctx, flags)
+            assert np.allclose((rp - rm) / (2 * eps), Jr[:, i], atol=1e-6)
+            assert np.allclose((hp - hm) / (2 * eps), G[:, i], rtol=1e-4, atol=1e-4)
