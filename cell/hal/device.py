@@ -114,15 +114,26 @@ class Device(ABC):
         """Clear a fault after its cause is fixed: ERROR -> INACTIVE."""
         with self._transition_lock:
             self._expect(State.ERROR, action="recover")
+            with self._state_lock:
+                previous, self._fault = self._fault, None
             try:
                 self._on_recover()
             except HalError as exc:
                 with self._state_lock:
-                    self._fault = exc  # the newest reason it is still in error
+                    if self._fault is None:
+                        self._fault = exc  # the newest reason it is still in error
+                raise
+            except BaseException:
+                with self._state_lock:
+                    if self._fault is None:
+                        self._fault = previous
                 raise
             with self._state_lock:
-                self._state = State.INACTIVE
-                self._fault = None
+                fault = self._fault
+                if fault is None:
+                    self._state = State.INACTIVE
+            if fault is not None:  # reported by a driver thread while recovering
+                raise fault
             self._log.info("%s: recovered -> inactive", self.name)
 
     def close(self) -> None:
@@ -180,13 +191,14 @@ class Device(ABC):
         """Put the device in ERROR; drivers call this from any thread, never blocking long.
 
         Only the first fault is kept and reported: later ones are consequences of it. While
-        connecting, the fault is kept for ``configure()`` to raise instead.
+        connecting or recovering, the fault is kept for ``configure()`` or ``recover()`` to
+        raise instead.
         """
         with self._state_lock:
-            if self._state in (State.ERROR, State.CLOSED) or self._fault is not None:
+            if self._state is State.CLOSED or self._fault is not None:
                 return
             self._fault = error
-            if self._state is State.UNCONFIGURED:
+            if self._state in (State.UNCONFIGURED, State.ERROR):
                 return
             self._state = State.ERROR
         self._log.error("%s", error)

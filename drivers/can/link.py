@@ -135,6 +135,7 @@ class CanLink:
         self._host_counter = 0
         self._last_heartbeat: float | None = None
         self._first_heartbeat = threading.Event()
+        self._handshaking = False
         self._device_state: int | None = None
         self._device_faults = 0
         self._error_frames: list[float] = []
@@ -178,28 +179,43 @@ class CanLink:
     def _handshake(self, expected: p.DeviceType) -> Identity:
         self._first_heartbeat.clear()
         self._fault = None
-        if not self._first_heartbeat.wait(self.connect_timeout_s):
-            raise DeviceTimeout(
-                f"{self.label}: no heartbeat from node {self.node_id:#04x} on "
-                f"{self.interface}:{self.channel} within {self.connect_timeout_s:g} s; check "
-                "power, wiring, termination and the node_id"
+        # While connecting, a FAULT heartbeat is the handshake's to judge (a lost host is
+        # cleared), not a fault of the running link.
+        self._handshaking = True
+        try:
+            if not self._first_heartbeat.wait(self.connect_timeout_s):
+                raise DeviceTimeout(
+                    f"{self.label}: no heartbeat from node {self.node_id:#04x} on "
+                    f"{self.interface}:{self.channel} within {self.connect_timeout_s:g} s; "
+                    "check power, wiring, termination and the node_id"
+                )
+            if self._fault is not None:  # e.g. bus-off while waiting
+                raise self._fault_copy()
+            self._silenced = False
+            ident = self._identify(expected)
+            faults = p.FaultFlag(self._device_faults)
+            if faults & ~p.FaultFlag.HOST_LOST:
+                raise DeviceFault(f"{self.label}: device reports faults {faults!r}; fix them first")
+            if self._device_state == p.NodeState.FAULT or faults:
+                # A lost host is this host coming back: clearing it is what reconnecting means.
+                log.warning("%s: device had lost its host before; clearing", self.label)
+                self.request(p.Op.CLEAR_FAULT)
+            producer_s = self.heartbeat_period_s / HEARTBEAT_DIVISOR
+            self.request(
+                p.Op.CONFIGURE_HEARTBEAT,
+                p.encode_ms(producer_s) + p.encode_ms(self.heartbeat_period_s),
             )
-        self._silenced = False
-        ident = self._identify(expected)
-        faults = p.FaultFlag(self._device_faults)
-        if faults & ~p.FaultFlag.HOST_LOST:
-            raise DeviceFault(f"{self.label}: device reports faults {faults!r}; fix them first")
-        if self._device_state == p.NodeState.FAULT or faults:
-            # A lost host is this host coming back: clearing it is what reconnecting means.
-            log.warning("%s: device had lost its host before; clearing", self.label)
-            self.request(p.Op.CLEAR_FAULT)
-        producer_s = self.heartbeat_period_s / HEARTBEAT_DIVISOR
-        self.request(
-            p.Op.CONFIGURE_HEARTBEAT,
-            p.encode_ms(producer_s) + p.encode_ms(self.heartbeat_period_s),
-        )
-        self._last_heartbeat = time.monotonic()
-        return ident
+            self._last_heartbeat = time.monotonic()
+            return ident
+        except BaseException as exc:
+            # A failed handshake leaves the link as quiet as a faulted one.
+            with self._send_lock:
+                self._silenced = True
+                if self._fault is None and isinstance(exc, HalError):
+                    self._fault = exc
+            raise
+        finally:
+            self._handshaking = False
 
     def _identify(self, expected: p.DeviceType) -> Identity:
         r = self.request(p.Op.IDENTIFY)
@@ -383,7 +399,7 @@ class CanLink:
             self._device_state = hb.state
             self._device_faults = hb.faults
             self._first_heartbeat.set()
-            if hb.state == p.NodeState.FAULT and not self._silenced:
+            if hb.state == p.NodeState.FAULT and not (self._silenced or self._handshaking):
                 self._declare(
                     DeviceFault(f"{self.label}: device reports a fault: {p.FaultFlag(hb.faults)!r}")
                 )

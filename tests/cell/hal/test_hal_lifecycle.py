@@ -174,3 +174,24 @@ def test_fault_while_connecting_fails_configure():
     with pytest.raises(DeviceTimeout, match="gone during handshake"):
         d.configure()
     assert d.state is State.UNCONFIGURED and d.hooks == ["shutdown"]
+
+
+def test_with_block_releases_a_device_whose_activation_fails():
+    d = Probe("p", fail="activate")
+    with pytest.raises(DeviceTimeout), d:
+        pytest.fail("the body must not run")
+    assert d.state is State.CLOSED and d.hooks[-1] == "shutdown"
+
+
+class LostWhileRecovering(Probe):
+    def _on_recover(self):
+        self._enter_error(DeviceTimeout("gone again"))
+
+
+def test_fault_while_recovering_fails_recover():
+    d = LostWhileRecovering("p")
+    d.configure()
+    d._enter_error(HalError("first"))
+    with pytest.raises(DeviceTimeout, match="gone again"):
+        d.recover()
+    assert d.state is State.ERROR and "gone again" in str(d.fault)

@@ -268,3 +268,17 @@ def test_thermal_response_is_first_order(make_heater, sim):
     # After one time constant a first-order system has covered 1 - 1/e = 63 % of the step.
     expected = 1 - math.exp(-elapsed / 0.3)
     assert reached == pytest.approx(expected, abs=0.05)
+
+
+def test_recover_clears_a_lost_host_despite_fault_heartbeats_during_the_handshake(heater, sim):
+    sim.stop_heartbeat()
+    wait_for(lambda: sim.faults & p.FaultFlag.HOST_LOST, 3 * HB_S)
+    sim.heartbeat_period_s = 0.002  # FAULT heartbeats arrive between the handshake's frames
+    sim.resume()
+    heater.recover()
+    assert heater.state is State.INACTIVE
+    assert sim.faults == p.FaultFlag.NONE
+    time.sleep(HB_S)
+    heater.activate()  # the link is alive: no fault was swallowed during the handshake
+    heater.set_setpoint(30.0)
+    assert sim.setpoint_c == pytest.approx(30.0)
