@@ -100,12 +100,19 @@ class DeviceSpec:
     intrinsics: CameraIntrinsics | None = None
 
     def context(self) -> dict[str, Any]:
-        """Keyword arguments the cell gives the driver besides its options."""
+        """Keyword arguments the cell gives the driver besides its options.
+
+        Each reaches the driver only if its constructor takes a parameter of that name, so an
+        emulated gripper can learn which robot carries it while a CAN gripper never sees it.
+        """
         ctx: dict[str, Any] = {}
         if self.limits is not None:
             ctx["limits"] = self.limits
         if self.kind == "robot":
             ctx["T_world_robot"] = self.T_world_device
+            ctx["role"] = self.role
+        if self.kind == "gripper":
+            ctx["mounted_on"] = self.mounted_on
         if self.kind == "camera":
             ctx["T_world_camera"] = self.T_world_device
             ctx["intrinsics"] = self.intrinsics

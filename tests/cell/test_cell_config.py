@@ -262,6 +262,15 @@ def test_unknown_driver_option():
     assert info.value.key == "devices.heater.options.node"
 
 
+def test_drivers_get_the_cell_context_they_ask_for():
+    cfg = parse(base())
+    robot = cfg.devices["grasp_robot_left"].context()
+    assert robot["role"] == "grasping" and robot["T_world_robot"].shape == (4, 4)
+    assert cfg.devices["gripper_left"].context()["mounted_on"] == "grasp_robot_left"
+    cam = cfg.devices["camera"].context()
+    assert set(cam) == {"T_world_camera", "intrinsics"}
+
+
 def test_built_can_device_gets_its_limits():
     doc = base()
     doc["devices"]["heater"]["limits"] = {"max_setpoint_c": 50}
