@@ -285,7 +285,9 @@ class Device(ABC):
                     f"driver {cls.__name__} has no option {key!r}; "
                     f"valid options: {', '.join(option_names) or '(none)'}",
                 )
-        kwargs = {k: v for k, v in context.items() if k in accepted or takes_any}
+        # Context reaches only parameters named for it: a driver forwarding **kwargs to its
+        # base class must not be handed, say, a robot's pose it cannot take.
+        kwargs = {k: v for k, v in context.items() if k in accepted}
         kwargs.update(options)
         missing = [
             n

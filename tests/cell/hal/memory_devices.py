@@ -11,7 +11,7 @@ import numpy as np
 from cell.hal.camera import CameraIntrinsics, DepthCamera
 from cell.hal.gripper import Gripper, GripState
 from cell.hal.heater import Heater
-from cell.hal.limits import RobotLimits, iiwa14_datasheet_limits
+from cell.hal.limits import GripperLimits, HeaterLimits, RobotLimits, iiwa14_datasheet_limits
 from cell.hal.robot import Robot, hermite
 from cell.hal.trajectory import ImpedanceCommand, JointState, JointTrajectory, Wrench
 
@@ -103,8 +103,8 @@ class MemoryCamera(DepthCamera):
 class MemoryGripper(Gripper):
     """Fingers that move instantly; ``object_present`` decides whether closing holds."""
 
-    def __init__(self, name: str, **kwargs: object) -> None:
-        super().__init__(name, **kwargs)  # type: ignore[arg-type]
+    def __init__(self, name: str, *, limits: GripperLimits | None = None) -> None:
+        super().__init__(name, limits=limits)
         self.fingers = GripState.OPEN
         self.object_present = False
         self.pulses: list[float] = []
@@ -133,8 +133,8 @@ class MemoryGripper(Gripper):
 class MemoryHeater(Heater):
     """A heater whose air is at the set-point the moment it is switched on."""
 
-    def __init__(self, name: str, **kwargs: object) -> None:
-        super().__init__(name, **kwargs)  # type: ignore[arg-type]
+    def __init__(self, name: str, *, limits: HeaterLimits | None = None) -> None:
+        super().__init__(name, limits=limits)
         self.ambient_c = 21.0
         self.setpoint = 21.0
         self.on = False

@@ -195,3 +195,13 @@ def test_fault_while_recovering_fails_recover():
     with pytest.raises(DeviceTimeout, match="gone again"):
         d.recover()
     assert d.state is State.ERROR and "gone again" in str(d.fault)
+
+
+class Forwarding(Probe):
+    def __init__(self, name: str, **kwargs) -> None:
+        super().__init__(name, **kwargs)
+
+
+def test_context_reaches_only_parameters_named_for_it():
+    d = Forwarding.from_options("p", {"rate_hz": 2.0}, T_world_robot="pose", fail="")
+    assert d.rate_hz == 2.0  # options pass through **kwargs; the unnamed pose did not
