@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import pytest
 
-from cell.hal import GripperLimits, GripState, LifecycleError, LimitViolation, State
+from cell.hal import GripperLimits, GripState, HalError, LifecycleError, LimitViolation, State
 
 
 class GripperContract:
@@ -65,6 +65,13 @@ class GripperContract:
         active.deactivate()
         assert active.state is State.INACTIVE
         assert active.grip_state() is GripState.HOLDING
+
+    def test_in_error_refuses_fingers_and_air(self, active):
+        active._enter_error(HalError("injected fault"))
+        with pytest.raises(LifecycleError, match="in error"):
+            active.open_fingers()
+        with pytest.raises(LifecycleError, match="in error"):
+            active.air_pulse(0.05)
 
     def test_close_is_idempotent(self, active):
         active.close()

@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-from cell.hal import LifecycleError, LimitViolation, State
+from cell.hal import HalError, LifecycleError, LimitViolation, State
 
 
 class HeaterContract:
@@ -59,6 +59,13 @@ class HeaterContract:
         while abs(active.temperature_c() - 45.0) > self.tolerance_c:
             assert time.monotonic() < deadline, f"stuck at {active.temperature_c()} C"
             time.sleep(0.01)
+
+    def test_in_error_refuses_heating(self, active):
+        active._enter_error(HalError("injected fault"))
+        with pytest.raises(LifecycleError, match="in error"):
+            active.enable()
+        with pytest.raises(LifecycleError, match="in error"):
+            active.set_setpoint(40.0)
 
     def test_deactivate_switches_the_output_off(self, active):
         active.set_setpoint(45.0)

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from cell.hal import (
+    HalError,
     ImpedanceCommand,
     JointTrajectory,
     LifecycleError,
@@ -91,6 +92,19 @@ class RobotContract:
             assert r.state is State.ACTIVE
             raise RuntimeError("boom")
         assert r.state is State.CLOSED
+
+    def test_in_error_refuses_motion_but_can_still_stop(self, active):
+        active._enter_error(HalError("injected fault"))
+        assert active.state is State.ERROR
+        q0 = self.q_unchecked(active)
+        with pytest.raises(LifecycleError, match="in error"):
+            active.execute(cosine_move(q0, np.full(7, 0.05), 0.5))
+        with pytest.raises(LifecycleError, match="recover"):
+            active.set_impedance(ImpedanceCommand(np.full(3, 2000.0), 20.0))
+        active.stop()
+
+    def q_unchecked(self, robot: Robot) -> np.ndarray:
+        return robot._joint_state().positions_rad.copy()
 
     def test_stop_is_allowed_when_active_and_inactive(self, active):
         active.stop()
