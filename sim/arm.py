@@ -1,0 +1,305 @@
+"""One emulated iiwa arm: joint position tracking and a torque-level Cartesian impedance law.
+
+Runs inside the world's physics loop (one ``control()`` per physics step); it never steps the
+simulation itself and knows nothing of the HAL (drivers translate commands into calls here).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as pb
+
+from plans.robot.model import Iiwa14
+from plans.robot.se3 import log3
+from sim.urdf import FINGER_LINKS, ROLLER_LINK, TCP_LINK, ToolSpec, arm_urdf
+
+N_JOINTS = 7
+#: KUKA LBR iiwa 14 R820 datasheet joint speeds, deg/s (the URDF's 10 rad/s is a placeholder).
+IIWA14_MAX_SPEED_DEG_S = np.array([85.0, 85.0, 100.0, 75.0, 130.0, 135.0, 135.0])
+IIWA14_MAX_TORQUE_NM = np.array([320.0, 320.0, 176.0, 176.0, 110.0, 40.0, 40.0])
+
+#: Apparent Cartesian mass the impedance damping is designed for, kg (roughly the iiwa's
+#: end-effector inertia in the drape poses); damping = 2 zeta sqrt(K m).
+APPARENT_MASS_KG = 4.0
+#: Rotational stiffness and damping that keep the tool's orientation, N m/rad and N m s/rad.
+#: The HAL's impedance command sets translational stiffness only.
+ROT_STIFFNESS_NM_RAD = 150.0
+ROT_DAMPING_NMS_RAD = 6.0
+#: Nullspace damping (and weak posture spring) keeping the redundant elbow from drifting.
+NULL_DAMPING_NMS_RAD = 2.0
+NULL_STIFFNESS_NM_RAD = 5.0
+
+
+@dataclass(frozen=True)
+class Impedance:
+    """Impedance parameters: stiffness along the tool axes, N/m, (3,); force along tool z, N."""
+
+    stiffness_n_m: np.ndarray
+    contact_force_n: float
+    damping_ratio: float = 0.8
+
+
+class Arm:
+    """An iiwa 14 with its tool in a PyBullet client.
+
+    Args:
+        client: PyBullet client id.
+        name: Name of the arm (its device name).
+        T_world_robot: Base pose in the world, 4x4.
+        tool: The tool it carries.
+        max_torque_nm: Motor torque bounds, N m, (7,).
+        q0_rad: Initial joint positions, rad, (7,).
+        max_speed_rad_s: Joint speed bounds of the emulated motors, rad/s, (7,).
+    """
+
+    def __init__(
+        self,
+        client: int,
+        name: str,
+        T_world_robot: np.ndarray,
+        tool: ToolSpec,
+        max_torque_nm: np.ndarray,
+        q0_rad: np.ndarray,
+        max_speed_rad_s: np.ndarray | None = None,
+    ) -> None:
+        self.client, self.name, self.tool = client, name, tool
+        self.T_world_robot = np.array(T_world_robot, dtype=float)
+        self.max_torque_nm = np.asarray(max_torque_nm, dtype=float)
+        quat = _quat(self.T_world_robot[:3, :3])
+        self.body = pb.loadURDF(
+            arm_urdf(tool),
+            self.T_world_robot[:3, 3].tolist(),
+            quat,
+            useFixedBase=True,
+            flags=pb.URDF_USE_INERTIA_FROM_FILE,
+            physicsClientId=client,
+        )
+        names = {
+            pb.getJointInfo(self.body, j, physicsClientId=client)[12].decode(): j
+            for j in range(pb.getNumJoints(self.body, physicsClientId=client))
+        }
+        self.tcp_link = names[TCP_LINK]
+        self.link_names = names
+        if tool.kind == "roller":
+            self.contact_links: tuple[int, ...] = (names[ROLLER_LINK],)
+            payload_tool = tool.roller
+            self.T_flange_tcp = tool.roller.T_flange_tcp
+        elif tool.kind == "gripper":
+            self.contact_links = tuple(names[n] for n in FINGER_LINKS)
+            payload_tool = tool.gripper
+            self.T_flange_tcp = tool.gripper.T_flange_tcp
+        else:
+            self.contact_links, payload_tool, self.T_flange_tcp = (), None, np.eye(4)
+        self.model = Iiwa14(payload=payload_tool.payload if payload_tool else None)
+        self.joints = list(range(N_JOINTS))
+        # Datasheet speeds bound the motors, not the URDF's 10 rad/s placeholder.
+        speeds = np.radians(IIWA14_MAX_SPEED_DEG_S) if max_speed_rad_s is None else max_speed_rad_s
+        for j in self.joints:
+            pb.changeDynamics(
+                self.body, j, maxJointVelocity=float(speeds[j]), physicsClientId=client
+            )
+        self.reset(q0_rad)
+        self._torque_cmd = np.zeros(N_JOINTS)
+        self._ref_q: np.ndarray | None = None
+        self._ref_qd: np.ndarray | None = None
+        self._ref_T: np.ndarray | None = None
+        self._ref_i = 0
+        self.impedance: Impedance | None = None
+        self._hold_T: np.ndarray | None = None
+        self.external_force_world = np.zeros(3)
+
+    # -- state ---------------------------------------------------------------------------
+
+    def reset(self, q_rad: np.ndarray) -> None:
+        """Teleport the joints to ``q_rad`` at rest and hold there (setup only)."""
+        q = np.asarray(q_rad, dtype=float)
+        for j in self.joints:
+            pb.resetJointState(self.body, j, float(q[j]), 0.0, physicsClientId=self.client)
+        self.impedance = None
+        self._ref_q = None
+        self._position_hold(q)
+
+    def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """Joint positions, rad, and velocities, rad/s, each (7,)."""
+        s = pb.getJointStates(self.body, self.joints, physicsClientId=self.client)
+        return np.array([x[0] for x in s]), np.array([x[1] for x in s])
+
+    def applied_torques(self) -> np.ndarray:
+        """Torques the joint motors applied in the last step, N m, (7,)."""
+        if self.impedance is not None:
+            return self._torque_cmd.copy()
+        s = pb.getJointStates(self.body, self.joints, physicsClientId=self.client)
+        return np.clip([x[3] for x in s], -self.max_torque_nm, self.max_torque_nm)
+
+    def T_world_tcp(self) -> np.ndarray:
+        """The TCP pose in the world, 4x4 (from the simulator's link state)."""
+        ls = pb.getLinkState(
+            self.body, self.tcp_link, computeForwardKinematics=True, physicsClientId=self.client
+        )
+        T = np.eye(4)
+        T[:3, :3] = np.array(pb.getMatrixFromQuaternion(ls[5])).reshape(3, 3)
+        T[:3, 3] = ls[4]
+        return T
+
+    def tcp_kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(T_world_tcp, J_world (6, 7))`` from the planner's model at ``q``."""
+        T_base_tcp, J = self.model.kinematics(q, self.T_flange_tcp)
+        R = self.T_world_robot[:3, :3]
+        Jw = np.vstack([R @ J[:3], R @ J[3:]])
+        return self.T_world_robot @ T_base_tcp, Jw
+
+    @property
+    def busy(self) -> bool:
+        """True while a trajectory is being followed."""
+        return self._ref_q is not None
+
+    # -- commands ------------------------------------------------------------------------
+
+    def follow(self, q_ref: np.ndarray, qd_ref: np.ndarray) -> None:
+        """Track per-step joint references (m, 7) from the next physics step on."""
+        self._ref_q, self._ref_qd, self._ref_i = q_ref, qd_ref, 0
+        if self.impedance is not None:
+            # In impedance mode the trajectory moves the spring's equilibrium pose.
+            T = self.model.fk_batch(q_ref, self.T_flange_tcp)
+            self._ref_T = self.T_world_robot @ T
+        else:
+            self._ref_T = None
+
+    def hold(self) -> None:
+        """Stop following and hold the present position (or pose, in impedance mode)."""
+        q, _ = self.joint_state()
+        self._ref_q = None
+        if self.impedance is not None:
+            self._hold_T = self.tcp_kinematics(q)[0]
+            self._hold_q = q
+        else:
+            self._position_hold(q)
+
+    def set_impedance(self, imp: Impedance | None) -> None:
+        """Enter torque-level impedance control around the present pose, or leave it."""
+        q, _ = self.joint_state()
+        self._ref_q = None
+        if imp is None:
+            self.impedance = None
+            self._position_hold(q)
+            return
+        if self.impedance is None:
+            # Torque control needs the default velocity motors switched off first, or they
+            # would fight the commanded torques.
+            pb.setJointMotorControlArray(
+                self.body, self.joints, pb.VELOCITY_CONTROL, forces=[0.0] * N_JOINTS,
+                physicsClientId=self.client,
+            )  # fmt: skip
+        self.impedance = imp
+        self._hold_T = self.tcp_kinematics(q)[0]
+        self._hold_q = q
+
+    def _position_hold(self, q: np.ndarray) -> None:
+        self._hold_q = np.asarray(q, dtype=float).copy()
+        self._send_position(self._hold_q, np.zeros(N_JOINTS))
+
+    def _send_position(self, q: np.ndarray, qd: np.ndarray) -> None:
+        pb.setJointMotorControlArray(
+            self.body,
+            self.joints,
+            pb.POSITION_CONTROL,
+            targetPositions=q.tolist(),
+            targetVelocities=qd.tolist(),
+            forces=self.max_torque_nm.tolist(),
+            positionGains=[0.3] * N_JOINTS,
+            velocityGains=[1.0] * N_JOINTS,
+            physicsClientId=self.client,
+        )
+
+    # -- the control law, once per physics step --------------------------------------------
+
+    def control(self) -> None:
+        """Send this step's motor commands."""
+        ref = self._ref_q
+        if self.impedance is None:
+            if ref is not None:
+                i = self._ref_i
+                self._send_position(ref[i], self._ref_qd[i])
+                self._advance()
+            return
+        if ref is not None:
+            i = self._ref_i
+            T_d, q_null = self._ref_T[i], ref[i]
+            self._advance()
+            if self._ref_q is None:
+                self._hold_T, self._hold_q = T_d, q_null
+        else:
+            T_d, q_null = self._hold_T, self._hold_q
+        self._impedance_torques(T_d, q_null)
+
+    def _advance(self) -> None:
+        self._ref_i += 1
+        if self._ref_i >= len(self._ref_q):
+            last = self._ref_q[-1]
+            self._ref_q = None
+            if self.impedance is None:
+                self._position_hold(last)
+
+    def _impedance_torques(self, T_d: np.ndarray, q_null: np.ndarray) -> None:
+        imp = self.impedance
+        q, qd = self.joint_state()
+        T, J = self.tcp_kinematics(q)
+        twist = J @ qd
+        R_d = T_d[:3, :3]
+        K = R_d @ np.diag(imp.stiffness_n_m) @ R_d.T
+        D = R_d @ np.diag(2.0 * imp.damping_ratio * np.sqrt(imp.stiffness_n_m * APPARENT_MASS_KG))
+        D = D @ R_d.T
+        force = K @ (T_d[:3, 3] - T[:3, 3]) - D @ twist[:3] + imp.contact_force_n * R_d[:, 2]
+        rot_err = log3(R_d @ T[:3, :3].T)
+        moment = ROT_STIFFNESS_NM_RAD * rot_err - ROT_DAMPING_NMS_RAD * twist[3:]
+        tau = J.T @ np.concatenate([force, moment])
+        # Nullspace of the task: I - J^T (J J^T)^-1 J, damping the elbow's self-motion.
+        JJt = J @ J.T + 1e-6 * np.eye(6)
+        null = np.eye(N_JOINTS) - J.T @ np.linalg.solve(JJt, J)
+        tau += null @ (NULL_STIFFNESS_NM_RAD * (q_null - q) - NULL_DAMPING_NMS_RAD * qd)
+        # Gravity and Coriolis of the arm and its tool, from the simulator's own model.
+        tau += np.asarray(
+            pb.calculateInverseDynamics(
+                self.body, q.tolist(), qd.tolist(), [0.0] * N_JOINTS, physicsClientId=self.client
+            )
+        )
+        tau = np.clip(tau, -self.max_torque_nm, self.max_torque_nm)
+        self._torque_cmd = tau
+        pb.setJointMotorControlArray(
+            self.body, self.joints, pb.TORQUE_CONTROL, forces=tau.tolist(),
+            physicsClientId=self.client,
+        )  # fmt: skip
+
+    # -- contact -------------------------------------------------------------------------
+
+    def tool_contacts(self, other_body: int) -> tuple[np.ndarray, np.ndarray, float]:
+        """Contact between the tool and ``other_body`` from the last physics step.
+
+        Returns:
+            ``(force_world (3,), torque_world (3,) about the TCP, normal_sum_n)``: the force the
+            body exerts on the tool (normal plus friction), its moment, and the summed normal
+            force magnitudes, N.
+        """
+        force, torque, normal = np.zeros(3), np.zeros(3), 0.0
+        p_tcp = None
+        for link in self.contact_links:
+            pts = pb.getContactPoints(
+                bodyA=self.body, bodyB=other_body, linkIndexA=link, physicsClientId=self.client
+            )
+            for c in pts:
+                f = c[9] * np.asarray(c[7]) + c[10] * np.asarray(c[11]) + c[12] * np.asarray(c[13])
+                normal += c[9]
+                force += f
+                if p_tcp is None:
+                    p_tcp = self.T_world_tcp()[:3, 3]
+                torque += np.cross(np.asarray(c[5]) - p_tcp, f)
+        return force, torque, float(normal)
+
+
+def _quat(R: np.ndarray) -> list[float]:
+    """Quaternion (x, y, z, w) of a rotation matrix."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(R).as_quat().tolist()

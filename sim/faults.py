@@ -1,0 +1,155 @@
+"""Fault injection for the emulated cell: what can go wrong, when, and for how long.
+
+Faults are plain values scheduled on the emulator clock or triggered at once; the world asks
+the injector which are in force and applies their effects. Random schedules take a seed.
+Nothing here touches PyBullet or the HAL directly.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class MoldMisplacement:
+    """The real mold sits off its nominal pose: ``T_world_mold = T_nominal @ offset``.
+
+    Attributes:
+        dx_m, dy_m, dz_m: Translation of the offset, m (mold frame).
+        dyaw_rad: Rotation of the offset about the mold's z axis, rad.
+    """
+
+    dx_m: float = 0.0
+    dy_m: float = 0.0
+    dz_m: float = 0.0
+    dyaw_rad: float = 0.0
+
+    def offset(self) -> np.ndarray:
+        """The offset transform, 4x4."""
+        c, s = math.cos(self.dyaw_rad), math.sin(self.dyaw_rad)
+        T = np.eye(4)
+        T[:2, :2] = [[c, -s], [s, c]]
+        T[:3, 3] = (self.dx_m, self.dy_m, self.dz_m)
+        return T
+
+
+@dataclass(frozen=True)
+class GraspSlip:
+    """The ply slips out of a gripper's fingers (its held nodes are released)."""
+
+    gripper: str
+
+
+@dataclass(frozen=True)
+class ForceSpike:
+    """An external force on an arm's tool, world frame, N, for ``duration_s``."""
+
+    arm: str
+    force_n: tuple[float, float, float] = (0.0, 0.0, 30.0)
+    duration_s: float = 0.05
+
+
+@dataclass(frozen=True)
+class CameraDropout:
+    """A camera's frames fail (``mode="fail"``) or come back empty (``"empty"``)."""
+
+    camera: str
+    duration_s: float = 1.0
+    mode: str = "empty"
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("fail", "empty"):
+            raise ValueError(f"camera dropout mode must be 'fail' or 'empty', got {self.mode!r}")
+
+
+@dataclass(frozen=True)
+class DeviceTimeout:
+    """A device stops answering for ``duration_s`` (``inf``: until the fault is cleared)."""
+
+    device: str
+    duration_s: float = math.inf
+
+
+Fault = MoldMisplacement | GraspSlip | ForceSpike | CameraDropout | DeviceTimeout
+
+
+@dataclass
+class _Entry:
+    fault: Fault
+    start_s: float
+    fired: bool = False
+
+
+def _duration(fault: Fault) -> float:
+    return float(getattr(fault, "duration_s", 0.0))
+
+
+@dataclass
+class FaultInjector:
+    """Faults scheduled on the emulator clock.
+
+    Instantaneous faults (misplacement, slip) fire once when their time comes; the others are
+    in force from their start for their duration.
+    """
+
+    entries: list[_Entry] = field(default_factory=list)
+    log: list[tuple[float, Fault]] = field(default_factory=list)
+
+    def schedule(self, fault: Fault, at_s: float) -> None:
+        """Inject ``fault`` at emulator time ``at_s``."""
+        self.entries.append(_Entry(fault, float(at_s)))
+
+    def clear(self, kind: type | None = None) -> None:
+        """Remove every fault (of ``kind``), in force or pending."""
+        self.entries = [e for e in self.entries if kind is not None and not isinstance(e.fault, kind)]
+
+    def due(self, t_s: float) -> list[Fault]:
+        """Instantaneous faults whose time has come and that have not fired yet (marks them)."""
+        out = []
+        for e in self.entries:
+            if not e.fired and e.start_s <= t_s and isinstance(e.fault, (MoldMisplacement, GraspSlip)):
+                e.fired = True
+                self.log.append((t_s, e.fault))
+                out.append(e.fault)
+        return out
+
+    def active(self, t_s: float, kind: type) -> list:
+        """Lasting faults of ``kind`` in force at ``t_s``."""
+        out = []
+        for e in self.entries:
+            if isinstance(e.fault, kind) and e.start_s <= t_s < e.start_s + _duration(e.fault):
+                if not e.fired:
+                    e.fired = True
+                    self.log.append((t_s, e.fault))
+                out.append(e.fault)
+        return out
+
+
+def random_schedule(
+    seed: int, horizon_s: float, arms: list[str], grippers: list[str], cameras: list[str],
+    devices: list[str], n: int = 4,
+) -> list[tuple[float, Fault]]:  # fmt: skip
+    """``n`` random faults over ``[0, horizon_s)``, reproducible from ``seed``."""
+    rng = np.random.default_rng(seed)
+    makers = []
+    if arms:
+        makers.append(lambda: ForceSpike(str(rng.choice(arms)),
+                                         (0.0, 0.0, float(rng.uniform(10, 40))),
+                                         float(rng.uniform(0.02, 0.2))))  # fmt: skip
+    if grippers:
+        makers.append(lambda: GraspSlip(str(rng.choice(grippers))))
+    if cameras:
+        makers.append(lambda: CameraDropout(str(rng.choice(cameras)), float(rng.uniform(0.2, 1)),
+                                            str(rng.choice(["fail", "empty"]))))  # fmt: skip
+    if devices:
+        makers.append(lambda: DeviceTimeout(str(rng.choice(devices)), float(rng.uniform(0.1, 1))))
+    makers.append(lambda: MoldMisplacement(*rng.normal(0, 0.003, 3).tolist(),
+                                           float(rng.normal(0, np.radians(1)))))  # fmt: skip
+    out = []
+    for _ in range(n):
+        t = float(rng.uniform(0, horizon_s))
+        out.append((t, makers[int(rng.integers(len(makers)))]()))
+    return sorted(out, key=lambda x: x[0])

@@ -1,0 +1,236 @@
+"""The ply in the emulated cell: the planner's particle model driven by what the tools do.
+
+Nodes under the pressed roller tack to the mold, gripped nodes follow the fingers, nodes stuck
+to opened fingers stay until the air jet releases them, and the rest settle quasi-statically
+with ``plans.drape.solver`` (warm-started). It is never part of PyBullet's rigid-body solver.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from plans.drape.particles import PlyModel
+from plans.drape.solver import ContactPenalty, DrapeSolver, SolveOptions
+from plans.material import Material
+
+
+@dataclass(frozen=True)
+class MaterialMismatch:
+    """How the emulated ply differs from the planned one (1.0 everywhere: no difference).
+
+    Attributes:
+        stiffness_scale: Factor on the link spring constant and the shear energy.
+        bending_scale: Factor on the bending energy.
+        tack_scale: Factor on the tack: the roller force needed to tack a node is divided by it.
+    """
+
+    stiffness_scale: float = 1.0
+    bending_scale: float = 1.0
+    tack_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{f.name} must be positive, got {v}")
+
+    def apply(self, material: Material) -> Material:
+        """The emulated material."""
+        return dataclasses.replace(
+            material,
+            spring_k_n_m=material.spring_k_n_m * self.stiffness_scale,
+            shear_energy_scale_j=material.shear_energy_scale_j * self.stiffness_scale,
+            bend_energy_scale_j=material.bend_energy_scale_j * self.bending_scale,
+        )
+
+
+@dataclass(frozen=True)
+class RollerState:
+    """What the ply needs to know about a roller: its axle pose, size and pressing force."""
+
+    T_world_axle: np.ndarray
+    radius_m: float
+    width_m: float
+    normal_force_n: float
+
+
+@dataclass
+class _Hold:
+    nodes: np.ndarray  # (k, 2) grid indices
+    offsets_tcp: np.ndarray  # (k, 3) positions in the TCP frame at the grasp
+
+
+class EmulatedPly:
+    """The ply's particles in the mold frame, updated at the world's ply rate.
+
+    Args:
+        draped_mold: The fully draped net in the mold frame, (rows, cols, 3), m.
+        link_m: Mesh link length, m.
+        material: The planned material.
+        mismatch: How the emulated material differs from it.
+        initially_tacked: Nodes already tacked at the start, (rows, cols) bool.
+        grasp_pairs: Node pairs a gripper can take, (g, 2, 2) grid indices; nearest nodes if None.
+        distance: The mold's distance field (mold frame) to keep free nodes off it, or None.
+        tack_force_n: Roller force above which nodes under it tack (before the tack scale), N.
+        tack_band_m: How far outside the roller's surface a node still counts as under it, m.
+        reach_m: Largest distance from the fingers' TCP to a node the fingers can take, m.
+        max_iter: Newton steps per update (warm-started, so a handful suffices).
+    """
+
+    def __init__(
+        self,
+        draped_mold: np.ndarray,
+        link_m: float,
+        material: Material | None = None,
+        mismatch: MaterialMismatch | None = None,
+        initially_tacked: np.ndarray | None = None,
+        grasp_pairs: np.ndarray | None = None,
+        distance: object | None = None,
+        tack_force_n: float = 5.0,
+        tack_band_m: float = 0.004,
+        reach_m: float = 0.025,
+        max_iter: int = 8,
+    ) -> None:
+        self.draped = np.array(draped_mold, dtype=float)
+        rows, cols, _ = self.draped.shape
+        self.mismatch = mismatch or MaterialMismatch()
+        self.material = self.mismatch.apply(material or Material())
+        self.model = PlyModel(rows, cols, link_m, self.material)
+        contact = ContactPenalty(distance) if distance is not None else None
+        self.solver = DrapeSolver(self.model, SolveOptions(max_iter=max_iter, contact=contact))
+        self.tack_force_n = float(tack_force_n) / self.mismatch.tack_scale
+        self.tack_band_m, self.reach_m = float(tack_band_m), float(reach_m)
+        self.grasp_pairs = None if grasp_pairs is None else np.asarray(grasp_pairs, dtype=int)
+        self.tacked = np.zeros((rows, cols), bool)
+        if initially_tacked is not None:
+            self.tacked |= np.asarray(initially_tacked, bool)
+        self.holds: dict[str, _Hold] = {}
+        self.stuck: dict[str, _Hold] = {}
+        self.last_result = None
+        self.positions = self.draped.copy()
+        self.updates = 0
+        self.positions = self._solve(None, {})
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """Grid shape (rows, cols)."""
+        return self.model.shape
+
+    # -- what the tools do ----------------------------------------------------------------
+
+    def tack_under(self, roller: RollerState, T_world_mold: np.ndarray) -> int:
+        """Tack the nodes under a roller pressing hard enough; return how many were added."""
+        if roller.normal_force_n < self.tack_force_n:
+            return 0
+        T_axle_mold = np.linalg.inv(roller.T_world_axle) @ T_world_mold
+        p = self.draped.reshape(-1, 3) @ T_axle_mold[:3, :3].T + T_axle_mold[:3, 3]
+        radial = np.hypot(p[:, 0], p[:, 2])
+        under = (np.abs(p[:, 1]) <= 0.5 * roller.width_m) & (
+            radial <= roller.radius_m + self.tack_band_m
+        )
+        under = under.reshape(self.shape) & ~self.tacked
+        for hold in list(self.holds.values()) + list(self.stuck.values()):
+            under[hold.nodes[:, 0], hold.nodes[:, 1]] = False
+        self.tacked |= under
+        return int(under.sum())
+
+    def grasp(self, name: str, T_world_tcp: np.ndarray, T_world_mold: np.ndarray) -> int:
+        """Take the grasp point nearest the closed fingers; return the number of nodes held."""
+        p_world = self.positions.reshape(-1, 3) @ T_world_mold[:3, :3].T + T_world_mold[:3, 3]
+        tcp = T_world_tcp[:3, 3]
+        d = np.linalg.norm(p_world - tcp, axis=1).reshape(self.shape)
+        free = ~self.tacked
+        if self.grasp_pairs is not None:
+            pairs = self.grasp_pairs
+            ok = free[pairs[:, :, 0], pairs[:, :, 1]].all(axis=1)
+            dist = d[pairs[:, :, 0], pairs[:, :, 1]].max(axis=1)
+            dist[~ok] = np.inf
+            best = int(np.argmin(dist))
+            if not np.isfinite(dist[best]) or dist[best] > self.reach_m:
+                return 0
+            nodes = pairs[best]
+        else:
+            flat = np.where(free, d, np.inf).reshape(-1)
+            order = np.argsort(flat)[:2]
+            order = order[flat[order] <= self.reach_m]
+            if order.size == 0:
+                return 0
+            nodes = np.column_stack(np.unravel_index(order, self.shape))
+        T_tcp_world = np.linalg.inv(T_world_tcp)
+        pw = p_world.reshape(*self.shape, 3)[nodes[:, 0], nodes[:, 1]]
+        offsets = pw @ T_tcp_world[:3, :3].T + T_tcp_world[:3, 3]
+        self.stuck.pop(name, None)
+        self.holds[name] = _Hold(nodes, offsets)
+        return len(nodes)
+
+    def open_fingers(self, name: str) -> None:
+        """Open the fingers: the tacky ply stays stuck to them until the air jet blows it off."""
+        hold = self.holds.pop(name, None)
+        if hold is not None:
+            self.stuck[name] = hold
+
+    def air_jet(self, name: str) -> int:
+        """Blow the nodes stuck to opened fingers off them; return how many were released."""
+        hold = self.stuck.pop(name, None)
+        return 0 if hold is None else len(hold.nodes)
+
+    def release(self, name: str) -> int:
+        """Drop whatever the fingers hold or carry (a grasp slip); return the node count."""
+        n = 0
+        for d in (self.holds, self.stuck):
+            hold = d.pop(name, None)
+            n += 0 if hold is None else len(hold.nodes)
+        return n
+
+    def held_nodes(self, name: str) -> np.ndarray:
+        """Grid indices (k, 2) of the nodes attached to gripper ``name`` (held or stuck)."""
+        hold = self.holds.get(name) or self.stuck.get(name)
+        return np.zeros((0, 2), int) if hold is None else hold.nodes.copy()
+
+    # -- settling -----------------------------------------------------------------------------
+
+    def update(self, T_world_mold: np.ndarray, tcp_poses: dict[str, np.ndarray]) -> None:
+        """Settle the free nodes for the present tacks and finger poses (world frame)."""
+        self.positions = self._solve(T_world_mold, tcp_poses)
+        self.updates += 1
+
+    def _solve(self, T_world_mold: np.ndarray | None, tcp_poses: dict[str, np.ndarray]):
+        fixed = self.tacked.copy()
+        targets = self.positions.copy()
+        targets[self.tacked] = self.draped[self.tacked]
+        if T_world_mold is not None:
+            T_mold_world = np.linalg.inv(T_world_mold)
+            for name, hold in list(self.holds.items()) + list(self.stuck.items()):
+                T = tcp_poses.get(name)
+                if T is None:
+                    continue
+                T_mold_tcp = T_mold_world @ T
+                p = hold.offsets_tcp @ T_mold_tcp[:3, :3].T + T_mold_tcp[:3, 3]
+                fixed[hold.nodes[:, 0], hold.nodes[:, 1]] = True
+                targets[hold.nodes[:, 0], hold.nodes[:, 1]] = p
+        if not fixed.any():
+            # Nothing holds the ply: it has no equilibrium; leave it where it is.
+            return self.positions
+        warm = self.last_result if self.last_result is not None else None
+        # The first solve starts cold and needs the full Newton budget.
+        res = self.solver.solve(fixed, targets, warm=warm, max_iter=None if warm else 60)
+        self.last_result = res
+        return np.array(res.positions)
+
+    # -- rendering ----------------------------------------------------------------------------
+
+    def positions_world(self, T_world_mold: np.ndarray) -> np.ndarray:
+        """Node positions in the world, (rows * cols, 3), m."""
+        return self.positions.reshape(-1, 3) @ T_world_mold[:3, :3].T + T_world_mold[:3, 3]
+
+    def faces(self) -> np.ndarray:
+        """Triangles of the ply surface, both windings (the renderer culls back faces)."""
+        rows, cols = self.shape
+        idx = np.arange(rows * cols).reshape(rows, cols)
+        a, b = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel()
+        c, d = idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+        tri = np.concatenate([np.column_stack([a, b, d]), np.column_stack([a, d, c])])
+        return np.concatenate([tri, tri[:, ::-1]])

@@ -1,0 +1,475 @@
+"""The emulated cell: one PyBullet DIRECT client holding table, mold, arms, tools, ply, heater
+and depth cameras, stepped by the program at a fixed physics rate (never in real-time mode).
+
+Devices are added by name and looked up by the drivers; the world owns the clock and applies
+faults. It imports ``plans`` for the mold, the ply and the robot model, never ``cell``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import pybullet as pb
+
+from plans.drape.result import DrapeResult, drape_job
+from plans.job import builtin_job
+from plans.mold import Mold
+from sim import faults as flt
+from sim.arm import IIWA14_MAX_SPEED_DEG_S, IIWA14_MAX_TORQUE_NM, Arm
+from sim.camera import DepthNoise, Pinhole, apply_noise
+from sim.heater import HeaterModel
+from sim.ply import EmulatedPly, MaterialMismatch, RollerState
+from sim.render import SceneRenderer
+from sim.urdf import ROLLER_LINK, ToolSpec, arm_urdf
+
+log = logging.getLogger(__name__)
+
+#: Half size of the table top, m; its top face is the world's z = 0 plane.
+TABLE_HALF_EXTENTS_M = (1.2, 1.2, 0.02)
+#: A folded arm pose clear of the mold, rad.
+Q_PARK = np.array([0.0, 0.35, 0.0, -1.7, 0.0, 1.1, 0.0])
+
+
+@dataclass(frozen=True)
+class WorldOptions:
+    """How the emulated cell is built.
+
+    Attributes:
+        mold: Built-in job (and mold) name whose ply is laid up.
+        T_world_mold: Nominal mold pose on the table, 4x4.
+        physics_hz: Physics and control rate, Hz.
+        ply_hz: Rate at which the ply settles, Hz.
+        mismatch: Emulated vs planned ply material.
+        ply: Whether to emulate the ply at all.
+        ply_contact: Keep free ply nodes off the mold (needs the mold's distance field).
+        noise: Depth camera error model.
+        heater_time_constant_s: Air temperature time constant, s.
+        seed: Seed of every random draw in the world (camera noise, random faults).
+    """
+
+    mold: str = "D"
+    T_world_mold: np.ndarray = field(default_factory=lambda: np.eye(4))
+    physics_hz: float = 1000.0
+    ply_hz: float = 25.0
+    mismatch: MaterialMismatch = MaterialMismatch()
+    ply: bool = True
+    ply_contact: bool = True
+    noise: DepthNoise = DepthNoise()
+    heater_time_constant_s: float = 1.5
+    seed: int = 0
+
+
+@dataclass
+class GripperModel:
+    """The logical state of a gripper's fingers and air jet."""
+
+    name: str
+    arm: str | None
+    closed: bool = False
+    holding: bool = False
+    air_pulses: int = 0
+
+
+@dataclass
+class CameraModel:
+    """A depth camera's pose, intrinsics and frame counter."""
+
+    name: str
+    T_world_camera: np.ndarray
+    intrinsics: Pinhole
+    index: int
+    frames: int = 0
+
+
+class CameraFailure(RuntimeError):
+    """A frame was lost (a camera-dropout fault in "fail" mode)."""
+
+
+class World:
+    """The emulated cell.
+
+    Args:
+        options: How to build it.
+        mold: The mold (else the built-in job's).
+        drape: The drape result of the job (else computed from the built-in job).
+    """
+
+    def __init__(
+        self,
+        options: WorldOptions | None = None,
+        mold: Mold | None = None,
+        drape: DrapeResult | None = None,
+    ) -> None:
+        self.options = opt = options or WorldOptions()
+        self.lock = threading.RLock()
+        self.dt_s = 1.0 / opt.physics_hz
+        self.steps = 0
+        self.faults = flt.FaultInjector()
+        self.client = pb.connect(pb.DIRECT)
+        c = self.client
+        pb.setGravity(0, 0, -9.81, physicsClientId=c)
+        pb.setTimeStep(self.dt_s, physicsClientId=c)
+        self.renderer = SceneRenderer()
+        T_table = np.eye(4)
+        T_table[2, 3] = -TABLE_HALF_EXTENTS_M[2]
+        box = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=TABLE_HALF_EXTENTS_M,
+                                      physicsClientId=c)  # fmt: skip
+        self.table = pb.createMultiBody(0, box, -1, T_table[:3, 3].tolist(), physicsClientId=c)
+        self.renderer.add_static_box("table", np.array(TABLE_HALF_EXTENTS_M), T_table)
+        if mold is None or drape is None:
+            job = builtin_job(opt.mold)
+            mold, drape = drape_job(job, mold)
+        self.mold, self.drape = mold, drape
+        self.T_world_mold_nominal = np.array(opt.T_world_mold, dtype=float)
+        self.T_world_mold = self.T_world_mold_nominal.copy()
+        verts, faces = mold.mesh_arrays()
+        col = pb.createCollisionShape(
+            pb.GEOM_MESH,
+            vertices=verts.tolist(),
+            indices=faces.reshape(-1).tolist(),
+            flags=pb.GEOM_FORCE_CONCAVE_TRIMESH,
+            physicsClientId=c,
+        )
+        self.mold_body = pb.createMultiBody(0, col, -1, *_pose(self.T_world_mold),
+                                            physicsClientId=c)  # fmt: skip
+        self.renderer.add_static_mesh("mold", verts, faces, self.T_world_mold)
+        self.arms: dict[str, Arm] = {}
+        self.grippers: dict[str, GripperModel] = {}
+        self.heaters: dict[str, HeaterModel] = {}
+        self.cameras: dict[str, CameraModel] = {}
+        self.ply: EmulatedPly | None = None
+        if opt.ply:
+            self.ply = self._make_ply()
+        self._ply_every = max(1, int(round(opt.physics_hz / opt.ply_hz)))
+        self._ply_key: bytes | None = None
+        self._controllers: list[Callable[[], None]] = []
+        self._clock: threading.Thread | None = None
+        self._clock_stop = threading.Event()
+        self.ply_time_s = 0.0
+        self.render_time_s = 0.0
+
+    def _make_ply(self) -> EmulatedPly:
+        d = self.drape
+        stage = np.asarray(d.expert.stage)
+        first = stage == stage.min()
+        pairs = np.array([gp.nodes for gp in d.expert.grasp_points], dtype=int)
+        dist = self.mold.distance_field() if self.options.ply_contact else None
+        job = builtin_job(self.options.mold)
+        return EmulatedPly(
+            d.drape.nodes,
+            job.ply.link_m,
+            job.material,
+            self.options.mismatch,
+            initially_tacked=first,
+            grasp_pairs=pairs if len(pairs) else None,
+            distance=dist,
+        )
+
+    # -- building ------------------------------------------------------------------------
+
+    def add_arm(
+        self,
+        name: str,
+        T_world_robot: np.ndarray,
+        tool: str = "none",
+        max_torque_nm: np.ndarray | None = None,
+        max_speed_rad_s: np.ndarray | None = None,
+        q0_rad: np.ndarray | None = None,
+    ) -> Arm:
+        """Place an iiwa carrying ``tool`` (``roller``, ``gripper`` or ``none``)."""
+        with self.lock:
+            if name in self.arms:
+                raise ValueError(f"the world already has an arm named {name!r}")
+            spec = ToolSpec(tool)
+            arm = Arm(
+                self.client,
+                name,
+                T_world_robot,
+                spec,
+                IIWA14_MAX_TORQUE_NM if max_torque_nm is None else max_torque_nm,
+                Q_PARK if q0_rad is None else q0_rad,
+                np.radians(IIWA14_MAX_SPEED_DEG_S) if max_speed_rad_s is None else max_speed_rad_s,
+            )
+            # The base stands on the table: that contact carries no information.
+            pb.setCollisionFilterPair(arm.body, self.table, -1, -1, 0, physicsClientId=self.client)
+            pb.setCollisionFilterPair(arm.body, self.table, 0, -1, 0, physicsClientId=self.client)
+            self.arms[name] = arm
+            self.renderer.add_arm(name, arm_urdf(spec), arm.T_world_robot)
+            return arm
+
+    def add_gripper(self, name: str, arm: str | None) -> GripperModel:
+        """Add a gripper's state; ``arm`` names the arm carrying its fingers (or None)."""
+        with self.lock:
+            g = GripperModel(name, arm)
+            self.grippers[name] = g
+            return g
+
+    def add_heater(self, name: str) -> HeaterModel:
+        """Add a heater nozzle."""
+        with self.lock:
+            h = HeaterModel(time_constant_s=self.options.heater_time_constant_s)
+            self.heaters[name] = h
+            return h
+
+    def add_camera(self, name: str, T_world_camera: np.ndarray, k: Pinhole) -> CameraModel:
+        """Add a depth camera with its optical-frame pose and intrinsics."""
+        with self.lock:
+            cam = CameraModel(name, np.array(T_world_camera, float), k, len(self.cameras))
+            self.cameras[name] = cam
+            return cam
+
+    def close(self) -> None:
+        """Stop the clock and disconnect (idempotent)."""
+        self.stop_clock()
+        with self.lock:
+            if self.client >= 0:
+                try:
+                    pb.disconnect(physicsClientId=self.client)
+                except pb.error:
+                    pass
+                self.client = -1
+            self.renderer.close()
+
+    def __enter__(self) -> World:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- time ----------------------------------------------------------------------------
+
+    @property
+    def time_s(self) -> float:
+        """Emulator time since the world was built, s."""
+        return self.steps * self.dt_s
+
+    def step(self, n: int = 1) -> None:
+        """Advance the physics by ``n`` steps, running controllers, faults and the ply."""
+        with self.lock:
+            c = self.client
+            arms = list(self.arms.values())
+            for _ in range(int(n)):
+                t = self.time_s
+                if self.faults.entries:
+                    self._apply_faults(t)
+                for arm in arms:
+                    arm.control()
+                for fn in self._controllers:
+                    fn()
+                pb.stepSimulation(physicsClientId=c)
+                self.steps += 1
+                if self.ply is not None and self.steps % self._ply_every == 0:
+                    self._update_ply()
+
+    def run(self, seconds: float) -> None:
+        """Advance by ``seconds`` of emulator time."""
+        self.step(int(round(seconds / self.dt_s)))
+
+    def run_until(self, done: Callable[[], bool], timeout_s: float, chunk: int = 10) -> bool:
+        """Step until ``done()`` or ``timeout_s`` of emulator time passed; return ``done()``."""
+        end = self.time_s + timeout_s
+        while not done():
+            if self.time_s >= end:
+                return False
+            self.step(chunk)
+        return True
+
+    def add_controller(self, fn: Callable[[], None]) -> None:
+        """Call ``fn()`` before every physics step (test probes, extra loads)."""
+        self._controllers.append(fn)
+
+    def start_clock(self, realtime_factor: float = 10.0) -> None:
+        """Step the world from a background thread at ``realtime_factor`` x wall time.
+
+        For devices polled without anyone commanding motion (a heater warming up); the
+        world's lock serialises it with the drivers' own stepping.
+        """
+        if self._clock is not None:
+            return
+        self._clock_stop.clear()
+        chunk_s = 0.01
+
+        def tick() -> None:
+            while not self._clock_stop.is_set():
+                t0 = time.perf_counter()
+                self.step(int(round(chunk_s / self.dt_s)))
+                spare = chunk_s / realtime_factor - (time.perf_counter() - t0)
+                if spare > 0:
+                    self._clock_stop.wait(spare)
+
+        self._clock = threading.Thread(target=tick, name="sim-clock", daemon=True)
+        self._clock.start()
+
+    def stop_clock(self) -> None:
+        """Stop the background clock (if running)."""
+        if self._clock is not None:
+            self._clock_stop.set()
+            self._clock.join()
+            self._clock = None
+
+    # -- faults ----------------------------------------------------------------------------
+
+    def inject(self, fault: flt.Fault, at_s: float | None = None) -> None:
+        """Inject ``fault`` now (or at emulator time ``at_s``)."""
+        with self.lock:
+            self.faults.schedule(fault, self.time_s if at_s is None else at_s)
+            if at_s is None:
+                self._apply_faults(self.time_s)
+
+    def _apply_faults(self, t: float) -> None:
+        for f in self.faults.due(t):
+            if isinstance(f, flt.MoldMisplacement):
+                self.set_mold_pose(self.T_world_mold_nominal @ f.offset())
+            elif isinstance(f, flt.GraspSlip) and self.ply is not None:
+                n = self.ply.release(f.gripper)
+                g = self.grippers.get(f.gripper)
+                if g is not None and g.closed:
+                    g.holding = False
+                log.info("fault: grasp slip on %s released %d nodes", f.gripper, n)
+        for f in self.faults.active(t, flt.ForceSpike):
+            arm = self.arms.get(f.arm)
+            if arm is not None:
+                pos = arm.T_world_tcp()[:3, 3]
+                pb.applyExternalForce(
+                    arm.body, arm.tcp_link, list(f.force_n), pos.tolist(), pb.WORLD_FRAME,
+                    physicsClientId=self.client,
+                )  # fmt: skip
+
+    def external_tool_force(self, arm: str) -> np.ndarray:
+        """Force the force-spike faults apply to an arm's tool right now, world frame, N."""
+        with self.lock:
+            f = np.zeros(3)
+            for spike in self.faults.active(self.time_s, flt.ForceSpike):
+                if spike.arm == arm:
+                    f += spike.force_n
+            return f
+
+    def timed_out(self, device: str) -> bool:
+        """True while a device-timeout fault silences ``device``."""
+        with self.lock:
+            return bool(
+                [f for f in self.faults.active(self.time_s, flt.DeviceTimeout) if f.device == device]
+            )
+
+    def set_mold_pose(self, T_world_mold: np.ndarray) -> None:
+        """Move the emulated mold (and the ply conformed to it)."""
+        with self.lock:
+            self.T_world_mold = np.array(T_world_mold, dtype=float)
+            pb.resetBasePositionAndOrientation(self.mold_body, *_pose(self.T_world_mold),
+                                               physicsClientId=self.client)  # fmt: skip
+            self.renderer.move_static("mold", self.T_world_mold)
+
+    # -- tools and the ply -----------------------------------------------------------------
+
+    def roller_state(self, arm: Arm) -> RollerState:
+        """The roller's axle pose, size and the normal force the mold exerts on it."""
+        ls = pb.getLinkState(arm.body, arm.link_names[ROLLER_LINK], computeForwardKinematics=True,
+                             physicsClientId=self.client)  # fmt: skip
+        T = np.eye(4)
+        T[:3, :3] = np.array(pb.getMatrixFromQuaternion(ls[5])).reshape(3, 3)
+        T[:3, 3] = ls[4]
+        _, _, normal = arm.tool_contacts(self.mold_body)
+        r = arm.tool.roller
+        return RollerState(T, r.radius_m, r.width_m, normal)
+
+    def roller_force_n(self, arm_name: str) -> float:
+        """Summed normal force between an arm's tool and the mold in the last step, N."""
+        with self.lock:
+            return self.arms[arm_name].tool_contacts(self.mold_body)[2]
+
+    def _tcp_poses(self) -> dict[str, np.ndarray]:
+        poses = {}
+        for g in self.grippers.values():
+            if g.arm in self.arms:
+                poses[g.name] = self.arms[g.arm].T_world_tcp()
+        return poses
+
+    def _update_ply(self) -> None:
+        ply = self.ply
+        t0 = time.perf_counter()
+        for arm in self.arms.values():
+            if arm.tool.kind == "roller":
+                ply.tack_under(self.roller_state(arm), self.T_world_mold)
+        poses = self._tcp_poses()
+        attached = {n: p for n, p in poses.items() if n in ply.holds or n in ply.stuck}
+        # A quasi-static ply whose boundary conditions did not change is still in equilibrium.
+        key = ply.tacked.tobytes() + b"".join(
+            np.round(attached[n], 6).tobytes() + n.encode() for n in sorted(attached)
+        ) + self.T_world_mold.tobytes()
+        if key != self._ply_key:
+            ply.update(self.T_world_mold, attached)
+            self._ply_key = key
+        self.ply_time_s += time.perf_counter() - t0
+
+    def grasp(self, gripper: str) -> int:
+        """Close a gripper's fingers on the ply; return the number of nodes taken."""
+        with self.lock:
+            g = self.grippers[gripper]
+            g.closed = True
+            n = 0
+            if self.ply is not None and g.arm in self.arms:
+                n = self.ply.grasp(gripper, self.arms[g.arm].T_world_tcp(), self.T_world_mold)
+            g.holding = n > 0
+            return n
+
+    def open_gripper(self, gripper: str) -> None:
+        """Open a gripper's fingers (the tacky ply stays on them until the air jet)."""
+        with self.lock:
+            g = self.grippers[gripper]
+            g.closed = g.holding = False
+            if self.ply is not None:
+                self.ply.open_fingers(gripper)
+
+    def air_pulse(self, gripper: str, duration_s: float) -> int:
+        """Blow the air jet for ``duration_s`` of emulator time; return nodes released."""
+        with self.lock:
+            g = self.grippers[gripper]
+            g.air_pulses += 1
+            n = self.ply.air_jet(gripper) if self.ply is not None else 0
+            self.run(duration_s)
+            return n
+
+    # -- cameras ----------------------------------------------------------------------------
+
+    def capture(self, camera: str) -> tuple[np.ndarray, float]:
+        """Render one noisy depth frame: ``(depth_m float32 (H, W), stamp_s)``.
+
+        Raises:
+            CameraFailure: A dropout fault in "fail" mode is in force.
+        """
+        with self.lock:
+            cam = self.cameras[camera]
+            t = self.time_s
+            cam.frames += 1
+            drop = [f for f in self.faults.active(t, flt.CameraDropout) if f.camera == camera]
+            k = cam.intrinsics
+            if drop and drop[0].mode == "fail":
+                raise CameraFailure(f"camera {camera!r}: frame lost (dropout fault)")
+            if drop:
+                return np.zeros((k.height, k.width), np.float32), t
+            t0 = time.perf_counter()
+            for name, arm in self.arms.items():
+                self.renderer.sync_arm(name, arm.joint_state()[0])
+            if self.ply is not None:
+                self.renderer.sync_ply(self.ply.positions_world(self.T_world_mold), self.ply.faces())
+            depth = self.renderer.depth(k, cam.T_world_camera)
+            rng = np.random.default_rng([self.options.seed, cam.index, cam.frames])
+            out = apply_noise(depth, self.options.noise, rng)
+            self.render_time_s += time.perf_counter() - t0
+            return out, t
+
+    def with_options(self, **changes: object) -> WorldOptions:
+        """A copy of the options with ``changes`` (for building a similar world)."""
+        return dataclasses.replace(self.options, **changes)
+
+
+def _pose(T: np.ndarray) -> tuple[list[float], list[float]]:
+    from scipy.spatial.transform import Rotation
+
+    return T[:3, 3].tolist(), Rotation.from_matrix(T[:3, :3]).as_quat().tolist()
