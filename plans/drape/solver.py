@@ -17,6 +17,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 
+from plans.drape._blas import single_threaded_blas
 from plans.drape.particles import DistanceQuery, EnergyBreakdown, PlyModel, _Terms
 from plans.errors import JobError
 
@@ -106,6 +107,38 @@ class SolveResult:
     start: str
     message: str = ""
     n_free: int = field(default=0)
+
+
+class FreeObjective:
+    """Energy and analytic gradient over the free DOFs of one boundary condition.
+
+    ``x0`` is the cold-start guess, shape ``(3 nf,)``; ``fun(y)`` returns ``(energy_j,
+    gradient (3 nf,))`` (the energy of the terms that involve a free particle, which differs
+    from Eq. 2 by a constant); ``positions(y)`` gives the full state ``(rows, cols, 3)``.
+    """
+
+    def __init__(self, solver: DrapeSolver, plan: _MaskPlan, x: np.ndarray) -> None:
+        self._solver, self._plan, self._x = solver, plan, x.copy()
+        self.x0 = x[plan.free_idx].ravel().copy()
+
+    def _full(self, y: np.ndarray) -> np.ndarray:
+        x = self._x.copy()
+        x[self._plan.free_idx] = np.asarray(y, float).reshape(-1, 3)
+        return x
+
+    def fun(self, y: np.ndarray) -> tuple[float, np.ndarray]:
+        """Energy (J) and gradient (N) at free DOFs ``y`` of shape ``(3 nf,)``."""
+        parts, g, _ = self._solver.model._evaluate(self._full(y), self._plan.terms, order=1)
+        return float(sum(parts)), g[self._plan.free_dofs]
+
+    def energy(self, y: np.ndarray) -> float:
+        """Energy (J) only, at free DOFs ``y``."""
+        parts, _, _ = self._solver.model._evaluate(self._full(y), self._plan.terms, order=0)
+        return float(sum(parts))
+
+    def positions(self, y: np.ndarray) -> np.ndarray:
+        """Full positions ``(rows, cols, 3)`` for free DOFs ``y``."""
+        return self._full(y).reshape(*self._solver.model.shape, 3)
 
 
 class _BandedFactor:
@@ -416,21 +449,35 @@ class DrapeSolver:
             e += self._contact(plan, x, 0)[0]
         return e
 
+    def _evaluate1(self, plan: _MaskPlan, x: np.ndarray) -> tuple[float, np.ndarray]:
+        """Energy and free gradient ``(3 nf,)`` only (for a convergence check)."""
+        parts, g, _ = self.model._evaluate(x, plan.terms, order=1)
+        e = sum(parts)
+        gf = g[plan.free_dofs]
+        if self.options.contact is not None:
+            ec, gc, _ = self._contact(plan, x, 1)
+            e, gf = e + ec, gf + gc
+        return e, gf
+
     def _evaluate2(self, plan: _MaskPlan, x: np.ndarray):
-        """Energy, free gradient ``(3 nf,)``, exact Hessian CSR data and its spring clamp."""
+        """Energy, free gradient ``(3 nf,)``, exact Hessian CSR data, spring-clamp blocks."""
         parts, g, blocks = self.model._evaluate(x, plan.terms, order=3)
         e = sum(parts)
         gf = g[plan.free_dofs]
         vals = np.concatenate([b.ravel() for b in blocks[:3]])
         data = np.bincount(plan.pos, weights=vals, minlength=plan.nnz + 1)[: plan.nnz]
-        fix = blocks[3].ravel()
-        clamp = np.bincount(plan.pos[: fix.size], weights=fix, minlength=plan.nnz + 1)[: plan.nnz]
         if self.options.contact is not None:
             ec, gc, hc = self._contact(plan, x, 2)
             e += ec
             gf = gf + gc
             np.add.at(data, plan.diag_block_pos, hc.ravel())
-        return e, gf, data, clamp
+        return e, gf, data, blocks[3]
+
+    def _clamped(self, plan: _MaskPlan, data: np.ndarray, fix: np.ndarray) -> np.ndarray:
+        """Hessian data with the compressed springs' negative transverse stiffness removed."""
+        fix = fix.ravel()
+        extra = np.bincount(plan.pos[: fix.size], weights=fix, minlength=plan.nnz + 1)
+        return data + extra[: plan.nnz]
 
     def _csr(self, plan: _MaskPlan, data: np.ndarray) -> sp.csc_matrix:
         ndof = 3 * plan.nf
@@ -448,7 +495,7 @@ class DrapeSolver:
             if fac is not None:
                 return fac.solve(-g), fac
             state["exact"] = False
-        base = data + clamp
+        base = self._clamped(plan, data, clamp)
         fac = plan.factor(base)
         if fac is not None:
             return fac.solve(-g), fac
@@ -461,6 +508,21 @@ class DrapeSolver:
                 return fac.solve(-g), fac
             tau *= 8.0
         return -g / scale, None
+
+    def objective(self, fixed: np.ndarray, targets: np.ndarray) -> FreeObjective:
+        """Eq. 2 as a function of the free DOFs only, for other optimisers and benchmarks.
+
+        Args:
+            fixed: Mask of fixed particles, shape ``(rows, cols)``.
+            targets: Positions with the fixed particles' prescribed values, ``(rows, cols, 3)``.
+
+        Returns:
+            The objective, starting at the cold-start guess.
+        """
+        fixed_f, targets_f = self._check(fixed, targets)
+        plan = self._plan(fixed_f)
+        x = self._cold(plan, targets_f)
+        return FreeObjective(self, plan, x)
 
     # -- the solve ------------------------------------------------------------------------------
 
@@ -490,6 +552,10 @@ class DrapeSolver:
         Raises:
             JobError: On inconsistent shapes, no fixed particle or non-finite input.
         """
+        with single_threaded_blas():
+            return self._solve(fixed, targets, warm, max_iter)
+
+    def _solve(self, fixed, targets, warm, max_iter) -> SolveResult:
         t0 = time.perf_counter()
         fixed_f, targets_f = self._check(fixed, targets)
         plan = self._plan(fixed_f)
@@ -545,8 +611,16 @@ class DrapeSolver:
                     )
                     break
                 # A full step means the quadratic model is good: try the exact Hessian next.
-                state["exact"] = alpha == 1.0 and step_len <= max_step
+                full = alpha == 1.0 and step_len <= max_step
+                likely_done = full and state["exact"] and gnorm < 1e3 * gtol
+                state["exact"] = full
                 x = x_trial
+                if likely_done:
+                    # Near quadratic convergence the next gradient is usually within tolerance:
+                    # check it before paying for a Hessian.
+                    e, g = self._evaluate1(plan, x)
+                    if float(np.abs(g).max()) <= gtol:
+                        continue
                 e, g, data, clamp = self._evaluate2(plan, x)
             plan.last = (x.copy(), g.copy(), lu) if converged and lu is not None else None
         pos = x.reshape(*self.model.shape, 3)
