@@ -9,9 +9,13 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 import time
 from dataclasses import asdict, dataclass
 from typing import Any
+
+from rich.console import Console
+from rich.table import Table
 
 from cell.config import ConfigError, DriverUnavailable, build_device, load_config
 from cell.hal.device import Device
@@ -47,8 +51,12 @@ def check_device(device: Device) -> str:
     return f"{summary} ({time.monotonic() - start:.2f} s)"
 
 
-def check_cell(path: str) -> list[DeviceReport]:
+def check_cell(path: str, *, progress: bool = False) -> list[DeviceReport]:
     """Check every device of the configuration at ``path``.
+
+    Args:
+        path: The cell configuration file.
+        progress: Show which device is being checked on stderr (connecting can take seconds).
 
     Raises:
         ConfigError: The configuration is invalid (before any device is contacted).
@@ -67,12 +75,18 @@ def check_cell(path: str) -> list[DeviceReport]:
                 device.close()
         raise
     reports = []
+    console = Console(stderr=True)
     for spec, device, why in built:
         if device is None:
             reports.append(DeviceReport(spec.name, spec.kind, spec.driver, False, why))
             continue
         try:
-            detail, ok = check_device(device), True
+            if progress:
+                with console.status(f"checking {spec.name} ({spec.driver})"):
+                    detail = check_device(device)
+            else:
+                detail = check_device(device)
+            ok = True
         except HalError as exc:
             detail, ok = f"{type(exc).__name__}: {exc}", False
         except Exception as exc:  # a driver bug must not hide the other devices' results
@@ -83,9 +97,6 @@ def check_cell(path: str) -> list[DeviceReport]:
 
 
 def _print_table(path: str, reports: list[DeviceReport]) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
     table = Table(title=f"cell check: {path}")
     for col in ("device", "kind", "driver", "ok", "detail"):
         table.add_column(col, overflow="fold")
@@ -97,7 +108,7 @@ def _print_table(path: str, reports: list[DeviceReport]) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Handle ``layup cell check``."""
-    reports = check_cell(args.config)
+    reports = check_cell(args.config, progress=not args.json and sys.stderr.isatty())
     if args.json:
         print(json.dumps({"devices": [asdict(r) for r in reports]}, indent=2))
     else:

@@ -67,6 +67,10 @@ class NodeOptions:
             raise DriverOptionError(
                 "bitrate", f"bitrate must be a positive integer, got {self.bitrate!r}"
             )
+        if not isinstance(self.simulate, bool):
+            raise DriverOptionError(
+                "simulate", f"simulate must be true or false, got {self.simulate!r}"
+            )
         if self.simulate and self.interface != "virtual":
             raise DriverOptionError(
                 "simulate",

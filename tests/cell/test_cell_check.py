@@ -35,6 +35,17 @@ def sim_can() -> dict:
 
 
 @pytest.fixture
+def without_pybullet(monkeypatch):
+    """Hide the PyBullet drivers, as on a machine where they are not installed."""
+    real = registry._entry_points
+    monkeypatch.setattr(
+        registry,
+        "_entry_points",
+        lambda: {n: ep for n, ep in real().items() if not n.startswith("pybullet.")},
+    )
+
+
+@pytest.fixture
 def memory_pybullet(monkeypatch):
     """Stand the in-memory devices in for the PyBullet drivers, through the real registry."""
     real = registry._entry_points
@@ -50,7 +61,7 @@ def memory_pybullet(monkeypatch):
     monkeypatch.setattr(registry, "_entry_points", eps)
 
 
-def test_sim_can_checks_the_can_devices_against_their_simulators(capsys):
+def test_sim_can_checks_the_can_devices_against_their_simulators(capsys, without_pybullet):
     code, out, err = run(capsys, CONFIGS / "sim-can.yaml", "--json")
     rows = {r["name"]: r for r in json.loads(out)["devices"]}
     assert set(rows) == {"drape_robot", "grasp_robot_left", "grasp_robot_right", "gripper_left",
@@ -73,6 +84,16 @@ def test_whole_cell_passes_when_every_driver_is_there(capsys, memory_pybullet):
     assert all(r["ok"] for r in rows), rows
     code, out, _ = run(capsys, CONFIGS / "sim.yaml")
     assert code == 0 and "drape_robot" in out and "FAIL" not in out
+
+
+@pytest.mark.parametrize("name", ["sim.yaml", "sim-can.yaml"])
+def test_shipped_sim_configs_pass_with_the_installed_pybullet_drivers(capsys, name):
+    if "pybullet.robot" not in registry.available():
+        pytest.skip("the PyBullet drivers are not installed")
+    code, out, err = run(capsys, CONFIGS / name, "--json")
+    rows = json.loads(out)["devices"]
+    assert code == 0, err
+    assert len(rows) == 7 and all(r["ok"] for r in rows), rows
 
 
 def test_a_silent_device_fails_its_row_and_the_others_are_still_checked(

@@ -18,7 +18,7 @@ from cell.config import (
     load_config,
     parse_config,
 )
-from cell.hal import HeaterLimits, RobotLimits
+from cell.hal import HeaterLimits, RobotLimits, registry
 from plans.errors import LayupError
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
@@ -41,6 +41,17 @@ def fails(doc: dict, key: str, *fragments: str) -> ConfigError:
         assert f in str(info.value)
     assert "\n" not in str(info.value)
     return info.value
+
+
+@pytest.fixture
+def without_pybullet(monkeypatch):
+    """Hide the PyBullet drivers, as on a machine where they are not installed."""
+    real = registry._entry_points
+    monkeypatch.setattr(
+        registry,
+        "_entry_points",
+        lambda: {n: ep for n, ep in real().items() if not n.startswith("pybullet.")},
+    )
 
 
 @pytest.mark.parametrize("name", ["sim.yaml", "sim-can.yaml", "cell.example.yaml"])
@@ -228,7 +239,7 @@ def test_unknown_driver_is_refused_when_built_not_when_parsed():
     assert not isinstance(info.value, DriverUnavailable)
 
 
-def test_driver_of_a_project_family_not_installed():
+def test_driver_of_a_project_family_not_installed(without_pybullet):
     cfg = parse(base())
     with pytest.raises(DriverUnavailable, match="not installed") as info:
         build_device(cfg.devices["camera"])
@@ -279,7 +290,7 @@ def test_built_can_device_gets_its_limits():
     heater.close()
 
 
-def test_build_cell_closes_what_it_built_when_one_device_fails(monkeypatch):
+def test_build_cell_closes_what_it_built_when_one_device_fails(monkeypatch, without_pybullet):
     import cell.config as cc
     from cell.hal import State
 
