@@ -1,7 +1,8 @@
 """The Heater contract: every Heater implementation must pass these tests.
 
 Subclass ``HeaterContract`` and provide ``make_heater`` (a factory returning an unconfigured
-Heater whose air settles within ``settle_time_s``).
+Heater whose air settles within ``settle_time_s``). A device on an emulator's clock overrides
+``let_time_pass`` to step its world instead of sleeping.
 """
 
 from __future__ import annotations
@@ -16,6 +17,12 @@ from cell.hal import HalError, LifecycleError, LimitViolation, State
 class HeaterContract:
     settle_time_s = 0.0
     tolerance_c = 0.05
+    time_step_s = 0.01
+
+    @pytest.fixture
+    def let_time_pass(self):
+        """``let_time_pass(dt)`` advances the device's clock by ``dt`` s (real time here)."""
+        return time.sleep
 
     @pytest.fixture
     def heater(self, make_heater):
@@ -50,15 +57,17 @@ class HeaterContract:
             active.set_setpoint(setpoint_c)
         assert active.setpoint_c() == pytest.approx(before)
 
-    def test_reaches_its_setpoint(self, active):
+    def test_reaches_its_setpoint(self, active, let_time_pass):
+        start, waited = active.temperature_c(), 0.0
         active.set_setpoint(45.0)
         active.enable()
         assert active.is_enabled()
         assert active.setpoint_c() == pytest.approx(45.0)
-        deadline = time.monotonic() + self.settle_time_s + 5.0
         while abs(active.temperature_c() - 45.0) > self.tolerance_c:
-            assert time.monotonic() < deadline, f"stuck at {active.temperature_c()} C"
-            time.sleep(0.01)
+            assert waited < self.settle_time_s + 5.0, f"stuck at {active.temperature_c()} C"
+            let_time_pass(self.time_step_s)
+            waited += self.time_step_s
+        assert start < 40.0  # it really heated, from ambient
 
     def test_in_error_refuses_heating(self, active):
         active._enter_error(HalError("injected fault"))
