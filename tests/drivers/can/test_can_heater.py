@@ -13,6 +13,7 @@ from heater_contract import HeaterContract
 from cell.hal import (
     BusError,
     CommandRejected,
+    DeviceFault,
     DeviceTimeout,
     HalError,
     HeaterLimits,
@@ -282,3 +283,23 @@ def test_recover_clears_a_lost_host_despite_fault_heartbeats_during_the_handshak
     heater.activate()  # the link is alive: no fault was swallowed during the handshake
     heater.set_setpoint(30.0)
     assert sim.setpoint_c == pytest.approx(30.0)
+
+
+def test_over_temperature_trips_the_device_and_faults_the_driver(heater, sim):
+    sim.over_temperature_c = 30.0
+    faults = FaultRecorder()
+    heater.add_fault_listener(faults)
+    heater.set_setpoint(45.0)
+    heater.enable()
+    assert faults.event.wait(2.0)
+    assert isinstance(faults.errors[0], DeviceFault) and "OVER_TEMPERATURE" in str(faults.errors[0])
+    assert not sim.enabled  # the device switched itself off
+    assert heater.state is State.ERROR
+
+
+def test_a_device_fault_present_at_connection_refuses_configure(make_heater, sim):
+    sim.raise_fault(p.FaultFlag.SENSOR)
+    h = make_heater()
+    with pytest.raises(DeviceFault, match="SENSOR"):
+        h.configure()
+    assert h.state is State.UNCONFIGURED
