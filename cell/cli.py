@@ -22,6 +22,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "cell.commands.demo",
     "cell.commands.bench",
     "cell.commands.cell_check",
+    "cell.commands.sim",
 )
 
 log = logging.getLogger("layup")

@@ -100,6 +100,11 @@ class Arm:
             pb.changeDynamics(
                 self.body, j, maxJointVelocity=float(speeds[j]), physicsClientId=client
             )
+        if tool.kind == "roller":
+            # The roller spins freely on its axle, so the mold resists it only by rolling
+            # friction; the fixed contact spheres stand in for it with almost no sliding friction.
+            pb.changeDynamics(self.body, self.contact_links[0], lateralFriction=0.02,
+                              physicsClientId=client)  # fmt: skip
         self.reset(q0_rad)
         self._torque_cmd = np.zeros(N_JOINTS)
         self._ref_q: np.ndarray | None = None

@@ -87,10 +87,18 @@ def _tool_xml(tool: ToolSpec) -> str:
             f'<origin xyz="0 0 0" rpy="1.5707963 0 0"/>'
             f'<geometry><cylinder radius="{r.radius_m:g}" length="{r.width_m:g}"/></geometry>'
         )
+        # Contact through a row of spheres on the axle: sphere-triangle contact is exact and
+        # smooth, where a cylinder's margin and GJK contact on a faceted mold jitter by newtons.
+        half = 0.5 * r.width_m - 0.005
+        balls = "".join(
+            f'<collision><origin xyz="0 {y:g} 0" rpy="0 0 0"/>'
+            f'<geometry><sphere radius="{r.radius_m:g}"/></geometry></collision>'
+            for y in (-half, 0.0, half)
+        )
         parts.append(
             f'<link name="{ROLLER_LINK}">{_inertial(0.2 * r.mass_kg)}'
             f'<visual>{cyl}<material name="roller"><color rgba="0.2 0.2 0.2 1"/></material>'
-            f"</visual><collision>{cyl}</collision></link>"
+            f"</visual>{balls}</link>"
         )
         parts.append(_fixed("roller_joint", FLANGE_LINK, ROLLER_LINK, f"0 0 {r.axle_offset_m:g}"))
         tcp_z = r.axle_offset_m + r.radius_m

@@ -19,7 +19,7 @@ import pybullet as pb
 
 from plans.drape.result import DrapeResult, drape_job
 from plans.job import builtin_job
-from plans.mold import Mold
+from plans.mold import Mold, heightfield_solid_mesh
 from sim import faults as flt
 from sim.arm import IIWA14_MAX_SPEED_DEG_S, IIWA14_MAX_TORQUE_NM, Arm
 from sim.camera import DepthNoise, Pinhole, apply_noise
@@ -50,6 +50,7 @@ class WorldOptions:
         ply_contact: Keep free ply nodes off the mold (needs the mold's distance field).
         noise: Depth camera error model.
         heater_time_constant_s: Air temperature time constant, s.
+        contact_mesh_step_m: Grid step of the mold's collision mesh, m.
         seed: Seed of every random draw in the world (camera noise, random faults).
     """
 
@@ -62,6 +63,7 @@ class WorldOptions:
     ply_contact: bool = True
     noise: DepthNoise = DepthNoise()
     heater_time_constant_s: float = 1.5
+    contact_mesh_step_m: float = 0.01
     seed: int = 0
 
 
@@ -129,10 +131,14 @@ class World:
         self.T_world_mold_nominal = np.array(opt.T_world_mold, dtype=float)
         self.T_world_mold = self.T_world_mold_nominal.copy()
         verts, faces = mold.mesh_arrays()
+        # The contact mesh is coarser than the rendered one: a roller on a 2.5 mm mesh overlaps
+        # hundreds of triangles and the contact search then dominates the step; at 1 cm the
+        # chord error on a 0.1 m radius is 0.1 mm.
+        cverts, cfaces = heightfield_solid_mesh(mold, opt.contact_mesh_step_m)
         col = pb.createCollisionShape(
             pb.GEOM_MESH,
-            vertices=verts.tolist(),
-            indices=faces.reshape(-1).tolist(),
+            vertices=cverts.tolist(),
+            indices=cfaces.reshape(-1).tolist(),
             flags=pb.GEOM_FORCE_CONCAVE_TRIMESH,
             physicsClientId=c,
         )

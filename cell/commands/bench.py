@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 
-BENCH_MODULES: tuple[str, ...] = ("cell.bench.ik", "cell.bench.drape")
+BENCH_MODULES: tuple[str, ...] = ("cell.bench.ik", "cell.bench.drape", "cell.bench.sim")
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -1,0 +1,315 @@
+"""``layup sim``: a scripted smoke scenario on the emulated cell, driven through the HAL fakes.
+
+The draping robot rolls a drape path of the mold at 20 N under impedance control, a gripper
+grasps a ply corner, lifts it and lets go with the air jet, the heater reaches 45 C and the
+camera takes a frame. It wires config, emulator and drivers; it holds no control logic.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cell.config import CellConfig, build_cell, load_config
+from cell.hal import GripState, ImpedanceCommand, JointTrajectory, Robot
+from plans.errors import InfeasibleError, LayupError
+from plans.robot.ik import ConstrainedIk, IkSettings, IkTarget
+from plans.robot.model import Iiwa14
+from plans.robot.se3 import rot_x
+
+DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "sim.yaml"
+DRAPE_FORCE_N = 20.0
+STIFFNESS_N_M = (3000.0, 3000.0, 2000.0)
+ROLL_SPEED_MPS = 0.03
+#: A waypoint frame has z along the outward surface normal; the roller's TCP presses along its
+#: own z, into the surface: the TCP target is the waypoint frame turned half a turn about x.
+R_WAYPOINT_TCP = rot_x(np.pi)[:3, :3]
+
+
+@dataclass
+class SmokeResult:
+    """What the smoke scenario measured."""
+
+    realtime_factor: float
+    sim_time_s: float
+    wall_time_s: float
+    mean_roller_force_n: float
+    force_std_n: float
+    force_samples: int
+    tacked_nodes: int
+    grasped_nodes: int
+    lift_m: float
+    released_nodes: int
+    heater_c: float
+    points: int
+
+
+# -- motion helpers ------------------------------------------------------------------------
+
+
+def move_time(dq: np.ndarray, vmax: np.ndarray, share: float = 0.4) -> float:
+    """Duration of a cosine-profile move of ``dq`` peaking at ``share`` of ``vmax``, s."""
+    return max(0.5, float(np.max(np.pi / 2 * np.abs(dq) / (share * vmax))))
+
+
+def cosine_move(q0: np.ndarray, q1: np.ndarray, duration_s: float, n: int = 25) -> JointTrajectory:
+    """A rest-to-rest joint move with a cosine speed profile."""
+    t = np.linspace(0.0, duration_s, n)
+    s = (1 - np.cos(np.pi * t / duration_s)) / 2
+    sd = np.pi / (2 * duration_s) * np.sin(np.pi * t / duration_s)
+    dq = q1 - q0
+    return JointTrajectory(t, q0 + np.outer(s, dq), np.outer(sd, dq))
+
+
+def path_trajectory(q_now: np.ndarray, Q: np.ndarray, P: np.ndarray, speed: float):
+    """A trajectory from ``q_now`` through configurations ``Q`` at TCP speed ``speed``."""
+    seg = np.linalg.norm(np.diff(P, axis=0), axis=1)
+    t = np.concatenate([[0.0], 0.3 + np.concatenate([[0.0], np.cumsum(seg / speed)])])
+    q = np.vstack([q_now, Q])
+    qd = np.zeros_like(q)
+    qd[2:-1] = (q[3:] - q[1:-2]) / (t[3:] - t[1:-2])[:, None]
+    return JointTrajectory(t, q, qd)
+
+
+class Planner:
+    """IK of plans.robot for one robot and tool, in world coordinates."""
+
+    def __init__(self, T_world_robot: np.ndarray, tool, force_n: float = 0.0) -> None:
+        self.T_world_robot = np.asarray(T_world_robot)
+        self.T_robot_world = np.linalg.inv(self.T_world_robot)
+        self.tool = tool
+        self.ik = ConstrainedIk(
+            Iiwa14(payload=tool.payload), IkSettings(contact_force_n=force_n, max_restarts=10),
+            seed=0,
+        )  # fmt: skip
+
+    def solve(self, T_world_tcp: np.ndarray, q_guess: np.ndarray) -> np.ndarray:
+        res = self.ik.solve(IkTarget(self.T_robot_world @ T_world_tcp, self.tool.T_flange_tcp),
+                            q_guess)  # fmt: skip
+        if not res.success:
+            raise InfeasibleError(
+                f"target at {np.round(T_world_tcp[:3, 3], 3).tolist()} m is out of reach of the "
+                f"robot at {np.round(self.T_world_robot[:3, 3], 3).tolist()} m ({res.failed})"
+            )
+        return res.q
+
+
+def _pose(R: np.ndarray, p: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, p
+    return T
+
+
+def _execute(robot: Robot, traj: JointTrajectory) -> None:
+    robot.execute(traj)
+
+
+def _move_to(robot: Robot, q1: np.ndarray) -> None:
+    q0 = robot.joint_state().positions_rad
+    _execute(robot, cosine_move(q0, q1, move_time(q1 - q0, robot.limits.max_speed_rad_s)))
+
+
+# -- the scenario ----------------------------------------------------------------------------
+
+
+def run_smoke(config: CellConfig, mold: str = "D", seconds: float = 3.0, seed: int = 0):
+    """Run the smoke scenario; returns a :class:`SmokeResult`."""
+    from drivers.pybullet.worlds import world_for_config
+    from sim.world import WorldOptions
+
+    world = world_for_config(config, WorldOptions(mold=mold, seed=seed))
+    devices = build_cell(config, world=world)
+    roles = {s.name: s.role for s in config.of_kind("robot")}
+    drape_name = next(n for n, r in roles.items() if r == "draping")
+    grip_spec = config.of_kind("gripper")[0]
+    try:
+        for d in devices.values():
+            d.configure()
+            d.activate()
+        wall0, sim0 = time.perf_counter(), world.time_s
+        heater = next(d for d in devices.values() if d.kind == "heater")
+        heater.set_setpoint(45.0)
+        heater.enable()
+        forces, tacked0 = _roll(world, devices[drape_name], seconds)
+        grasped, lift, released = _grasp_corner(world, devices[grip_spec.mounted_on],
+                                                devices[grip_spec.name])  # fmt: skip
+        world.run_until(lambda: abs(heater.temperature_c() - 45.0) < 0.1, timeout_s=20.0)
+        camera = next(d for d in devices.values() if d.kind == "camera")
+        frame = camera.capture()
+        wall = time.perf_counter() - wall0
+        sim_t = world.time_s - sim0
+        return SmokeResult(
+            realtime_factor=sim_t / wall,
+            sim_time_s=sim_t,
+            wall_time_s=wall,
+            mean_roller_force_n=float(np.mean(forces)),
+            force_std_n=float(np.std(forces)),
+            force_samples=len(forces),
+            tacked_nodes=int(world.ply.tacked.sum() - tacked0) if world.ply else 0,
+            grasped_nodes=grasped,
+            lift_m=lift,
+            released_nodes=released,
+            heater_c=heater.temperature_c(),
+            points=len(frame.points_camera),
+        )
+    finally:
+        for d in devices.values():
+            d.close()
+        world.close()
+
+
+def choose_path(world, T_world_robot: np.ndarray):
+    """The longest drape stroke nearest the robot (short strokes are rolled back and forth)."""
+    paths = world.drape.paths
+    lengths = np.array([p.length_m for p in paths])
+    T = world.T_world_mold_nominal
+    base = T_world_robot[:3, 3]
+    cands = [i for i in range(len(paths)) if lengths[i] >= 0.8 * lengths.max()]
+    dist = [np.linalg.norm((T[:3, :3] @ paths[i].positions.mean(0) + T[:3, 3] - base)[:2])
+            for i in cands]  # fmt: skip
+    return paths[cands[int(np.argmin(dist))]]
+
+
+def roll_plan(world, robot: Robot):
+    """IK of the approach, contact and stroke configurations for the draping robot."""
+    arm = world.arms[robot.name]
+    roller = arm.tool.roller
+    planner = Planner(arm.T_world_robot, roller, DRAPE_FORCE_N)
+    path = choose_path(world, arm.T_world_robot)
+    T_wm = world.T_world_mold_nominal
+    P = path.positions @ T_wm[:3, :3].T + T_wm[:3, 3]
+    R = np.einsum("ij,njk->nik", T_wm[:3, :3], path.rotations) @ R_WAYPOINT_TCP
+    q = robot.joint_state().positions_rad
+    above = _pose(R[0], P[0] - 0.04 * R[0][:, 2])
+    q_above = planner.solve(above, q)
+    Q = []
+    guess = q_above
+    for i in range(len(P)):
+        guess = planner.solve(_pose(R[i], P[i]), guess)
+        Q.append(guess)
+    return q_above, np.array(Q), P
+
+
+def _roll(world, robot: Robot, seconds: float):
+    q_above, Q, P = roll_plan(world, robot)
+    _move_to(robot, q_above)
+    robot.set_impedance(ImpedanceCommand(STIFFNESS_N_M, DRAPE_FORCE_N))
+    # Move the spring's equilibrium down onto the surface: the contact force builds up.
+    q = robot.joint_state().positions_rad
+    _execute(robot, cosine_move(q, Q[0], 1.0))
+    world.run(0.3)
+    tacked0 = int(world.ply.tacked.sum()) if world.ply else 0
+    forces: list[float] = []
+    probe = _ForceProbe(world, robot.name, forces)
+    world.add_controller(probe)
+    end = world.time_s + seconds
+    forward = True
+    while world.time_s < end:
+        Qs, Ps = (Q, P) if forward else (Q[::-1], P[::-1])
+        _execute(robot, path_trajectory(robot.joint_state().positions_rad, Qs, Ps, ROLL_SPEED_MPS))
+        forward = not forward
+    probe.active = False
+    q = robot.joint_state().positions_rad
+    _execute(robot, cosine_move(q, q_above, 1.0))
+    robot.set_impedance(None)
+    if not forces:
+        raise LayupError("the roller never touched the mold")
+    return np.array(forces), tacked0
+
+
+class _ForceProbe:
+    """Samples the roller-mold contact force (from the physics) every 10 physics steps."""
+
+    def __init__(self, world, arm: str, out: list[float]) -> None:
+        self.world, self.arm, self.out, self.active, self.k = world, arm, out, True, 0
+
+    def __call__(self) -> None:
+        self.k += 1
+        if self.active and self.k % 10 == 0:
+            self.out.append(self.world.roller_force_n(self.arm))
+
+
+def _grasp_corner(world, robot: Robot, gripper) -> tuple[int, float, int]:
+    arm = world.arms[robot.name]
+    tool = arm.tool.gripper
+    planner = Planner(arm.T_world_robot, tool)
+    ply = world.ply
+    T_wm = world.T_world_mold
+    pw = ply.positions_world(T_wm).reshape(*ply.shape, 3)
+    rows, cols = ply.shape
+    corners = [(0, 0), (0, cols - 1), (rows - 1, 0), (rows - 1, cols - 1)]
+    base = arm.T_world_robot[:3, 3]
+    corner = min(corners, key=lambda rc: np.linalg.norm(pw[rc][:2] - base[:2]))
+    target = pw[corner]
+    # Fingers point down, closing across the edge.
+    R_down = rot_x(np.pi)[:3, :3]
+    q = robot.joint_state().positions_rad
+    q_above = planner.solve(_pose(R_down, target + [0, 0, 0.06]), q)
+    q_at = planner.solve(_pose(R_down, target), q_above)
+    _move_to(robot, q_above)
+    _move_to(robot, q_at)
+    state = gripper.close_fingers()
+    grasped = len(ply.held_nodes(gripper.name)) if state is GripState.HOLDING else 0
+    nodes = ply.held_nodes(gripper.name)
+    z0 = ply.positions[nodes[:, 0], nodes[:, 1], 2].mean() if grasped else 0.0
+    _move_to(robot, q_above)
+    world.run(0.2)
+    lift = float(ply.positions[nodes[:, 0], nodes[:, 1], 2].mean() - z0) if grasped else 0.0
+    gripper.open_fingers()
+    before = len(ply.held_nodes(gripper.name))
+    gripper.air_pulse(0.2)
+    released = before - len(ply.held_nodes(gripper.name))
+    return grasped, lift, released
+
+
+# -- CLI ---------------------------------------------------------------------------------------
+
+
+def run(args: argparse.Namespace) -> int:
+    """Handle ``layup sim``."""
+    from plans.mold import builtin_names
+
+    if args.mold not in builtin_names():
+        raise LayupError(f"unknown mold {args.mold!r}; built-in molds: {', '.join(builtin_names())}")
+    if not (0 < args.seconds <= 600):
+        raise LayupError(f"--seconds must be in (0, 600], got {args.seconds}")
+    config = load_config(args.config)
+    res = run_smoke(config, args.mold, args.seconds, args.seed)
+    out = {k: round(v, 4) if isinstance(v, float) else v for k, v in vars(res).items()}
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        from rich.console import Console
+        from rich.table import Table
+
+        table = Table(title=f"layup sim: mold {args.mold}, {args.seconds:g} s rolling")
+        table.add_column("quantity")
+        table.add_column("value", justify="right")
+        for k, v in out.items():
+            table.add_row(k, f"{v}")
+        Console().print(table)
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``layup sim``."""
+    p = sub.add_parser(
+        "sim",
+        help="run a scripted smoke scenario on the emulated cell",
+        description="Roll a drape path at 20 N under impedance control, grasp a ply corner, lift "
+        "and release it with the air jet, heat to 45 C and take a camera frame, all through the "
+        "HAL fakes on the PyBullet emulator; print what was measured.",
+    )
+    p.add_argument("--mold", default="D", metavar="NAME", help="built-in mold (default D)")
+    p.add_argument("--seconds", type=float, default=3.0, metavar="S",
+                   help="emulated time spent rolling (default 3)")  # fmt: skip
+    p.add_argument("--seed", type=int, default=0, metavar="N", help="emulator seed (default 0)")
+    p.add_argument("--config", default=str(DEFAULT_CONFIG), metavar="CONFIG.yaml",
+                   help="cell configuration (default configs/sim.yaml)")  # fmt: skip
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(func=run)
