@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from camera_contract import CameraContract
 from gripper_contract import GripperContract
 from heater_contract import HeaterContract
 from memory_devices import MemoryCamera, MemoryGripper, MemoryHeater, MemoryRobot
-from robot_contract import RobotContract
+from robot_contract import RobotContract, cosine_move
+
+from cell.hal import LimitViolation
 
 
 class TestMemoryRobot(RobotContract):
@@ -16,11 +19,6 @@ class TestMemoryRobot(RobotContract):
         return lambda limits=None: MemoryRobot("arm", limits=limits)
 
     def test_refused_commands_never_reach_the_driver(self, active):
-        import numpy as np
-        from robot_contract import cosine_move
-
-        from cell.hal import LimitViolation
-
         q0 = active.joint_state().positions_rad
         with pytest.raises(LimitViolation):
             active.execute(cosine_move(q0, np.r_[0, 0, 0, 0, 0, 0.3, 0], 0.1))

@@ -303,3 +303,17 @@ def test_a_device_fault_present_at_connection_refuses_configure(make_heater, sim
     with pytest.raises(DeviceFault, match="SENSOR"):
         h.configure()
     assert h.state is State.UNCONFIGURED
+
+
+def test_concurrent_callers_each_get_their_own_answer(heater, sim):
+    from concurrent.futures import ThreadPoolExecutor
+
+    heater.set_setpoint(33.0)
+
+    def reads(_):
+        return [heater.setpoint_c() for _ in range(15)]
+
+    with ThreadPoolExecutor(4) as pool:
+        results = [v for batch in pool.map(reads, range(4)) for v in batch]
+    assert results == [pytest.approx(33.0)] * 60
+    assert heater.state is State.ACTIVE
