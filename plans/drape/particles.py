@@ -186,15 +186,29 @@ def bend_energy_of_cos(
     phi = r - delta
     dphi = 0.5 / r
     ddphi = -0.25 / (r2 * r)
-    t1 = a1 * np.exp(b1 * (phi - np.pi))
-    t2 = a2 * np.exp(b2 * (phi - np.pi))
-    f = t1 + t2 - a1 * np.exp(-b1 * np.pi) - a2 * np.exp(-b2 * np.pi)
-    df = b1 * t1 + b2 * t2
-    ddf = b1 * b1 * t1 + b2 * b2 * t2
+    v1, s1, c1 = _exp_capped(b1 * (phi - np.pi))
+    v2, s2, c2 = _exp_capped(b2 * (phi - np.pi))
+    f = a1 * v1 + a2 * v2 - a1 * np.exp(-b1 * np.pi) - a2 * np.exp(-b2 * np.pi)
+    df = a1 * b1 * s1 + a2 * b2 * s2
+    ddf = a1 * b1 * b1 * c1 + a2 * b2 * b2 * c2
     e = scale * f
     d1 = scale * df * dphi * dq
     d2 = scale * (ddf * (dphi * dq) ** 2 + df * (ddphi * dq * dq + dphi * ddq))
     return e, d1, d2
+
+
+# Beyond this exponent the fit's exponentials continue linearly: only a ply folded back on
+# itself gets there, and an overflow to inf would turn a line-search trial into NaNs.
+_EXP_CAP = 50.0
+
+
+def _exp_capped(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``exp(z)`` and its first two derivatives, continued linearly (C1) above ``_EXP_CAP``."""
+    zc = np.minimum(z, _EXP_CAP)
+    ez = np.exp(zc)
+    over = z > _EXP_CAP
+    val = np.where(over, ez * (1.0 + (z - _EXP_CAP)), ez)
+    return val, ez, np.where(over, 0.0, ez)
 
 
 def _cos_derivatives(u: np.ndarray, v: np.ndarray, hessian: bool):
