@@ -1,0 +1,660 @@
+"""Capability map of the arm's flange (paper Sec. 7.3): per voxel, reachable orientations.
+
+Built from batched random joint samples, filled where sampling is thin and checked at the
+workspace boundary by IK; stored as one compact file. It approximates reachability for fast
+placement search; it never replaces the exact, constrained IK check.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from plans.errors import LayupError
+from plans.robot.model import N_JOINTS, Iiwa14
+
+FORMAT_VERSION = 2
+Progress = Callable[[str, float], None]
+
+
+@dataclass(frozen=True)
+class VoxelGrid:
+    """A regular grid of cubic voxels in the robot base frame.
+
+    Attributes:
+        origin: the lower corner of voxel (0, 0, 0) (m), shape (3,).
+        voxel_m: voxel edge length (m).
+        shape: number of voxels along x, y, z.
+    """
+
+    origin: np.ndarray
+    voxel_m: float
+    shape: tuple[int, int, int]
+
+    def __post_init__(self) -> None:
+        o = np.asarray(self.origin, dtype=float).reshape(3)
+        if not self.voxel_m > 0.0 or any(int(s) < 1 for s in self.shape):
+            raise LayupError("a voxel grid needs a positive voxel size and shape")
+        o.setflags(write=False)
+        object.__setattr__(self, "origin", o)
+        object.__setattr__(self, "shape", tuple(int(s) for s in self.shape))
+
+    @classmethod
+    def around(cls, center: np.ndarray, half_extent_m: float, voxel_m: float) -> VoxelGrid:
+        """Return the grid of cubes covering a cube of ``half_extent_m`` around ``center``."""
+        n = int(np.ceil(2.0 * half_extent_m / voxel_m))
+        origin = np.asarray(center, dtype=float) - 0.5 * n * voxel_m
+        return cls(origin, voxel_m, (n, n, n))
+
+    @property
+    def size(self) -> int:
+        """Number of voxels."""
+        return int(np.prod(self.shape))
+
+    def index(self, p: np.ndarray) -> np.ndarray:
+        """Return the flat voxel index of each point (n, 3), or -1 outside the grid."""
+        ijk = np.floor((np.asarray(p, dtype=float) - self.origin) / self.voxel_m).astype(np.int64)
+        inside = np.all((ijk >= 0) & (ijk < np.array(self.shape)), axis=-1)
+        flat = np.ravel_multi_index(tuple(np.clip(ijk, 0, np.array(self.shape) - 1).T), self.shape)
+        return np.where(inside, flat, -1)
+
+    def centers(self, flat: np.ndarray) -> np.ndarray:
+        """Return the centres (n, 3) of voxels given by flat indices."""
+        ijk = np.array(np.unravel_index(np.asarray(flat), self.shape)).T
+        return self.origin + (ijk + 0.5) * self.voxel_m
+
+
+def fibonacci_sphere(n: int) -> np.ndarray:
+    """Return ``n`` nearly evenly spread unit vectors (n, 3)."""
+    i = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * i / n
+    phi = np.pi * (1.0 + 5.0**0.5) * i
+    r = np.sqrt(1.0 - z * z)
+    return np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
+
+
+@dataclass(frozen=True)
+class OrientationBins:
+    """A discretisation of SO(3): flange z directions times roll about them.
+
+    Attributes:
+        n_directions: z-axis direction bins (nearest of a Fibonacci sphere).
+        n_roll: roll bins of the flange x axis about the z direction.
+    """
+
+    n_directions: int = 64
+    n_roll: int = 8
+
+    def __post_init__(self) -> None:
+        if self.n_directions < 2 or self.n_roll < 1:
+            raise LayupError("orientation bins need >= 2 directions and >= 1 roll bin")
+
+    @property
+    def n_cells(self) -> int:
+        """Number of orientation cells."""
+        return self.n_directions * self.n_roll
+
+    def _frames(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        d = fibonacci_sphere(self.n_directions)
+        ref = np.where(np.abs(d[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
+        e1 = np.cross(ref, d)
+        e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+        return d, e1, np.cross(d, e1)
+
+    def direction_bins(self, z: np.ndarray) -> np.ndarray:
+        """Return the direction bin of unit vectors (n, 3)."""
+        d, _, _ = self._frames()
+        return np.argmax(np.asarray(z) @ d.T, axis=1)
+
+    def cells(self, R: np.ndarray) -> np.ndarray:
+        """Return the cell index of each rotation (n, 3, 3) (columns: flange axes)."""
+        d, e1, e2 = self._frames()
+        k = np.argmax(R[:, :, 2] @ d.T, axis=1)
+        x = R[:, :, 0]
+        roll = np.arctan2(np.einsum("ni,ni->n", x, e2[k]), np.einsum("ni,ni->n", x, e1[k]))
+        r = np.floor((roll + np.pi) / (2.0 * np.pi) * self.n_roll).astype(np.int64)
+        return k * self.n_roll + np.clip(r, 0, self.n_roll - 1)
+
+
+@dataclass(frozen=True)
+class CapabilityMap:
+    """Reachable flange orientations per voxel, with manipulability and capacity bounds.
+
+    Two summaries of the orientations sampled in each voxel:
+
+    * the paper's (Sec. 7.3, Fig. 22): for each flange axis k (x, y, z), a principal axis
+      ``axis[v, k]`` and two angles ``beta[v, k] = (beta_1, beta_2)`` such that every sample's
+      axis k lies between the cones of half-angles beta_1 and beta_2 about it. Compact, but
+      it treats the three axes independently and so accepts many orientations no
+      configuration reaches;
+    * an orientation-cell occupancy ``cells[v]`` over :class:`OrientationBins` (z direction x
+      roll), pooled over neighbouring voxels, used for full-pose queries. It captures how the
+      axes go together and is what keeps overprediction low.
+
+    Attributes:
+        grid: the voxel grid (robot base frame).
+        bins: the orientation cells.
+        count: samples per voxel, (V,).
+        manipulability: mean manipulability of the voxel's samples, (V,).
+        axis: principal axes, (V, 3, 3) as [voxel, flange axis, xyz].
+        beta: angle bounds (rad), (V, 3, 2).
+        cells: packed occupancy bits of the orientation cells, (V, ceil(n_cells / 8)) uint8.
+        speed_mps: the largest flange speed that some sampled configuration in the voxel can
+            produce in every direction within the joint speed limits (m/s), (V,).
+        force_n: the largest flange force that some sampled configuration in the voxel can
+            apply in every direction within the joint torque limits, gravity aside (N), (V,).
+        margin_rad: angular slack added to beta at query time (sampling is finite).
+        min_manipulability: voxels whose mean manipulability is below this are unreachable
+            (the singularity filter of Sec. 7.3).
+        meta: build parameters and robot description.
+    """
+
+    grid: VoxelGrid
+    bins: OrientationBins
+    count: np.ndarray
+    manipulability: np.ndarray
+    axis: np.ndarray
+    beta: np.ndarray
+    cells: np.ndarray
+    speed_mps: np.ndarray
+    force_n: np.ndarray
+    margin_rad: float = np.deg2rad(2.0)
+    min_manipulability: float = 0.0
+    meta: dict | None = None
+
+    def __post_init__(self) -> None:
+        V = self.grid.size
+        shapes = {
+            "count": (V,),
+            "manipulability": (V,),
+            "axis": (V, 3, 3),
+            "beta": (V, 3, 2),
+            "cells": (V, (self.bins.n_cells + 7) // 8),
+            "speed_mps": (V,),
+            "force_n": (V,),
+        }
+        for name, shape in shapes.items():
+            if np.shape(getattr(self, name)) != shape:
+                raise LayupError(f"capability map {name} must have shape {shape}")
+        if self.margin_rad < 0.0 or self.min_manipulability < 0.0:
+            raise LayupError("margin_rad and min_manipulability must be >= 0")
+
+    @property
+    def reachable(self) -> np.ndarray:
+        """(V,) bool: voxels with samples and enough mean manipulability."""
+        return (self.count > 0) & (self.manipulability >= self.min_manipulability)
+
+    def with_filter(
+        self, min_manipulability: float | None = None, margin_rad: float | None = None
+    ) -> CapabilityMap:
+        """Return the same map with another singularity filter or angular margin."""
+        return dataclasses.replace(
+            self,
+            margin_rad=self.margin_rad if margin_rad is None else margin_rad,
+            min_manipulability=(
+                self.min_manipulability if min_manipulability is None else min_manipulability
+            ),
+        )
+
+    def _voxels(self, p_base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        v = self.grid.index(p_base)
+        vv = np.where(v >= 0, v, 0)
+        return vv, (v >= 0) & self.reachable[vv]
+
+    def accepts(self, T_base_flange: np.ndarray) -> np.ndarray:
+        """Return whether each flange pose (n, 4, 4) (or one (4, 4)) lies in the map.
+
+        Both summaries must accept it: its orientation cell was reached in or next to its
+        voxel, and each flange axis lies within the voxel's cones.
+        """
+        T = np.asarray(T_base_flange, dtype=float)
+        single = T.ndim == 2
+        T = T.reshape(-1, 4, 4)
+        vv, ok = self._voxels(T[:, :3, 3])
+        c = self.bins.cells(T[:, :3, :3])
+        ok &= ((self.cells[vv, c >> 3] >> (7 - (c & 7))) & 1).astype(bool)
+        ok &= self.accepts_axes(T[:, :3, 3], T[:, :3, :3], (0, 1, 2))
+        return bool(ok[0]) if single else ok
+
+    def accepts_direction(self, p_base: np.ndarray, z_base: np.ndarray) -> np.ndarray:
+        """Return whether the flange z axis can point along ``z_base`` (n, 3) at ``p_base``.
+
+        Any roll about the axis will do: the query of an approach cone (Sec. 7.8.2).
+        """
+        vv, ok = self._voxels(p_base)
+        k = self.bins.direction_bins(z_base)
+        bits = np.unpackbits(self.cells[vv], axis=1)[:, : self.bins.n_cells]
+        rolls = bits.reshape(len(vv), self.bins.n_directions, self.bins.n_roll)
+        return ok & rolls[np.arange(len(vv)), k].any(axis=1)
+
+    def accepts_axes(
+        self, p_base: np.ndarray, R_base: np.ndarray, axes: tuple[int, ...] = (2,)
+    ) -> np.ndarray:
+        """Return whether flange positions (n, 3) with rotations (n, 3, 3) fit the cones.
+
+        The paper's test: each listed flange axis (0: x, 1: y, 2: z) must lie within its
+        voxel's band [beta_1 - margin, beta_2 + margin] about the principal axis.
+        """
+        vv, ok = self._voxels(p_base)
+        m = self.margin_rad
+        for k in axes:
+            a = self.axis[vv, k].astype(float)
+            cosang = np.clip(np.einsum("ni,ni->n", a, R_base[:, :, k]), -1.0, 1.0)
+            ang = np.arccos(cosang)
+            ok &= (ang >= self.beta[vv, k, 0] - m) & (ang <= self.beta[vv, k, 1] + m)
+        return ok
+
+    # -- persistence ---------------------------------------------------------------------
+
+    def save(self, path: str | Path) -> Path:
+        """Write the map to one compressed ``.npz`` file; returns the path."""
+        path = Path(path)
+        meta = dict(self.meta or {})
+        meta.update(
+            format_version=FORMAT_VERSION,
+            voxel_m=self.grid.voxel_m,
+            shape=list(self.grid.shape),
+            n_directions=self.bins.n_directions,
+            n_roll=self.bins.n_roll,
+            margin_rad=self.margin_rad,
+            min_manipulability=self.min_manipulability,
+        )
+        keep = self.count > 0  # only occupied voxels carry data
+        with open(path, "wb") as f:
+            np.savez_compressed(
+                f,
+                meta=np.array(json.dumps(meta)),
+                origin=self.grid.origin,
+                index=np.flatnonzero(keep).astype(np.int32),
+                count=self.count[keep].astype(np.int32),
+                manipulability=self.manipulability[keep].astype(np.float32),
+                axis=self.axis[keep].astype(np.float32),
+                beta=self.beta[keep].astype(np.float32),
+                cells=self.cells[keep],
+                speed_mps=self.speed_mps[keep].astype(np.float32),
+                force_n=self.force_n[keep].astype(np.float32),
+            )
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> CapabilityMap:
+        """Read a map written by :meth:`save`."""
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                meta = json.loads(str(z["meta"]))
+                if meta.get("format_version") != FORMAT_VERSION:
+                    raise LayupError(
+                        f"capability map {path} has format {meta.get('format_version')}, "
+                        f"expected {FORMAT_VERSION}; rebuild it"
+                    )
+                grid = VoxelGrid(z["origin"], float(meta["voxel_m"]), tuple(meta["shape"]))
+                bins = OrientationBins(int(meta["n_directions"]), int(meta["n_roll"]))
+                V = grid.size
+                idx = z["index"].astype(np.int64)
+
+                def spread(name: str, dtype: type = np.float32) -> np.ndarray:
+                    data = z[name]
+                    out = np.zeros((V, *data.shape[1:]), dtype=dtype)
+                    out[idx] = data
+                    return out
+
+                return cls(
+                    grid,
+                    bins,
+                    spread("count", np.int32),
+                    spread("manipulability"),
+                    spread("axis"),
+                    spread("beta"),
+                    spread("cells", np.uint8),
+                    spread("speed_mps"),
+                    spread("force_n"),
+                    float(meta["margin_rad"]),
+                    float(meta["min_manipulability"]),
+                    meta,
+                )
+        except (OSError, KeyError, ValueError) as exc:
+            raise LayupError(f"cannot read capability map {path}: {exc}") from None
+
+
+# -- building ----------------------------------------------------------------------------
+
+
+def _jacobian_batch(robot: Iiwa14, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return flange poses (n, 4, 4) and flange Jacobians (n, 6, 7) (base frame)."""
+    T = robot.fk_links_batch(Q)  # (n, 8, 4, 4)
+    T_f = T[:, N_JOINTS] @ robot.T_link7_flange
+    z = T[:, 1:, :3, 2]  # joint j axis is link j's z axis
+    o = T[:, 1:, :3, 3]
+    d = T_f[:, None, :3, 3] - o
+    Jv = np.stack(
+        [
+            z[..., 1] * d[..., 2] - z[..., 2] * d[..., 1],
+            z[..., 2] * d[..., 0] - z[..., 0] * d[..., 2],
+            z[..., 0] * d[..., 1] - z[..., 1] * d[..., 0],
+        ],
+        axis=1,
+    )  # (n, 3, 7)
+    J = np.concatenate([Jv, np.swapaxes(z, 1, 2)], axis=1)
+    return T_f, J
+
+
+def _sample_stats(robot: Iiwa14, Q: np.ndarray, grid: VoxelGrid) -> dict[str, np.ndarray]:
+    """Per-sample voxel, flange axes, manipulability and capacity bounds."""
+    T_f, J = _jacobian_batch(robot, Q)
+    sigma = np.sqrt(np.maximum(np.linalg.det(J @ np.swapaxes(J, 1, 2)), 0.0))
+    Jv = J[:, :3]
+    lim = robot.limits
+    # Joint velocities inside the box |qd| <= qd_max include the ellipsoid ||qd / qd_max|| <= 1,
+    # whose image holds a ball of radius sigma_min(Jv W): that speed is available in every
+    # direction. Likewise torques: |F| <= 1 / sigma_max(D Jv^T) keeps every |tau_j| <= tau_max.
+    JW = Jv * lim.qd_max
+    speed = np.sqrt(np.maximum(np.linalg.eigvalsh(JW @ np.swapaxes(JW, 1, 2))[:, 0], 0.0))
+    JD = Jv / lim.tau_max
+    force = 1.0 / np.sqrt(np.linalg.eigvalsh(JD @ np.swapaxes(JD, 1, 2))[:, -1])
+    return {
+        "voxel": grid.index(T_f[:, :3, 3]),
+        "axes": np.swapaxes(T_f[:, :3, :3], 1, 2).astype(np.float32),  # [n, flange axis, xyz]
+        "sigma": sigma,
+        "speed": speed,
+        "force": force,
+    }
+
+
+class _Accumulator:
+    """Streaming per-voxel sums (first pass) and angle extremes (second pass)."""
+
+    def __init__(self, V: int):
+        self.count = np.zeros(V, dtype=np.int64)
+        self.stats_count = np.zeros(V, dtype=np.int64)
+        self.sigma_sum = np.zeros(V)
+        self.axis_sum = np.zeros((V, 3, 3))
+        self.speed = np.zeros(V)
+        self.force = np.zeros(V)
+        self.beta = np.empty((V, 3, 2))
+        self.beta[..., 0] = np.inf
+        self.beta[..., 1] = -np.inf
+
+    def add_stats(self, s: dict[str, np.ndarray]) -> None:
+        keep = s["voxel"] >= 0
+        v = s["voxel"][keep]
+        V = len(self.count)
+        self.stats_count += np.bincount(v, minlength=V)
+        self.sigma_sum += np.bincount(v, weights=s["sigma"][keep], minlength=V)
+        np.maximum.at(self.speed, v, s["speed"][keep])
+        np.maximum.at(self.force, v, s["force"][keep])
+
+    def add_orientations(self, v: np.ndarray, axes: np.ndarray) -> None:
+        """Count samples and sum their axes; ``axes`` is (n, flange axis, xyz)."""
+        V = len(self.count)
+        self.count += np.bincount(v, minlength=V)
+        for k in range(3):
+            for c in range(3):
+                self.axis_sum[:, k, c] += np.bincount(v, weights=axes[:, k, c], minlength=V)
+
+    def principal_axes(self) -> np.ndarray:
+        norm = np.linalg.norm(self.axis_sum, axis=2, keepdims=True)
+        # Samples that cancel out (a full sphere of directions) get any axis; beta covers it.
+        fallback = np.broadcast_to(np.eye(3), self.axis_sum.shape)
+        return np.where(norm > 1e-9, self.axis_sum / np.maximum(norm, 1e-300), fallback)
+
+    def add_angles(self, voxel: np.ndarray, axes: np.ndarray, axis: np.ndarray) -> None:
+        keep = voxel >= 0
+        v = voxel[keep]
+        ax = axes[keep]
+        for k in range(3):
+            ang = np.arccos(np.clip(np.einsum("ni,ni->n", ax[:, k], axis[v, k]), -1.0, 1.0))
+            np.minimum.at(self.beta[:, k, 0], v, ang)
+            np.maximum.at(self.beta[:, k, 1], v, ang)
+
+
+_OFFSETS = [
+    (dx, dy, dz)
+    for dx in (-1, 0, 1)
+    for dy in (-1, 0, 1)
+    for dz in (-1, 0, 1)
+    if (dx, dy, dz) != (0, 0, 0)
+]
+
+
+def _shifted(a: np.ndarray, d: tuple[int, int, int], fill: float) -> np.ndarray:
+    """Return ``a`` (grid shape + trailing dims) with out[i] = a[i + d], ``fill`` outside."""
+    out = np.full_like(a, fill)
+    src, dst = [], []
+    for k, n in zip(d, a.shape[:3], strict=True):
+        src.append(slice(max(k, 0), n + min(k, 0)))
+        dst.append(slice(max(-k, 0), n + min(-k, 0)))
+    out[tuple(dst)] = a[tuple(src)]
+    return out
+
+
+def _pool_cells(
+    grid: VoxelGrid, occupied: np.ndarray, cells: np.ndarray, all_neighbours: bool
+) -> np.ndarray:
+    """OR each occupied voxel's orientation cells with its occupied neighbours' cells."""
+    shape = grid.shape
+    occ = occupied.reshape(shape)
+    c = cells.reshape(*shape, -1)
+    out = c.copy()
+    offsets = _OFFSETS if all_neighbours else [d for d in _OFFSETS if sum(map(abs, d)) == 1]
+    for d in offsets:
+        take = (occ & _shifted(occ, d, False))[..., None]
+        out |= take & _shifted(c, d, False)
+    return out.reshape(cells.shape)
+
+
+def _neighbour_mean(counts: np.ndarray) -> np.ndarray:
+    """Mean of the 26 neighbours' counts on a 3-D grid (edges padded with zeros)."""
+    pad = np.pad(counts.astype(float), 1)
+    total = np.zeros_like(counts, dtype=float)
+    nx, ny, nz = counts.shape
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            for dz in (-1, 0, 1):
+                if dx == dy == dz == 0:
+                    continue
+                total += pad[1 + dx : 1 + dx + nx, 1 + dy : 1 + dy + ny, 1 + dz : 1 + dz + nz]
+    return total / 26.0
+
+
+def _random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Uniformly distributed rotations (n, 3, 3) from unit quaternions."""
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        axis=1,
+    )
+
+
+def _ik_samples(
+    robot: Iiwa14,
+    grid: VoxelGrid,
+    voxels: np.ndarray,
+    per_voxel: int,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """Solve IK at voxel centres for random orientations; return the configurations found."""
+    from plans.robot.ik import ConstrainedIk, IkSettings, IkTarget
+
+    ik = ConstrainedIk(
+        robot, IkSettings(position_tol_m=1e-4, orientation_tol_rad=1e-3, max_restarts=2),
+        seed=rng,
+    )
+    found = []
+    centers = grid.centers(voxels)
+    for c in centers:
+        for R in _random_rotations(rng, per_voxel):
+            T = np.eye(4)
+            T[:3, :3] = R
+            T[:3, 3] = c
+            res = ik.solve(IkTarget(T), robot.random_configurations(rng, 1)[0])
+            if res.success:
+                found.append(res.q)
+    return np.array(found).reshape(-1, N_JOINTS)
+
+
+def sample_chunk(robot: Iiwa14, n_samples: int, seed: int, chunk: int, k: int) -> np.ndarray:
+    """Return chunk ``k`` of the random joint samples a build with these arguments uses."""
+    m = min(chunk, n_samples - k * chunk)
+    return robot.random_configurations(np.random.default_rng([seed, k]), m)
+
+
+def build_capability_map(
+    robot: Iiwa14,
+    n_samples: int = 10_000_000,
+    n_stats: int = 1_000_000,
+    voxel_m: float = 0.05,
+    bins: OrientationBins | None = None,
+    seed: int = 0,
+    chunk: int = 200_000,
+    fill_voxels: int = 300,
+    boundary_voxels: int = 300,
+    ik_per_voxel: int = 3,
+    pool: str = "faces",
+    margin_rad: float = np.deg2rad(2.0),
+    min_manipulability: float = 0.0,
+    progress: Progress | None = None,
+) -> CapabilityMap:
+    """Build the map (Sec. 7.3): random joint sampling, uniformity fill, boundary sampling.
+
+    Args:
+        robot: the arm; the map is of its flange, so it holds for any tool.
+        n_samples: random joint configurations, uniform within the joint limits, for the
+            orientation summaries (flange FK only, cheap).
+        n_stats: how many of them also give Jacobian statistics (manipulability, speed and
+            force capacity).
+        voxel_m: voxel edge (m).
+        bins: orientation cells (default 64 directions x 8 rolls).
+        seed: seed of every random draw; the same arguments give the same map.
+        chunk: configurations per batch (memory: about 1 kB per configuration).
+        fill_voxels: at most this many sparse voxels (far fewer samples than their
+            neighbours) get IK samples over random orientations at their centres.
+        boundary_voxels: at most this many empty voxels next to reached ones are probed by
+            IK, so the workspace boundary is confirmed rather than left to chance.
+        ik_per_voxel: orientations tried per filled or probed voxel.
+        pool: orientation cells pooled from "none", the 6 "faces" or "all" 26 neighbours
+            (reachable orientations change smoothly with position; a finite sample of one
+            voxel misses some that its neighbours' samples hold).
+        margin_rad: angular slack of the paper's cones at query time.
+        min_manipulability: singularity filter applied at query time.
+        progress: called with (stage, fraction done) as the build proceeds.
+
+    Returns:
+        The map.
+    """
+    if n_samples < 1 or chunk < 1 or not voxel_m > 0.0:
+        raise LayupError("n_samples and chunk must be >= 1 and voxel_m positive")
+    if pool not in ("none", "faces", "all"):
+        raise LayupError(f"pool must be 'none', 'faces' or 'all', got {pool!r}")
+    bins = bins or OrientationBins()
+    report = progress or (lambda stage, frac: None)
+    reach = 0.42 + 0.40 + 0.126 + 0.05  # shoulder to flange, plus a voxel of slack
+    grid = VoxelGrid.around(np.array([0.0, 0.0, 0.36]), reach, voxel_m)
+    V = grid.size
+    n_stats = min(n_stats, n_samples)
+    n_chunks = int(np.ceil(n_samples / chunk))
+
+    def chunk_q(k: int) -> np.ndarray:
+        return sample_chunk(robot, n_samples, seed, chunk, k)
+
+    acc = _Accumulator(V)
+    occupied_cells = np.zeros((V, bins.n_cells), dtype=bool)
+
+    def orient_pass(Q: np.ndarray) -> None:
+        T = robot.fk_batch(Q)
+        v = grid.index(T[:, :3, 3])
+        keep = v >= 0
+        acc.add_orientations(v[keep], np.swapaxes(T[keep, :3, :3], 1, 2))
+        occupied_cells[v[keep], bins.cells(T[keep, :3, :3])] = True
+
+    done = 0
+    for k in range(n_chunks):
+        Q = chunk_q(k)
+        if done < n_stats:
+            acc.add_stats(_sample_stats(robot, Q[: n_stats - done], grid))
+            done += min(len(Q), n_stats - done)
+        orient_pass(Q)
+        report("sampling", (k + 1) / n_chunks)
+
+    rng = np.random.default_rng([seed, n_chunks, 1])
+    counts = acc.count.reshape(grid.shape)
+    near = _neighbour_mean(counts).ravel()
+    sparse = np.flatnonzero((acc.count > 0) & (acc.count < 0.25 * near))
+    sparse = sparse[np.argsort(acc.count[sparse] - near[sparse])][:fill_voxels]
+    report("uniformity fill", 0.0)
+    extra = [_ik_samples(robot, grid, sparse, ik_per_voxel, rng)]
+    report("uniformity fill", 1.0)
+    empty_next = np.flatnonzero((acc.count == 0) & (near > 0))
+    boundary = empty_next[np.argsort(-near[empty_next])][:boundary_voxels]
+    report("boundary", 0.0)
+    extra.append(_ik_samples(robot, grid, boundary, ik_per_voxel, rng))
+    report("boundary", 1.0)
+    Q_extra = np.concatenate(extra)
+    if len(Q_extra):
+        acc.add_stats(_sample_stats(robot, Q_extra, grid))
+        orient_pass(Q_extra)
+
+    axis = acc.principal_axes()
+    for k in range(n_chunks + 1):
+        Q = chunk_q(k) if k < n_chunks else Q_extra
+        if len(Q):
+            T = robot.fk_batch(Q)
+            acc.add_angles(grid.index(T[:, :3, 3]), np.swapaxes(T[:, :3, :3], 1, 2), axis)
+        report("orientation cones", min(k + 1, n_chunks) / n_chunks)
+    occupied = acc.count > 0
+    beta = np.where(occupied[:, None, None], acc.beta, 0.0)
+    if pool != "none":
+        occupied_cells = _pool_cells(grid, occupied, occupied_cells, pool == "all")
+    stats_n = np.maximum(acc.stats_count, 1)
+    meta = {
+        "robot": "kuka_lbr_iiwa_14_r820",
+        "T_link7_flange": robot.T_link7_flange.tolist(),
+        "q_max_rad": robot.limits.q_max.tolist(),
+        "n_samples": n_samples,
+        "n_stats": n_stats,
+        "n_ik_samples": int(len(Q_extra)),
+        "seed": seed,
+        "pool": pool,
+        "sparse_voxels_filled": int(len(sparse)),
+        "boundary_voxels_probed": int(len(boundary)),
+    }
+    return CapabilityMap(
+        grid,
+        bins,
+        acc.count.astype(np.int32),
+        np.where(acc.stats_count > 0, acc.sigma_sum / stats_n, 0.0).astype(np.float32),
+        axis.astype(np.float32),
+        beta.astype(np.float32),
+        np.packbits(occupied_cells, axis=1),
+        acc.speed.astype(np.float32),
+        acc.force.astype(np.float32),
+        margin_rad,
+        min_manipulability,
+        meta,
+    )
+
+
+def load_or_build(
+    path: str | Path, robot: Iiwa14, progress: Progress | None = None, **build_args
+) -> CapabilityMap:
+    """Load the cached map at ``path``, or build and save it there on first use."""
+    path = Path(path)
+    if path.exists():
+        return CapabilityMap.load(path)
+    cmap = build_capability_map(robot, progress=progress, **build_args)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    cmap.save(tmp)
+    tmp.replace(path)  # a crash mid-write never leaves a truncated cache behind
+    return cmap
