@@ -104,13 +104,16 @@ class FaultInjector:
 
     def clear(self, kind: type | None = None) -> None:
         """Remove every fault (of ``kind``), in force or pending."""
-        self.entries = [e for e in self.entries if kind is not None and not isinstance(e.fault, kind)]
+        self.entries = [
+            e for e in self.entries if kind is not None and not isinstance(e.fault, kind)
+        ]
 
     def due(self, t_s: float) -> list[Fault]:
         """Instantaneous faults whose time has come and that have not fired yet (marks them)."""
         out = []
         for e in self.entries:
-            if not e.fired and e.start_s <= t_s and isinstance(e.fault, (MoldMisplacement, GraspSlip)):
+            instant = isinstance(e.fault, (MoldMisplacement, GraspSlip))
+            if instant and not e.fired and e.start_s <= t_s:
                 e.fired = True
                 self.log.append((t_s, e.fault))
                 out.append(e.fault)

@@ -1,8 +1,7 @@
-"""The emulated cell: one PyBullet DIRECT client holding table, mold, arms, tools, ply, heater
-and depth cameras, stepped by the program at a fixed physics rate (never in real-time mode).
+"""The emulated cell in one PyBullet DIRECT client, stepped by the program (never real-time).
 
-Devices are added by name and looked up by the drivers; the world owns the clock and applies
-faults. It imports ``plans`` for the mold, the ply and the robot model, never ``cell``.
+Table, mold, arms with tools, ply, heater and depth cameras; devices are added by name and
+looked up by the drivers. It imports ``plans`` (mold, ply, robot model), never ``cell``.
 """
 
 from __future__ import annotations
@@ -359,9 +358,8 @@ class World:
     def timed_out(self, device: str) -> bool:
         """True while a device-timeout fault silences ``device``."""
         with self.lock:
-            return bool(
-                [f for f in self.faults.active(self.time_s, flt.DeviceTimeout) if f.device == device]
-            )
+            active = self.faults.active(self.time_s, flt.DeviceTimeout)
+            return any(f.device == device for f in active)
 
     def set_mold_pose(self, T_world_mold: np.ndarray) -> None:
         """Move the emulated mold (and the ply conformed to it)."""
@@ -463,7 +461,8 @@ class World:
             for name, arm in self.arms.items():
                 self.renderer.sync_arm(name, arm.joint_state()[0])
             if self.ply is not None:
-                self.renderer.sync_ply(self.ply.positions_world(self.T_world_mold), self.ply.faces())
+                verts = self.ply.positions_world(self.T_world_mold)
+                self.renderer.sync_ply(verts, self.ply.faces())
             depth = self.renderer.depth(k, cam.T_world_camera)
             rng = np.random.default_rng([self.options.seed, cam.index, cam.frames])
             out = apply_noise(depth, self.options.noise, rng)

@@ -114,9 +114,12 @@ def run(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``layup bench sim``."""
-    p = sub.add_parser("sim", help="real-time factor of the emulated cell",
-                       description="Run the emulated cell (three arms at 1 kHz, impedance rolling, "
-                       "ply, camera at 5 Hz) and report how much faster than real time it runs.")  # fmt: skip
+    p = sub.add_parser(
+        "sim",
+        help="real-time factor of the emulated cell",
+        description="Run the emulated cell (three arms at 1 kHz, impedance rolling, ply, camera "
+        "at 5 Hz) and report how much faster than real time it runs.",
+    )
     p.add_argument("--seconds", type=float, default=4.0, help="emulated seconds (default 4)")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=run)

@@ -89,6 +89,7 @@ class Planner:
         )  # fmt: skip
 
     def solve(self, T_world_tcp: np.ndarray, q_guess: np.ndarray) -> np.ndarray:
+        """Joint positions putting the tool's TCP at ``T_world_tcp``, or raise InfeasibleError."""
         res = self.ik.solve(IkTarget(self.T_robot_world @ T_world_tcp, self.tool.T_flange_tcp),
                             q_guess)  # fmt: skip
         if not res.success:
@@ -275,7 +276,8 @@ def run(args: argparse.Namespace) -> int:
     from plans.mold import builtin_names
 
     if args.mold not in builtin_names():
-        raise LayupError(f"unknown mold {args.mold!r}; built-in molds: {', '.join(builtin_names())}")
+        names = ", ".join(builtin_names())
+        raise LayupError(f"unknown mold {args.mold!r}; built-in molds: {names}")
     if not (0 < args.seconds <= 600):
         raise LayupError(f"--seconds must be in (0, 600], got {args.seconds}")
     config = load_config(args.config)

@@ -116,7 +116,8 @@ def test_impedance_presses_with_the_commanded_force():
         T_target = np.diag([1.0, -1.0, -1.0, 1.0])  # roller pressing straight down
         T_target[:3, 3] = (0.0, -0.03, top)
         ik = ConstrainedIk(Iiwa14(payload=arm.tool.roller.payload))
-        res = ik.solve(IkTarget(np.linalg.inv(T_wr) @ T_target, arm.T_flange_tcp), arm.joint_state()[0])
+        target = IkTarget(np.linalg.inv(T_wr) @ T_target, arm.T_flange_tcp)
+        res = ik.solve(target, arm.joint_state()[0])
         assert res.success
         lifted = T_target.copy()
         lifted[2, 3] += 0.02
