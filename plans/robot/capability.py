@@ -610,7 +610,12 @@ def build_capability_map(
         Q = chunk_q(k) if k < n_chunks else Q_extra
         if len(Q):
             T = robot.fk_batch(Q)
-            acc.add_angles(grid.index(T[:, :3, 3]), np.swapaxes(T[:, :3, :3], 1, 2), axis)
+            v = grid.index(T[:, :3, 3])
+            acc.add_angles(v, np.swapaxes(T[:, :3, :3], 1, 2), axis)
+            # Voxels reached only outside the Jacobian subset get their statistics here.
+            missing = (v >= 0) & (acc.stats_count[np.maximum(v, 0)] == 0)
+            if missing.any():
+                acc.add_stats(_sample_stats(robot, Q[missing], grid))
         report("orientation cones", min(k + 1, n_chunks) / n_chunks)
     occupied = acc.count > 0
     beta = np.where(occupied[:, None, None], acc.beta, 0.0)

@@ -1,0 +1,124 @@
+import numpy as np
+import pytest
+
+from plans.errors import LayupError
+from plans.robot.capability import (
+    CapabilityMap,
+    OrientationBins,
+    VoxelGrid,
+    _random_rotations,
+    _sample_stats,
+    build_capability_map,
+    load_or_build,
+    sample_chunk,
+)
+from plans.robot.model import Iiwa14
+
+BUILD = dict(n_samples=300_000, n_stats=100_000, voxel_m=0.1, seed=3, chunk=100_000,
+             fill_voxels=20, boundary_voxels=20, ik_per_voxel=2, pool="all")
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return Iiwa14()
+
+
+@pytest.fixture(scope="module")
+def cmap(robot):
+    stages = []
+    cm = build_capability_map(robot, progress=lambda s, f: stages.append(s), **BUILD)
+    assert {"sampling", "uniformity fill", "boundary", "orientation cones"} <= set(stages)
+    return cm
+
+
+def test_the_summaries_lose_no_build_sample(robot, cmap):
+    # Table 4's first check: every configuration the map was built from is accepted.
+    for k in range(3):
+        Q = sample_chunk(robot, BUILD["n_samples"], BUILD["seed"], BUILD["chunk"], k)
+        T = robot.fk_batch(Q)
+        # A milliradian of slack absorbs the float32 storage of the axes (arccos turns a
+        # 1e-8 rounding near an angle of 0 into 1e-4 rad).
+        assert cmap.with_filter(margin_rad=1e-3).accepts(T).all()
+
+
+def test_recall_on_fresh_configurations(robot, cmap):
+    Q = robot.random_configurations(np.random.default_rng(123), 50_000)
+    T = robot.fk_batch(Q)
+    # A small, coarse build: the cells alone generalise best, the paper's cones less so.
+    assert cmap.accepts(T).mean() > 0.9
+    assert cmap.accepts_direction(T[:, :3, 3], T[:, :3, 2]).mean() > 0.99
+
+
+def test_far_and_unreached_poses_are_rejected(robot, cmap):
+    rng = np.random.default_rng(5)
+    T = np.tile(np.eye(4), (100, 1, 1))
+    T[:, :3, :3] = _random_rotations(rng, 100)
+    T[:, :3, 3] = rng.normal(size=(100, 3))
+    T[:, :3, 3] *= (1.5 / np.linalg.norm(T[:, :3, 3], axis=1))[:, None]
+    T[:, 2, 3] += 0.36  # 1.5 m from the shoulder: beyond the 0.95 m reach
+    assert not cmap.accepts(T).any()
+    # Pointing the flange straight down at full stretch above the shoulder is impossible.
+    up = np.eye(4)
+    up[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    up[:3, 3] = [0.0, 0.0, 1.28]
+    assert not cmap.accepts(up)
+    assert cmap.accepts(robot.fk(np.zeros(7)))  # while the stretched arm itself is in
+
+
+def test_singularity_filter(robot, cmap):
+    T = robot.fk_batch(robot.random_configurations(np.random.default_rng(6), 1000))
+    strict = cmap.with_filter(min_manipulability=1e3)
+    assert not strict.accepts(T).any()
+    occupied = cmap.count > 0
+    assert np.all(cmap.manipulability[occupied] > 0.0)
+
+
+def test_capacity_bounds_hold_for_the_sampled_configurations(robot):
+    rng = np.random.default_rng(7)
+    Q = robot.random_configurations(rng, 20)
+    grid = VoxelGrid.around(np.array([0.0, 0.0, 0.36]), 1.0, 0.1)
+    s = _sample_stats(robot, Q, grid)
+    lim = robot.limits
+    for q, speed, force in zip(Q, s["speed"], s["force"], strict=True):
+        Jv = robot.jacobian(q)[:3]
+        for u in rng.normal(size=(10, 3)):
+            u /= np.linalg.norm(u)
+            # Joint rates for speed * u through the weighted pseudo-inverse stay in limits.
+            W = np.diag(lim.qd_max)
+            qd = W @ np.linalg.pinv(Jv @ W) @ (speed * u)
+            assert np.all(np.abs(qd) <= lim.qd_max * (1 + 1e-9))
+            assert np.allclose(Jv @ qd, speed * u)
+            # A force of ``force`` in any direction needs torques within the limits.
+            assert np.all(np.abs(Jv.T @ (force * u)) <= lim.tau_max * (1 + 1e-9))
+
+
+def test_save_load_roundtrip_and_cache(robot, cmap, tmp_path):
+    path = cmap.save(tmp_path / "map.npz")
+    assert path.stat().st_size < 5e6
+    back = CapabilityMap.load(path)
+    T = robot.fk_batch(robot.random_configurations(np.random.default_rng(8), 2000))
+    assert np.array_equal(back.accepts(T), cmap.accepts(T))
+    assert np.array_equal(back.count, cmap.count)
+    # load_or_build reads an existing cache instead of building.
+    cached = load_or_build(path, robot)
+    assert np.array_equal(cached.cells, cmap.cells)
+    (tmp_path / "bad.npz").write_bytes(b"not a map")
+    with pytest.raises(LayupError):
+        CapabilityMap.load(tmp_path / "bad.npz")
+
+
+def test_grid_and_bins():
+    grid = VoxelGrid.around(np.zeros(3), 0.5, 0.1)
+    assert grid.shape == (10, 10, 10)
+    c = grid.centers(np.arange(grid.size))
+    assert np.array_equal(grid.index(c), np.arange(grid.size))
+    assert grid.index(np.array([[2.0, 0.0, 0.0]]))[0] == -1
+    bins = OrientationBins(64, 8)
+    R = _random_rotations(np.random.default_rng(9), 5000)
+    cells = bins.cells(R)
+    assert cells.min() >= 0 and cells.max() < bins.n_cells
+    assert len(np.unique(cells)) > 0.9 * bins.n_cells  # uniform rotations fill the cells
+    with pytest.raises(LayupError):
+        OrientationBins(1, 1)
+    with pytest.raises(LayupError):
+        build_capability_map(Iiwa14(), n_samples=0)
