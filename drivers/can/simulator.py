@@ -47,6 +47,9 @@ class DeviceSimulator:
         self.guard_time_s = 0.0
         self.faults = p.FaultFlag.NONE
         self.requests_seen = 0
+        #: Delay before each response is sent, s: a slow or congested device (fault injection).
+        self.response_delay_s = 0.0
+        self._delayed: list[tuple[float, can.Message]] = []
         self._silent = False
         self._heartbeat_stopped = False
         self._nack_next: list[int] = []
@@ -148,6 +151,8 @@ class DeviceSimulator:
                 self._advance(now)
                 if msg is not None and not msg.is_error_frame:
                     self._on_frame(bus, msg, now)
+                while self._delayed and self._delayed[0][0] <= now:
+                    bus.send(self._delayed.pop(0)[1])
                 if now >= next_beat:
                     next_beat = now + self.heartbeat_period_s
                     if not (self._silent or self._heartbeat_stopped):
@@ -186,7 +191,11 @@ class DeviceSimulator:
             status, payload = self._nack_next.pop(0), b""
         else:
             status, payload = self._dispatch(req, now)
-        bus.send(p.Response(self.node_id, req.op, req.seq, status, payload).to_message())
+        resp = p.Response(self.node_id, req.op, req.seq, status, payload).to_message()
+        if self.response_delay_s > 0:
+            self._delayed.append((now + self.response_delay_s, resp))
+        else:
+            bus.send(resp)
 
     def _dispatch(self, req: p.Request, now: float) -> tuple[int, bytes]:
         if req.op == p.Op.IDENTIFY:

@@ -108,6 +108,20 @@ def test_unanswered_request_is_a_device_timeout(heater, sim):
     assert heater.state is State.ERROR
 
 
+def test_a_late_acknowledgement_is_a_timeout_and_never_answers_a_later_request(heater, sim):
+    sim.response_delay_s = 0.15  # longer than the 0.1 s acknowledgement timeout
+    with pytest.raises(DeviceTimeout, match="no answer to HEATER_SETPOINT"):
+        heater.set_setpoint(40.0)
+    assert heater.state is State.ERROR
+    sim.response_delay_s = 0.0
+    heater.recover()  # the late ACK arrives around this handshake and must be ignored
+    time.sleep(0.1)
+    heater.activate()
+    # The write was applied although its ACK came late: after a timeout, read back.
+    assert heater.setpoint_c() == pytest.approx(40.0)
+    assert heater.temperature_c() < 40.0
+
+
 def test_heartbeats_keep_a_quiet_but_healthy_device_alive(heater):
     time.sleep(3 * HB_S)  # no requests at all: supervision alone must not trip
     assert heater.state is State.ACTIVE
