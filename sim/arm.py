@@ -30,6 +30,11 @@ ROT_DAMPING_NMS_RAD = 6.0
 #: Nullspace damping (and weak posture spring) keeping the redundant elbow from drifting.
 NULL_DAMPING_NMS_RAD = 2.0
 NULL_STIFFNESS_NM_RAD = 5.0
+#: The roller's elastomer cover: contact stiffness and damping, N/m and N s/m. A rigid contact
+#: chatters at the physics rate under torque control (impulses alternate 0 / 2F every step);
+#: a compliant cover, as real drape rollers have, makes the contact force continuous.
+ROLLER_CONTACT_STIFFNESS_N_M = 4.0e4
+ROLLER_CONTACT_DAMPING_NS_M = 400.0
 
 
 @dataclass(frozen=True)
@@ -104,6 +109,8 @@ class Arm:
             # The roller spins freely on its axle, so the mold resists it only by rolling
             # friction; the fixed contact spheres stand in for it with almost no sliding friction.
             pb.changeDynamics(self.body, self.contact_links[0], lateralFriction=0.02,
+                              contactStiffness=ROLLER_CONTACT_STIFFNESS_N_M,
+                              contactDamping=ROLLER_CONTACT_DAMPING_NS_M,
                               physicsClientId=client)  # fmt: skip
         self.reset(q0_rad)
         self._torque_cmd = np.zeros(N_JOINTS)

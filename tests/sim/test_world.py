@@ -100,11 +100,6 @@ def test_heater_first_order_lag():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    reason="known gap: on mold D's crown the roller rides on an outer contact sphere ~4 mm above "
-    "the commanded contact point and the measured normal force stays far below 20 N",
-    strict=False,
-)
 def test_impedance_presses_with_the_commanded_force():
     from plans.robot.ik import ConstrainedIk, IkTarget
     from plans.robot.model import Iiwa14
@@ -112,15 +107,21 @@ def test_impedance_presses_with_the_commanded_force():
     with World(WorldOptions(ply=False)) as w:
         T_wr = yaw_pose(0.0, -0.6, 90)
         arm = w.add_arm("drape", T_wr, "roller")
-        top = w.mold.height(np.array([[0.0, -0.03]]))[0]
-        T_target = np.diag([1.0, -1.0, -1.0, 1.0])  # roller pressing straight down
+        xy = np.array([[0.0, -0.03]])
+        top, n = w.mold.height(xy)[0], w.mold.normal(xy)[0]
+        # The roller presses along -n with its axle across the slope (along world x).
+        z = -n
+        y = np.array([1.0, 0.0, 0.0]) - z[0] * z
+        y /= np.linalg.norm(y)
+        T_target = np.eye(4)
+        T_target[:3, :3] = np.column_stack([np.cross(y, z), y, z])
         T_target[:3, 3] = (0.0, -0.03, top)
         ik = ConstrainedIk(Iiwa14(payload=arm.tool.roller.payload))
         target = IkTarget(np.linalg.inv(T_wr) @ T_target, arm.T_flange_tcp)
         res = ik.solve(target, arm.joint_state()[0])
         assert res.success
         lifted = T_target.copy()
-        lifted[2, 3] += 0.02
+        lifted[:3, 3] += 0.02 * n
         res_up = ik.solve(IkTarget(np.linalg.inv(T_wr) @ lifted, arm.T_flange_tcp), res.q)
         arm.reset(res_up.q)
         arm.set_impedance(Impedance(np.array([3000.0, 3000.0, 2000.0]), 20.0))
