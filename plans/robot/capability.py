@@ -18,7 +18,10 @@ import numpy as np
 from plans.errors import LayupError
 from plans.robot.model import N_JOINTS, Iiwa14
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
+_SALT_SAMPLES = 0x5EED
+_SALT_IK = 0x1C
+_TABLE_U, _TABLE_PHI = 256, 512
 Progress = Callable[[str, float], None]
 
 
@@ -100,21 +103,39 @@ class OrientationBins:
         return self.n_directions * self.n_roll
 
     def _frames(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        d = fibonacci_sphere(self.n_directions)
-        ref = np.where(np.abs(d[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
-        e1 = np.cross(ref, d)
-        e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-        return d, e1, np.cross(d, e1)
+        cached = self.__dict__.get("_cache")
+        if cached is None:
+            d = fibonacci_sphere(self.n_directions)
+            ref = np.where(np.abs(d[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
+            e1 = np.cross(ref, d)
+            e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+            # Nearest direction by table lookup over (cos theta, phi): a fixed function of
+            # the direction, as exact as the build needs since build and query share it.
+            u = (np.arange(_TABLE_U) + 0.5) / _TABLE_U * 2.0 - 1.0
+            phi = (np.arange(_TABLE_PHI) + 0.5) / _TABLE_PHI * 2.0 * np.pi - np.pi
+            uu, pp = np.meshgrid(u, phi, indexing="ij")
+            s = np.sqrt(1.0 - uu**2)
+            c = np.stack([s * np.cos(pp), s * np.sin(pp), uu], axis=-1).reshape(-1, 3)
+            table = np.argmax(c @ d.T, axis=1).astype(np.int32).reshape(_TABLE_U, _TABLE_PHI)
+            cached = (d, e1, np.cross(d, e1), table)
+            object.__setattr__(self, "_cache", cached)  # derived data, not state
+        return cached[:3]
 
     def direction_bins(self, z: np.ndarray) -> np.ndarray:
         """Return the direction bin of unit vectors (n, 3)."""
-        d, _, _ = self._frames()
-        return np.argmax(np.asarray(z) @ d.T, axis=1)
+        self._frames()
+        table = self.__dict__["_cache"][3]
+        z = np.asarray(z, dtype=float)
+        iu = ((z[:, 2] + 1.0) * (0.5 * _TABLE_U)).astype(np.int64)
+        ip = ((np.arctan2(z[:, 1], z[:, 0]) + np.pi) * (_TABLE_PHI / (2.0 * np.pi))).astype(
+            np.int64
+        )
+        return table[np.clip(iu, 0, _TABLE_U - 1), np.clip(ip, 0, _TABLE_PHI - 1)]
 
     def cells(self, R: np.ndarray) -> np.ndarray:
         """Return the cell index of each rotation (n, 3, 3) (columns: flange axes)."""
-        d, e1, e2 = self._frames()
-        k = np.argmax(R[:, :, 2] @ d.T, axis=1)
+        _, e1, e2 = self._frames()
+        k = self.direction_bins(R[:, :, 2])
         x = R[:, :, 0]
         roll = np.arctan2(np.einsum("ni,ni->n", x, e2[k]), np.einsum("ni,ni->n", x, e1[k]))
         r = np.floor((roll + np.pi) / (2.0 * np.pi) * self.n_roll).astype(np.int64)
@@ -187,7 +208,11 @@ class CapabilityMap:
     @property
     def reachable(self) -> np.ndarray:
         """(V,) bool: voxels with samples and enough mean manipulability."""
-        return (self.count > 0) & (self.manipulability >= self.min_manipulability)
+        cached = self.__dict__.get("_reachable")
+        if cached is None:
+            cached = (self.count > 0) & (self.manipulability >= self.min_manipulability)
+            object.__setattr__(self, "_reachable", cached)  # derived data, not state
+        return cached
 
     def with_filter(
         self, min_manipulability: float | None = None, margin_rad: float | None = None
@@ -241,13 +266,23 @@ class CapabilityMap:
         voxel's band [beta_1 - margin, beta_2 + margin] about the principal axis.
         """
         vv, ok = self._voxels(p_base)
-        m = self.margin_rad
+        cos_lo, cos_hi = self._cone_cosines()
         for k in axes:
-            a = self.axis[vv, k].astype(float)
-            cosang = np.clip(np.einsum("ni,ni->n", a, R_base[:, :, k]), -1.0, 1.0)
-            ang = np.arccos(cosang)
-            ok &= (ang >= self.beta[vv, k, 0] - m) & (ang <= self.beta[vv, k, 1] + m)
+            # Angles in [0, pi] order opposite to their cosines: no arccos per query.
+            c = np.einsum("ni,ni->n", self.axis[vv, k], R_base[:, :, k])
+            ok &= (c <= cos_lo[vv, k]) & (c >= cos_hi[vv, k])
         return ok
+
+    def _cone_cosines(self) -> tuple[np.ndarray, np.ndarray]:
+        cached = self.__dict__.get("_cos")
+        if cached is None:
+            m = self.margin_rad
+            lo = np.cos(np.clip(self.beta[..., 0].astype(float) - m, 0.0, np.pi))
+            hi = np.cos(np.clip(self.beta[..., 1].astype(float) + m, 0.0, np.pi))
+            # Widen by float32 rounding of the stored axes so no sample falls off an edge.
+            cached = (lo + 1e-6, hi - 1e-6)
+            object.__setattr__(self, "_cos", cached)
+        return cached
 
     # -- persistence ---------------------------------------------------------------------
 
@@ -487,10 +522,10 @@ def _ik_samples(
     """Solve IK at voxel centres for random orientations; return the configurations found."""
     from plans.robot.ik import ConstrainedIk, IkSettings, IkTarget
 
-    ik = ConstrainedIk(
-        robot, IkSettings(position_tol_m=1e-4, orientation_tol_rad=1e-3, max_restarts=2),
-        seed=rng,
+    settings = IkSettings(
+        position_tol_m=1e-4, orientation_tol_rad=1e-3, max_restarts=1, max_iterations=40
     )
+    ik = ConstrainedIk(robot, settings, seed=rng)
     found = []
     centers = grid.centers(voxels)
     for c in centers:
@@ -507,7 +542,9 @@ def _ik_samples(
 def sample_chunk(robot: Iiwa14, n_samples: int, seed: int, chunk: int, k: int) -> np.ndarray:
     """Return chunk ``k`` of the random joint samples a build with these arguments uses."""
     m = min(chunk, n_samples - k * chunk)
-    return robot.random_configurations(np.random.default_rng([seed, k]), m)
+    # A salt keeps the build's streams apart from generators seeded with plain integers
+    # (SeedSequence(0) and SeedSequence([0, 0]) are the same stream).
+    return robot.random_configurations(np.random.default_rng([seed, _SALT_SAMPLES, k]), m)
 
 
 def build_capability_map(
@@ -587,7 +624,7 @@ def build_capability_map(
         orient_pass(Q)
         report("sampling", (k + 1) / n_chunks)
 
-    rng = np.random.default_rng([seed, n_chunks, 1])
+    rng = np.random.default_rng([seed, _SALT_IK])
     counts = acc.count.reshape(grid.shape)
     near = _neighbour_mean(counts).ravel()
     sparse = np.flatnonzero((acc.count > 0) & (acc.count < 0.25 * near))
