@@ -9,7 +9,12 @@ from __future__ import annotations
 import argparse
 import importlib
 
-BENCH_MODULES: tuple[str, ...] = ("cell.bench.ik", "cell.bench.drape", "cell.bench.sim")
+BENCH_MODULES: tuple[str, ...] = (
+    "cell.bench.ik",
+    "cell.bench.capability",
+    "cell.bench.drape",
+    "cell.bench.sim",
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
