@@ -330,3 +330,47 @@ def test_solver_residual_jacobians_match_finite_differences(roller_robot, roller
             rm, _, hm, _, _, _ = ik._residuals(target, q - e, ctx, flags)
             assert np.allclose((rp - rm) / (2 * eps), Jr[:, i], atol=1e-6)
             assert np.allclose((hp - hm) / (2 * eps), G[:, i], rtol=1e-4, atol=1e-4)
+
+
+class _Cylinder:
+    """A cylinder of radius r along the mold y axis, |y| <= half_length."""
+
+    def __init__(self, r, half_length):
+        self.r, self.h = r, half_length
+
+    def distance(self, p):
+        radial = np.maximum(np.hypot(p[:, 0], p[:, 2]) - self.r, 0.0)
+        return np.hypot(radial, np.maximum(np.abs(p[:, 1]) - self.h, 0.0))
+
+
+def test_roller_path_over_a_cylinder_with_tcp_assignment(roller_robot, roller):
+    from plans.robot.se3 import invert, translation
+    from plans.robot.tcp_assignment import assign_tcps
+
+    radius = 0.15
+    mold = _Cylinder(radius, 0.2)
+    T_wp = []
+    for a in np.deg2rad(np.linspace(-40.0, 40.0, 41)):
+        n = np.array([np.sin(a), 0.0, np.cos(a)])
+        z, y = -n, np.array([0.0, 1.0, 0.0])  # press into the surface, axle along y
+        T_wp.append(make_transform(np.column_stack([np.cross(y, z), y, z]), radius * n))
+    T_wp = np.array(T_wp)
+    theta, candidates = roller.tcp_candidates()
+    tcps = assign_tcps(T_wp, candidates, field=mold, tool_spheres=roller.spheres(),
+                       clearance_m=0.005)
+    assert tcps.collision_free
+    # Contacting the roller off its bottom keeps the flange within 5 degrees of vertical.
+    tilt = angle_between(tcps.T_mold_flange[:, :3, 2], np.array([0.0, 0.0, -1.0]))
+    assert tilt.max() <= np.deg2rad(5.0) + 1e-9
+    T_mold_base = translation(0.0, -0.6, -0.1)
+    targets = [
+        IkTarget(invert(T_mold_base) @ T, tcp, CONE)
+        for T, tcp in zip(T_wp, tcps.T_flange_tcp, strict=True)
+    ]
+    spheres = SphereModel(roller_robot, roller)
+    settings = IkSettings(contact_force_n=25.0, min_manipulability=0.01)
+    ik = ConstrainedIk(roller_robot, settings, spheres, mold, T_mold_base)
+    q0 = np.array([np.pi / 2, 0.5, 0.0, -1.4, 0.0, 1.0, 0.0])
+    res = solve_path(ik, targets, q0, speed_mps=0.04)
+    assert res.success, res.results[res.first_failure].violations
+    assert all(spheres.clearance(q, mold, T_mold_base).min() >= -1e-9 for q in res.q)
