@@ -21,6 +21,12 @@ from cell.hal.trajectory import ImpedanceCommand, JointState, JointTrajectory, W
 #: Sub-steps per trajectory segment at which the interpolated motion is checked: the cubic
 #: between samples can overshoot a bound that every sample respects.
 CHECK_SUBSTEPS = 8
+#: Largest joint motion between two checked points, rad: about 1 cm at the flange of an
+#: outstretched arm, so that a sparse trajectory cannot cut through the workspace boundary
+#: between checked points.
+CHECK_STEP_RAD = 0.01
+#: Bound on the checked points of one trajectory, so a check never takes seconds.
+CHECK_MAX_POINTS = 200_000
 
 FlangeKinematics = Callable[[np.ndarray], np.ndarray]
 
@@ -159,7 +165,10 @@ class Robot(Device):
     def check_trajectory(self, trajectory: JointTrajectory) -> None:
         """Raise :class:`LimitViolation` if any part of ``trajectory`` exceeds a limit."""
         lim = self.limits
-        t, q, qd = hermite(trajectory)
+        seg = np.max(np.abs(np.diff(trajectory.positions_rad, axis=0)))
+        substeps = max(CHECK_SUBSTEPS, int(np.ceil(seg / CHECK_STEP_RAD)))
+        substeps = min(substeps, max(CHECK_SUBSTEPS, CHECK_MAX_POINTS // (len(trajectory) - 1)))
+        t, q, qd = hermite(trajectory, substeps)
         self._check_bounds("position", t, q, lim.joint_lower_rad, lim.joint_upper_rad, "rad")
         # The interpolated speed may exceed the bound only by rounding.
         vmax = lim.max_speed_rad_s * (1 + 1e-6)

@@ -167,6 +167,31 @@ class RobotContract:
                 r.execute(cosine_move(q0, dq, 10.0))
             np.testing.assert_allclose(self.q(r), q0, atol=self.position_tolerance_rad)
 
+    def test_refuses_a_sparse_trajectory_that_dips_out_between_checked_points(self, make_robot):
+        # One 30 s segment whose flange is lowest (0.273 m) between the points a fixed 8
+        # sub-steps would check (lowest there: 0.281 m): the check must follow the joint motion
+        # finely enough to see the dip below a 0.277 m floor.
+        q0 = [1.37, -1.35, -0.72, 0.42, -1.29, 1.37, 0.84]
+        q1 = [-1.14, -1.26, 0.18, 0.66, 1.39, -1.22, 1.16]
+        traj = JointTrajectory([0.0, 30.0], [q0, q1], np.zeros((2, 7)))
+        base = iiwa14_datasheet_limits()
+
+        def with_floor(z_m):
+            return RobotLimits(
+                base.joint_lower_rad,
+                base.joint_upper_rad,
+                base.max_speed_rad_s,
+                base.max_torque_nm,
+                workspace_lower_m=[-1.0, -1.0, z_m],
+                workspace_upper_m=[1.0, 1.0, 1.35],
+            )
+
+        with make_robot(limits=with_floor(0.27)) as r:
+            r.check_trajectory(traj)  # clear of a floor just below the dip
+        with make_robot(limits=with_floor(0.277)) as r:
+            with pytest.raises(LimitViolation, match="outside the workspace"):
+                r.check_trajectory(traj)
+
     def test_refuses_a_trajectory_that_does_not_start_here(self, active):
         q0 = self.q(active)
         start = q0 + np.r_[0.2, np.zeros(6)]
