@@ -46,6 +46,9 @@ class Material:
             ``docs/drape-model.md`` and ``plans.drape.solver.calibrate_bend_scale``.
         bend_smoothing_rad: Width of the pseudo-Huber smoothing that removes the Eq. 5 kink
             at a straight link pair, rad; below it the hinge behaves like an elastic beam.
+        bend_linear_above_rad: Deflection per hinge (rad, at ``fit_link_length_m``) beyond which
+            the Eq. 5 exponentials continue linearly: past a right angle, outside the range a
+            cantilever test measures, the fit's steep term would otherwise reach 1e10 units.
         bending_length_m: Cantilever bending length the default ``bend_energy_scale_j`` was
             calibrated for, m (documentation of the calibration; not read by the model).
     """
@@ -65,6 +68,7 @@ class Material:
     shear_energy_scale_j: float = 1.0e-3
     bend_energy_scale_j: float = 0.1203
     bend_smoothing_rad: float = 0.05
+    bend_linear_above_rad: float = 1.6
     bending_length_m: float = 0.065
 
     def __post_init__(self) -> None:
@@ -78,6 +82,7 @@ class Material:
         _check_range("material.shear_energy_scale_j", self.shear_energy_scale_j, 0.0, 1e3, "J")
         _check_range("material.bend_energy_scale_j", self.bend_energy_scale_j, 0.0, 1e3, "J")
         _check_range("material.bend_smoothing_rad", self.bend_smoothing_rad, 1e-3, 0.5, "rad")
+        _check_range("material.bend_linear_above_rad", self.bend_linear_above_rad, 0.5, 3.0, "rad")
         _check_range("material.bending_length_mm", self.bending_length_m * 1e3, 1.0, 1e3, "mm")
 
 

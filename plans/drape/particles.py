@@ -145,6 +145,7 @@ def bend_energy_of_cos(
     b1: float,
     a2: float,
     b2: float,
+    phi_max: float = 1.6,
 ) -> tuple[np.ndarray, ...]:
     """Smoothed Eq. 5 bending energy of a hinge and its first two derivatives in ``c``.
 
@@ -160,7 +161,11 @@ def bend_energy_of_cos(
     * ``psi_ref = psi * fit_link_length / link_length`` maps the mesh's hinge to the fit's mesh;
     * ``phi_s = sqrt(psi_ref**2 + delta**2) - delta`` (pseudo-Huber): quadratic, like an
       elastic beam, for ``psi_ref << delta``; the fit's deflection less ``delta`` above it;
-    * ``e = scale * (U(pi - phi_s) - U(pi))``, convex and increasing in ``phi_s``.
+    * ``e = scale * (U(pi - phi_s) - U(pi))``, convex and increasing in ``phi_s``;
+    * beyond ``phi_s = phi_max`` (outside what a cantilever test measures) both exponentials
+      continue linearly: the steep term stays a barrier against folding, but with a bounded
+      stiffness, so a rough start guess does not produce forces of 1e18 N and a Hessian that
+      only an enormous shift can make positive definite.
 
     Args:
         c: Cosine of the deflection, any shape.
@@ -171,6 +176,7 @@ def bend_energy_of_cos(
         b1: Eq. 5 exponent of the steep term, 1/rad.
         a2: Eq. 5 factor of the gentle term.
         b2: Eq. 5 exponent of the gentle term, 1/rad.
+        phi_max: Smoothed deflection (rad, fit mesh) above which the fit continues linearly.
 
     Returns:
         ``(e, de/dc, d2e/dc2)``, each shaped like ``c``.
@@ -186,8 +192,8 @@ def bend_energy_of_cos(
     phi = r - delta
     dphi = 0.5 / r
     ddphi = -0.25 / (r2 * r)
-    v1, s1, c1 = _exp_capped(b1 * (phi - np.pi))
-    v2, s2, c2 = _exp_capped(b2 * (phi - np.pi))
+    v1, s1, c1 = _exp_capped(b1 * (phi - np.pi), b1 * (phi_max - np.pi))
+    v2, s2, c2 = _exp_capped(b2 * (phi - np.pi), b2 * (phi_max - np.pi))
     f = a1 * v1 + a2 * v2 - a1 * np.exp(-b1 * np.pi) - a2 * np.exp(-b2 * np.pi)
     df = a1 * b1 * s1 + a2 * b2 * s2
     ddf = a1 * b1 * b1 * c1 + a2 * b2 * b2 * c2
@@ -197,17 +203,12 @@ def bend_energy_of_cos(
     return e, d1, d2
 
 
-# Beyond this exponent the fit's exponentials continue linearly: only a ply folded back on
-# itself gets there, and an overflow to inf would turn a line-search trial into NaNs.
-_EXP_CAP = 50.0
-
-
-def _exp_capped(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``exp(z)`` and its first two derivatives, continued linearly (C1) above ``_EXP_CAP``."""
-    zc = np.minimum(z, _EXP_CAP)
+def _exp_capped(z: np.ndarray, cap: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``exp(z)`` and its first two derivatives, continued linearly (C1) above ``cap``."""
+    zc = np.minimum(z, cap)
     ez = np.exp(zc)
-    over = z > _EXP_CAP
-    val = np.where(over, ez * (1.0 + (z - _EXP_CAP)), ez)
+    over = z > cap
+    val = np.where(over, ez * (1.0 + (z - cap)), ez)
     return val, ez, np.where(over, 0.0, ez)
 
 
@@ -476,7 +477,15 @@ class PlyModel:
     def _bend(self, c: np.ndarray, scale: np.ndarray):
         m = self.material
         e, d1, d2 = bend_energy_of_cos(
-            c, 1.0, self.rho, m.bend_smoothing_rad, m.bend_a1, m.bend_b1, m.bend_a2, m.bend_b2
+            c,
+            1.0,
+            self.rho,
+            m.bend_smoothing_rad,
+            m.bend_a1,
+            m.bend_b1,
+            m.bend_a2,
+            m.bend_b2,
+            m.bend_linear_above_rad,
         )
         return e * scale, d1 * scale, d2 * scale
 

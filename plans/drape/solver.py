@@ -66,7 +66,7 @@ class SolveOptions:
         contact: Optional soft contact penalty.
     """
 
-    max_iter: int = 60
+    max_iter: int = 300
     gtol_rel: float = 1e-4
     max_step_links: float = 2.0
     contact: ContactPenalty | None = None
@@ -333,38 +333,30 @@ class DrapeSolver:
         uv_fix = uv[plan.fixed_idx]
         uv_mean, p_mean = uv_fix.mean(axis=0), p_fix.mean(axis=0)
         duv, dp = uv_fix - uv_mean, p_fix - p_mean
-        _, s, vt = np.linalg.svd(duv, full_matrices=False) if len(duv) > 1 else (None, [0.0], None)
-        tol = 1e-9 * m.link_m
-        if len(s) == 2 and s[1] > tol:
-            a_map = np.linalg.lstsq(duv, dp, rcond=None)[0].T  # (3, 2)
-        else:
-            # Collinear (or single) fixed particles fix the map along one direction only.
-            d = vt[0] if s[0] > tol else np.array([1.0, 0.0])
-            proj = duv @ d
-            denom = float(proj @ proj)
-            a = (dp.T @ proj) / denom if denom > tol**2 else np.array([d[0], d[1], 0.0])
-            if np.linalg.norm(a) < 1e-6:
-                a = np.array([d[0], d[1], 0.0])
-            b = np.cross([0.0, 0.0, 1.0], a)
-            if np.linalg.norm(b) < 1e-9:
-                b = np.array([0.0, 1.0, 0.0])
-            b = b / np.linalg.norm(b)
-            n_dir = np.array([-d[1], d[0]])
-            a_map = np.outer(a, d) + np.outer(b, n_dir)
+        a_map = _affine_map(duv, dp, m.link_m)
         x = p_mean + (uv - uv_mean) @ a_map.T
         x[plan.fixed_idx] = p_fix
         if plan.nf == 0:
             return x
-        resid = p_fix - (p_mean + (uv_fix - uv_mean) @ a_map.T)
+        resid = p_fix - (p_mean + duv @ a_map.T)
         x[plan.free_idx] += plan.harmonic(resid)
-        # Energy along the sag direction: a coarse geometric scan, then golden-section refine.
+        self._sag(plan, x)
+        return x
+
+    def _sag(self, plan: _MaskPlan, x: np.ndarray) -> float:
+        """Lower the free particles of ``x`` (in place) along the Poisson sag field.
+
+        The amount is the one that minimises the energy; that energy is returned.
+        """
+        m = self.model
         span = max(m.rows, m.cols) * m.link_m
-        base = x.copy()
+        base = x[plan.free_idx, 2].copy()
 
         def energy_at(alpha: float) -> float:
-            x[plan.free_idx, 2] = base[plan.free_idx, 2] - alpha * plan.sag
+            x[plan.free_idx, 2] = base - alpha * plan.sag
             return self._energy0(plan, x)
 
+        # A coarse geometric scan, then golden-section refinement around its best point.
         alphas = np.concatenate([[0.0], span * np.geomspace(1e-3, 1.0, 13)])
         vals = [energy_at(a) for a in alphas]
         k = int(np.argmin(vals))
@@ -381,9 +373,9 @@ class DrapeSolver:
                 lo, c1, f1 = c1, c2, f2
                 c2 = lo + g * (hi - lo)
                 f2 = energy_at(c2)
-        best = min([(vals[k], alphas[k]), (f1, c1), (f2, c2)])[1]
-        energy_at(best)
-        return x
+        e_best, a_best = min([(vals[k], alphas[k]), (f1, c1), (f2, c2)])
+        energy_at(a_best)
+        return e_best
 
     def _warm(self, plan: _MaskPlan, targets_f: np.ndarray, prev: np.ndarray) -> np.ndarray:
         x = np.array(prev, dtype=float).reshape(-1, 3)
@@ -642,3 +634,29 @@ class DrapeSolver:
             message=message,
             n_free=plan.nf,
         )
+
+
+def _affine_map(duv: np.ndarray, dp: np.ndarray, link_m: float) -> np.ndarray:
+    """Least-squares linear map ``(3, 2)`` of centred rest coordinates onto centred targets.
+
+    ``duv`` has shape ``(k, 2)``, ``dp`` ``(k, 3)``. When the fixed particles are collinear (or
+    single) the map is completed by a horizontal direction.
+    """
+    tol = 1e-9 * link_m
+    if len(duv) > 1:
+        _, s, vt = np.linalg.svd(duv, full_matrices=False)
+    else:
+        s, vt = np.zeros(1), np.eye(2)
+    if len(s) == 2 and s[1] > tol:
+        return np.linalg.lstsq(duv, dp, rcond=None)[0].T
+    d = vt[0] if s[0] > tol else np.array([1.0, 0.0])
+    proj = duv @ d
+    denom = float(proj @ proj)
+    a = (dp.T @ proj) / denom if denom > tol**2 else np.array([d[0], d[1], 0.0])
+    if np.linalg.norm(a) < 1e-6:
+        a = np.array([d[0], d[1], 0.0])
+    b = np.cross([0.0, 0.0, 1.0], a)
+    if np.linalg.norm(b) < 1e-9:
+        b = np.array([0.0, 1.0, 0.0])
+    b = b / np.linalg.norm(b)
+    return np.outer(a, d) + np.outer(b, np.array([-d[1], d[0]]))

@@ -201,3 +201,17 @@ def test_bad_grids_are_refused():
         PlyModel(3, 5, 0.0)
     with pytest.raises(ValueError):
         PlyModel(3, 5, 0.02).energy(np.zeros((5, 3, 3)))
+
+
+def test_a_folded_hinge_is_a_steep_but_finite_barrier():
+    m = Material()
+    args = (1.0, 1.0, m.bend_smoothing_rad, m.bend_a1, m.bend_b1, m.bend_a2, m.bend_b2)
+    right, folded = bend_energy_of_cos(np.array([0.0, -1.0 + 1e-9]), *args)[0]
+    gentle = bend_energy_of_cos(np.array([math.cos(0.5)]), *args)[0][0]
+    assert folded > right > 100 * gentle
+    e, d1, d2 = bend_energy_of_cos(np.array([-1.0 + 1e-9]), *args)
+    assert np.isfinite(e).all() and np.isfinite(d1).all() and np.isfinite(d2).all()
+    # A ply crumpled at random keeps finite energy and forces.
+    model = PlyModel(4, 4, 0.015)
+    x = perturbed(model, 0.02, seed=5)
+    assert np.isfinite(model.energy(x)) and np.isfinite(model.gradient(x)).all()
