@@ -546,8 +546,12 @@ class ConstrainedIk:
             Jw = J[3:]
             dp = M.translation - Tt[:3, 3]
             y, yt = R[:, 1], Tt[:3, 1]
-            z, zt = R[:, 2], Tt[:3, 2]
-            phi = float(angle_between(z, zt))
+            # The cone angle and its axis in plain floats: this runs every iteration.
+            zx, zy, zz = R[:, 2].tolist()
+            tx, ty, tz = Tt[:3, 2].tolist()
+            cx, cy, cz = zy * tz - zz * ty, zz * tx - zx * tz, zx * ty - zy * tx
+            sin_phi = math.sqrt(cx * cx + cy * cy + cz * cz)
+            phi = math.atan2(sin_phi, zx * tx + zy * ty + zz * tz)
             limit = target.cone_rad * (1.0 - _MARGIN)
             m = 7 if phi > limit else 6
             r = np.empty(m)
@@ -561,8 +565,9 @@ class ConstrainedIk:
             )
             if m == 7:
                 ok = False
-                n = cross3(z, zt)
-                n /= max(math.sqrt(float(n @ n)), 1e-12)
+                # d phi = -n . omega with n the unit normal of the plane of z and z_target.
+                inv = 1.0 / max(sin_phi, 1e-12)
+                n = np.array([cx * inv, cy * inv, cz * inv])
                 r[6] = _W_ORI * (phi - limit)
                 Jr[6] = -_W_ORI * (n @ Jw)
         if active.pose_only:
