@@ -14,7 +14,7 @@ import pinocchio as pin
 from scipy.linalg.lapack import dpotrf as _dpotrf
 
 from plans.errors import LayupError
-from plans.robot.se3 import make_transform, translation
+from plans.robot.se3 import translation
 
 N_JOINTS = 7
 
@@ -27,6 +27,7 @@ IIWA14_TAU_MAX_NM = (320.0, 320.0, 176.0, 176.0, 110.0, 40.0, 40.0)
 # 126 mm past axis 6 (datasheet), i.e. 45 mm further along link 7's z axis.
 T_LINK7_FLANGE = translation(0.0, 0.0, 0.045)
 
+_MAX_TCP_FRAMES = 64
 LINK_NAMES = tuple(f"lbr_iiwa_link_{i}" for i in range(N_JOINTS + 1))
 
 
@@ -189,19 +190,7 @@ class Iiwa14:
         self.limits = limits or JointLimits.iiwa14()
         self.payload = payload
         self.T_link7_flange = T_LINK7_FLANGE.copy()
-        model = pin.buildModelFromUrdf(path)
-        if model.nq != N_JOINTS or model.nv != N_JOINTS:
-            raise LayupError(f"expected a {N_JOINTS}-joint arm in {path}, got nq={model.nq}")
-        for j in range(1, model.njoints):
-            if model.joints[j].shortname() != "JointModelRZ":
-                raise LayupError(f"joint {model.names[j]} is not revolute about z; unsupported")
-        if payload is not None and payload.mass_kg > 0.0:
-            com_link7 = self.T_link7_flange[:3, :3] @ payload.com_flange + self.T_link7_flange[
-                :3, 3
-            ]
-            # A point mass is enough for static torques; the tool's own inertia never enters.
-            tool = pin.Inertia(payload.mass_kg, com_link7, np.zeros((3, 3)))
-            model.inertias[N_JOINTS] = model.inertias[N_JOINTS] + tool
+        model = self._fresh_model()
         self._model = model
         self._data = model.createData()
         self._tcp_frames: dict[bytes, int] = {}
@@ -209,6 +198,23 @@ class Iiwa14:
         self._R_place = np.array([M.rotation for M in placements])  # (7, 3, 3)
         self._p_place = np.array([M.translation for M in placements])  # (7, 3)
         self._T_place = np.array([M.homogeneous for M in placements])
+
+    def _fresh_model(self) -> pin.Model:
+        path = self.urdf_path
+        model = pin.buildModelFromUrdf(path)
+        if model.nq != N_JOINTS or model.nv != N_JOINTS:
+            raise LayupError(f"expected a {N_JOINTS}-joint arm in {path}, got nq={model.nq}")
+        for j in range(1, model.njoints):
+            if model.joints[j].shortname() != "JointModelRZ":
+                raise LayupError(f"joint {model.names[j]} is not revolute about z; unsupported")
+        payload = self.payload
+        if payload is not None and payload.mass_kg > 0.0:
+            T = self.T_link7_flange
+            com_link7 = T[:3, :3] @ payload.com_flange + T[:3, 3]
+            # A point mass is enough for static torques; the tool's own inertia never enters.
+            tool = pin.Inertia(payload.mass_kg, com_link7, np.zeros((3, 3)))
+            model.inertias[N_JOINTS] = model.inertias[N_JOINTS] + tool
+        return model
 
     @property
     def pinocchio_model(self) -> pin.Model:
@@ -272,6 +278,11 @@ class Iiwa14:
         key = b"" if T_flange_tcp is None else np.asarray(T_flange_tcp, dtype=float).tobytes()
         fid = self._tcp_frames.get(key)
         if fid is None:
+            if len(self._tcp_frames) >= _MAX_TCP_FRAMES:
+                # Many distinct TCPs (e.g. one per waypoint): start the cache over rather than
+                # let the model grow without bound.
+                self._model = self._fresh_model()
+                self._tcp_frames.clear()
             T = self.T_link7_flange if T_flange_tcp is None else self.T_link7_flange @ T_flange_tcp
             if not np.allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-9):
                 raise LayupError("T_flange_tcp must be a rigid transform (orthonormal rotation)")
@@ -388,6 +399,3 @@ def _lin(row: list[np.ndarray], w: np.ndarray) -> np.ndarray:
     return np.zeros_like(row[0]) if out is None else out
 
 
-def link_transform(R: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """Return a 4x4 transform from a rotation and translation (re-exported for callers)."""
-    return make_transform(R, p)

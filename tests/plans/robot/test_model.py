@@ -171,3 +171,16 @@ def test_bad_inputs_raise_layup_errors(robot):
         Payload(-1.0)
     with pytest.raises(LayupError):
         Iiwa14(urdf_path="/nonexistent/robot.urdf")
+
+
+def test_many_distinct_tcps_stay_correct(robot):
+    # Each new TCP becomes a pinocchio frame; the cache restarts past its bound.
+    q = np.array([0.3, 0.5, -0.2, -1.0, 0.4, 0.8, 0.1])
+    T_f = robot.fk(q)
+    for i in range(150):
+        T_tcp = make_transform(rot_z(0.01 * i), np.array([0.0, 0.001 * i, 0.1]))
+        T, J = robot.kinematics(q, T_tcp)
+        assert np.allclose(T, T_f @ T_tcp, atol=1e-12)
+    assert robot.pinocchio_model.nframes < 16 + 70
+    with pytest.raises(LayupError):
+        robot.kinematics(q, np.diag([2.0, 1.0, 1.0, 1.0]))
