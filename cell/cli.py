@@ -20,6 +20,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "cell.commands.molds",
     "cell.commands.drape",
     "cell.commands.demo",
+    "cell.commands.grasp",
     "cell.commands.bench",
     "cell.commands.cell_check",
     "cell.commands.sim",

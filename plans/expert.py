@@ -35,7 +35,8 @@ class GraspPoint:
         position: Draped midpoint in the mold frame (3,), m.
         edge: Which ply edge: ``x_min``, ``x_max``, ``y_min`` or ``y_max``.
         robot: 0 for grasp1, 1 for grasp2.
-        last_stage: Last stage at which both nodes are still unconformed (0 = the flat ply).
+        last_stage: Last stage during which it can be held: the stage that conforms the first
+            of its two nodes (the gripper lets go as the roller reaches it).
     """
 
     index: int
@@ -46,8 +47,8 @@ class GraspPoint:
     last_stage: int
 
     def available(self, stage: int) -> bool:
-        """Whether the grasp point can be held while stage ``stage`` is being draped."""
-        return stage <= self.last_stage
+        """Whether the grasp point can be held while stage ``stage`` (1-based) is draped."""
+        return 1 <= stage <= self.last_stage
 
 
 @dataclass(frozen=True)
@@ -220,7 +221,7 @@ def grasp_points(
                 position=0.5 * (drape.nodes[a] + drape.nodes[b]),
                 edge=edge,
                 robot=robot,
-                last_stage=int(min(stage[a], stage[b])) - 1,
+                last_stage=int(min(stage[a], stage[b])),
             )
         )
     for robot in (GRASP1, GRASP2):
@@ -254,14 +255,21 @@ def expert_input(
             n = default_stage_count(float(geo.max()), drape.link_m)
         stage = band_stages(geo, n)
         auto.append("stages")
+    edges = spec.grasp_edges
     if spec.partition_line is not None:
         part = line_partition(drape.nodes, spec.partition_line, drape.link_m)
     else:
         part = axis_partition(drape.shape, drape.seed_node)
         auto.append("partition")
+        if edges is None:
+            # Each grasping robot stands on its side of the mold and holds the far edge of its
+            # half, the edge parallel to the partition (the paper's experts pick these too).
+            rows, cols = drape.shape
+            edges = ({"grasp1": ("x_min",), "grasp2": ("x_max",)} if rows >= cols
+                     else {"grasp1": ("y_min",), "grasp2": ("y_max",)})
     if spec.grasp_edges is None:
         auto.append("grasp_edges")
-    gps = grasp_points(drape, stage, part, spec.grasp_edges)
+    gps = grasp_points(drape, stage, part, edges)
     return ExpertInput(n, stage, part, geo, gps, tuple(auto))
 
 

@@ -147,3 +147,78 @@ def plot_drape(mold: Mold, result: DrapeResult, path: str | Path) -> None:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def plot_grasp_strip(mold: Mold, problem, plan, path: str | Path) -> None:
+    """Write the stage strip of a grasp plan, like the paper's Fig. 19.
+
+    One panel per stage with the shared ply under the final grasps: conformed particles blue,
+    unconformed green, unconformed particles touching the mold red, grasp locations magenta.
+    """
+    n = len(plan.combined)
+    ncol = min(4, n)
+    nrow = int(math.ceil(n / ncol))
+    fig = plt.figure(figsize=(4.2 * ncol, 3.6 * nrow), dpi=90)
+    fp = mold.footprint
+    sx, sy = np.meshgrid(np.linspace(fp.u_min, fp.u_max, 28), np.linspace(fp.v_min, fp.v_max, 28))
+    sz = mold.height(np.column_stack([sx.ravel(), sy.ravel()])).reshape(sx.shape)
+    top = max(mold.height_m + problem.settings.max_height_m, 0.05)
+    for k, c in enumerate(plan.combined):
+        ax = fig.add_subplot(nrow, ncol, k + 1, projection="3d")
+        ax.plot_wireframe(sx * 1e3, sy * 1e3, sz * 1e3, color="0.7", linewidth=0.3)
+        x = c.positions.reshape(-1, 3) * 1e3
+        conformed = (problem.stage < c.stage).ravel()
+        touching = c.colliding.ravel()
+        free = ~conformed & ~touching
+        ax.scatter(*x[conformed].T, s=3, c="tab:blue", depthshade=False)
+        ax.scatter(*x[free].T, s=3, c="tab:green", depthshade=False)
+        if touching.any():
+            ax.scatter(*x[touching].T, s=6, c="red", depthshade=False)
+        for r, seq in enumerate(plan.robots):
+            g = seq[k]
+            ax.scatter(*(g.location * 1e3), s=40, c="magenta", marker="o", depthshade=False)
+            ax.text(*(g.location * 1e3), f" {r + 1}:{g.action[0]}", fontsize=6)
+        ax.set_xlim(fp.u_min * 1e3, fp.u_max * 1e3)
+        ax.set_ylim(fp.v_min * 1e3, fp.v_max * 1e3)
+        ax.set_zlim(0, top * 1e3)
+        span = np.array([fp.u_max - fp.u_min, fp.v_max - fp.v_min, top])
+        ax.set_box_aspect(span / span.max())
+        ax.view_init(elev=25, azim=-60)
+        ax.set_title(
+            f"stage {c.stage}: E {c.energy_j * 1e3:.1f} mJ, touching {c.n_colliding}", fontsize=8
+        )
+        ax.tick_params(labelsize=5)
+    fig.suptitle(
+        "grasp plan: conformed (blue), unconformed (green), touching the mold (red), "
+        "grasp locations (magenta; g grasp, h hold, r reposition/regrasp)",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_grasp_energy(problem, plan, path: str | Path) -> None:
+    """Write the energy-versus-stage plot of a grasp plan (each robot's and the shared ply)."""
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4), dpi=100)
+    stages = [c.stage for c in plan.combined]
+    for r, seq in enumerate(plan.robots):
+        ax[0].plot(
+            stages,
+            [g.energy_j * 1e3 for g in seq],
+            "o-",
+            color=_ROBOT_COLOURS[r],
+            label=f"grasp{r + 1} (own partition)",
+        )
+    ax[0].plot(stages, [c.energy_j * 1e3 for c in plan.combined], "k.-", label="shared ply")
+    ax[0].set_xlabel("stage")
+    ax[0].set_ylabel("energy (mJ)")
+    ax[0].set_title("ply energy by stage")
+    ax[0].legend(fontsize=8)
+    ax[1].bar(stages, [c.n_colliding for c in plan.combined], color="tab:red")
+    ax[1].set_xlabel("stage")
+    ax[1].set_ylabel("particles touching the mold")
+    ax[1].set_title("unconformed particles touching the mold (shared ply)")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

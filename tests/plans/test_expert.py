@@ -54,8 +54,10 @@ def test_partition_splits_along_the_long_axis(drape_d):
     part = ex.partition
     assert (part[:, 8] == ON_LINE).all()
     assert (part[:, :8] == GRASP1).all() and (part[:, 9:] == GRASP2).all()
-    # symmetric: both robots get the same number of grasp points
-    assert len(ex.grasp_points_of(0)) == len(ex.grasp_points_of(1)) == 32
+    # by default each robot holds the far edge of its half: 16 grasp points each
+    assert {g.edge for g in ex.grasp_points_of(0)} == {"x_min"}
+    assert {g.edge for g in ex.grasp_points_of(1)} == {"x_max"}
+    assert len(ex.grasp_points_of(0)) == len(ex.grasp_points_of(1)) == 16
 
 
 def test_grasp_points_are_edge_midpoints_with_availability(drape_d):
@@ -65,9 +67,8 @@ def test_grasp_points_are_edge_midpoints_with_availability(drape_d):
         assert abs(a[0] - b[0]) + abs(a[1] - b[1]) == 1
         assert a[0] in (0, 16) or a[1] in (0, 16)
         np.testing.assert_allclose(g.position, 0.5 * (drape_d.nodes[a] + drape_d.nodes[b]))
-        assert g.last_stage == min(ex.stage[a], ex.stage[b]) - 1
-        assert g.available(0) and not g.available(12)
-        assert ON_LINE not in (ex.partition[a], ex.partition[b]) or True
+        assert g.last_stage == min(ex.stage[a], ex.stage[b])
+        assert g.available(1) and g.available(g.last_stage) and not g.available(g.last_stage + 1)
         assert ex.partition[a] in (g.robot, ON_LINE) and ex.partition[b] in (g.robot, ON_LINE)
 
 
@@ -93,6 +94,13 @@ def test_polygon_stages(drape_d):
     assert st[drape_d.seed_node] == 1 and st[0, 0] == 2
     with pytest.raises(JobError, match="uncovered"):
         polygon_stages(drape_d.nodes, (inner,))
+
+
+def test_every_stage_has_grasp_points(drape_d):
+    ex = expert_input(drape_d, ExpertSpec(), 12)
+    for robot in (0, 1):
+        for s in range(1, 13):
+            assert any(g.available(s) for g in ex.grasp_points_of(robot))
 
 
 def test_no_grasp_point_left_is_an_error(drape_d):

@@ -1,0 +1,288 @@
+"""The grasp plan of a job: both robots' sequences, combined on the shared ply, as a file.
+
+``plan_grasps`` runs the search for each robot on its virtual partition, then refines the two
+nominal sequences together so the shared unconformed ply stays off the mold (Fig. 17), and
+classifies each stage change as hold, reposition or regrasp (Fig. 13).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path as FsPath
+
+import numpy as np
+
+from plans.grasp.problem import ROBOT_NAMES, GraspProblem, StageEval
+from plans.grasp.search import Evaluator, NodeResult, RobotSearch, plan_robot
+
+log = logging.getLogger(__name__)
+
+HOLD_TOLERANCE_M = 1e-6
+
+
+@dataclass(frozen=True)
+class StageGrasp:
+    """What one robot does during one stage of the final plan.
+
+    Attributes:
+        stage: Stage (1-based).
+        gp: Grasp point index.
+        nodes: Its two ply nodes.
+        location: Grasp location in the mold frame (3,), m.
+        action: How the robot got here from the previous stage: ``grasp`` (first stage),
+            ``hold``, ``reposition`` (same grasp point, new location) or ``regrasp``.
+        energy_j: Energy of the robot's own plan at this stage, J.
+        colliding_fraction: Its ``n_c / n_f``.
+    """
+
+    stage: int
+    gp: int
+    nodes: tuple[tuple[int, int], tuple[int, int]]
+    location: np.ndarray
+    action: str
+    energy_j: float
+    colliding_fraction: float
+
+
+@dataclass(frozen=True)
+class CombinedStage:
+    """Both grippers together on the whole ply at one stage.
+
+    Attributes:
+        stage: Stage (1-based).
+        energy_j: Energy of the shared ply, J.
+        n_colliding: Unconformed particles (not due this stage) touching the mold.
+        n_tested: Such particles tested.
+        cost: Stage cost of the shared state.
+        colliding: Mask of the colliding particles ``(rows, cols)``.
+        positions: The ply state ``(rows, cols, 3)``, m.
+    """
+
+    stage: int
+    energy_j: float
+    n_colliding: int
+    n_tested: int
+    cost: float
+    colliding: np.ndarray = field(repr=False)
+    positions: np.ndarray = field(repr=False)
+
+
+@dataclass
+class GraspPlan:
+    """The final grasp plan.
+
+    Attributes:
+        searches: The per-robot searches (nominal sequences).
+        robots: The final sequence of each robot after the combined refinement.
+        combined: The shared ply at every stage under the final sequences.
+        time_s: Wall time of the whole plan, s.
+        combined_time_s: Of which the combined refinement, s.
+        problems: Stages where the ply cannot be kept off the mold, with the reason.
+    """
+
+    searches: list[RobotSearch]
+    robots: list[list[StageGrasp]]
+    combined: list[CombinedStage]
+    time_s: float
+    combined_time_s: float
+    problems: list[str]
+
+    def counts(self, robot: int) -> dict:
+        """Regrasps and repositions of one robot."""
+        acts = [g.action for g in self.robots[robot]]
+        return {
+            "regrasps": acts.count("regrasp"),
+            "repositions": acts.count("reposition"),
+            "holds": acts.count("hold"),
+        }
+
+    def colliding_particles(self, partition: np.ndarray, robot: int | None = None) -> int:
+        """Count unconformed particles touching the mold over all stages.
+
+        Only those on one robot's side and the partition line when ``robot`` is given.
+        """
+        total = 0
+        for c in self.combined:
+            mask = c.colliding
+            if robot is not None:
+                mask = mask & ((partition == robot) | (partition == -1))
+            total += int(mask.sum())
+        return total
+
+    def summary(self, partition: np.ndarray) -> dict:
+        """The ``--json`` object of ``layup grasp``."""
+        robots = []
+        for s in self.searches:
+            robots.append(
+                {
+                    "name": ROBOT_NAMES[s.robot],
+                    "nodes_total": s.nodes_total,
+                    "nodes_evaluated": s.nodes_evaluated,
+                    "cost": s.path.cost,
+                    "initial_cost": s.initial_cost,
+                    **self.counts(s.robot),
+                    "colliding_particles": self.colliding_particles(partition, s.robot),
+                    "solves": s.solves,
+                    "unconverged_solves": s.unconverged,
+                    "time_s": round(s.time_s, 3),
+                    "stop_reason": s.stop_reason,
+                }
+            )
+        return {
+            "robots": robots,
+            "colliding_particles": self.colliding_particles(partition),
+            "stages": len(self.combined),
+            "problems": self.problems,
+            "time_s": round(self.time_s, 3),
+            "combined_time_s": round(self.combined_time_s, 3),
+        }
+
+    def to_json(self, problem: GraspProblem) -> dict:
+        """The plan file: per robot per stage, grasp point, location, energy, contact, action."""
+        out = self.summary(problem.partition)
+        out["robots_plan"] = [
+            {
+                "name": ROBOT_NAMES[r],
+                "stages": [
+                    {
+                        "stage": g.stage,
+                        "grasp_point": g.gp,
+                        "nodes": [list(g.nodes[0]), list(g.nodes[1])],
+                        "location_m": [round(float(v), 6) for v in g.location],
+                        "energy_j": g.energy_j,
+                        "colliding_fraction": g.colliding_fraction,
+                        "action": g.action,
+                    }
+                    for g in self.robots[r]
+                ],
+            }
+            for r in range(len(self.robots))
+        ]
+        out["combined"] = [
+            {
+                "stage": c.stage,
+                "energy_j": c.energy_j,
+                "colliding_particles": c.n_colliding,
+                "tested_particles": c.n_tested,
+                "cost": c.cost,
+            }
+            for c in self.combined
+        ]
+        s = problem.settings
+        out["settings"] = {
+            "weights": [s.w_energy, s.w_collision, s.w_regrasp],
+            "collision_threshold_m": s.collision_threshold_m,
+            "max_height_m": s.max_height_m,
+            "step_m": s.step_m,
+        }
+        return out
+
+    def save(self, path: str | FsPath, problem: GraspProblem) -> None:
+        """Write ``grasp.json``."""
+        FsPath(path).write_text(json.dumps(self.to_json(problem), indent=1))
+
+
+def classify(seq: list[tuple[int, np.ndarray]]) -> list[str]:
+    """Action into each stage from the previous one (Fig. 13)."""
+    acts = []
+    for k, (gp, loc) in enumerate(seq):
+        if k == 0:
+            acts.append("grasp")
+        elif gp != seq[k - 1][0]:
+            acts.append("regrasp")
+        elif np.linalg.norm(loc - seq[k - 1][1]) > HOLD_TOLERANCE_M:
+            acts.append("reposition")
+        else:
+            acts.append("hold")
+    return acts
+
+
+def plan_grasps(
+    problem: GraspProblem,
+    time_limit_s: float = 60.0,
+    workers: int | None = None,
+    searches: list[RobotSearch] | None = None,
+) -> GraspPlan:
+    """Plan both robots and combine them.
+
+    Args:
+        problem: The grasp problem.
+        time_limit_s: Time limit of each robot's anytime search, s.
+        workers: Worker processes (default: one per core, at most two).
+        searches: Per-robot searches already made (skip the search).
+    """
+    t0 = time.perf_counter()
+    with Evaluator(problem, workers) as ev:
+        if searches is None:
+            searches = [plan_robot(problem, r, ev, time_limit_s) for r in (0, 1)]
+        t1 = time.perf_counter()
+        stages = list(range(1, problem.n_stages + 1))
+        nominal = {s.robot: {n.stage: n for n in s.path.nodes} for s in searches}
+        calls = [
+            (st, "combined", (st, [(nominal[r][st].gp, nominal[r][st].yz) for r in (0, 1)]))
+            for st in stages
+        ]
+        refined = ev.map(calls)
+        states = ev.map(
+            [
+                (st, "combined_state", (st, holds))
+                for st, (holds, _, _) in zip(stages, refined, strict=True)
+            ]
+        )
+        t2 = time.perf_counter()
+    robots: list[list[StageGrasp]] = []
+    for r in (0, 1):
+        seq = [(holds[r][0], problem.location(*holds[r])) for holds, _, _ in refined]
+        acts = classify(seq)
+        own: dict[int, NodeResult] = nominal[r]
+        robots.append(
+            [
+                StageGrasp(
+                    stage=st,
+                    gp=gp,
+                    nodes=problem.grasp_points[gp].nodes,
+                    location=loc,
+                    action=act,
+                    energy_j=own[st].energy_j,
+                    colliding_fraction=own[st].n_colliding / own[st].n_tested
+                    if own[st].n_tested
+                    else 0.0,
+                )
+                for st, (gp, loc), act in zip(stages, seq, acts, strict=True)
+            ]
+        )
+    combined = []
+    problems = []
+    for st, (holds, ev_, _), pos in zip(stages, refined, states, strict=True):
+        ev_: StageEval
+        combined.append(
+            CombinedStage(
+                st, ev_.energy_j, ev_.n_colliding, ev_.n_tested, ev_.cost, ev_.colliding, pos
+            )
+        )
+        if ev_.n_colliding:
+            reason = _why(problem, st, holds)
+            problems.append(
+                f"stage {st}: {ev_.n_colliding} unconformed particles still touch the mold "
+                f"with both grippers refined; {reason}"
+            )
+    for p in problems:
+        log.warning("%s", p)
+    return GraspPlan(searches, robots, combined, time.perf_counter() - t0, t2 - t1, problems)
+
+
+def _why(problem: GraspProblem, stage: int, holds) -> str:
+    s = problem.settings
+    at_top = [gp for gp, yz in holds if yz[1] >= s.max_height_m - 1e-9]
+    if at_top:
+        return (
+            f"grasp location at the height limit ({s.max_height_m * 1e3:.0f} mm): the free "
+            "ply sags onto the mold between the grippers; raise the limit or add stages"
+        )
+    return (
+        "lifting further stretches the ply (the energy rises faster than contact falls); "
+        "the flap is too long for two grippers - add stages or allow other edges"
+    )

@@ -1,0 +1,285 @@
+"""The grasp-planning problem of Sec. 6: stages, grasp locations and the cost of Eq. 3.
+
+Evaluating a stage means solving the partial-drape model with the conformed particles and the
+held grasp points fixed and pricing the state (energy and mold contact). This module knows the
+cost and the location parametrisation; the search over grasp sequences is in ``search.py``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from plans.distance import DistanceField
+from plans.drape.particles import PlyModel
+from plans.drape.result import DrapeResult
+from plans.drape.solver import DrapeSolver, SolveOptions, SolveResult
+from plans.errors import InfeasibleError, JobError
+from plans.expert import GRASP1, GRASP2, ON_LINE
+from plans.material import Material
+
+GRAVITY_MPS2 = 9.80665
+ROBOT_NAMES = ("grasp1", "grasp2")
+
+
+@dataclass(frozen=True)
+class GraspSettings:
+    """Weights and discretisation of the grasp search.
+
+    Attributes:
+        w_energy, w_collision, w_regrasp: Eq. 3 weights w1, w2, w3; they must sum to 1.
+        collision_threshold_m: A free particle nearer the mold than this collides (the uniform
+            threshold of Sec. 6.3). Particles of the stage being draped may touch (threshold
+            0): the roller is about to press them.
+        max_height_m: Highest grasp location above the grasp point's draped position, m.
+        step_m: Lattice step of the location search along Y and Z, m.
+        y_range_m: Largest forward/back offset of a grasp location, m.
+        energy_ref_height_m: Energies are priced in units of the ply's weight times this
+            height, so the energy and collision terms are both of order one.
+        regrasp_ref_m: Regrasp distances are priced in units of this length.
+        slack: The heuristic start puts the gripper at this fraction of the ply's length from
+            its nearest held particle, so the flap neither stretches nor lies down.
+        max_local_steps: Bound on the steepest-descent moves of one location search.
+    """
+
+    w_energy: float = 0.4
+    w_collision: float = 0.4
+    w_regrasp: float = 0.2
+    collision_threshold_m: float = 0.004
+    max_height_m: float = 0.20
+    step_m: float = 0.01
+    y_range_m: float = 0.25
+    energy_ref_height_m: float = 0.1
+    regrasp_ref_m: float = 0.1
+    slack: float = 0.97
+    max_local_steps: int = 60
+
+    def __post_init__(self) -> None:
+        w = (self.w_energy, self.w_collision, self.w_regrasp)
+        if min(w) < 0 or abs(sum(w) - 1.0) > 1e-9:
+            raise JobError(f"grasp weights must be >= 0 and sum to 1; got {w}")
+        if not (self.step_m > 0 and self.max_height_m > 0 and self.y_range_m >= 0):
+            raise JobError("grasp search needs step_m > 0, max_height_m > 0, y_range_m >= 0")
+
+
+@dataclass(frozen=True)
+class StageEval:
+    """The priced ply state of one stage under given grasps.
+
+    Attributes:
+        cost: Stage term of Eq. 3: ``w1 * U / E_ref * ds + w2 * n_c / n_f``.
+        energy_j: ``U``: deformation energy plus the free particles' lift above their draped
+            heights (m g h), J.
+        n_colliding: Free particles touching the mold (stage beyond the one being draped).
+        n_tested: Free particles tested for contact (``n_f``).
+        converged: Whether the partial-drape solve converged.
+        colliding: Mask of colliding particles ``(rows, cols)``.
+    """
+
+    cost: float
+    energy_j: float
+    n_colliding: int
+    n_tested: int
+    converged: bool
+    colliding: np.ndarray = field(repr=False)
+
+    @property
+    def colliding_fraction(self) -> float:
+        """``n_c / n_f`` (0 when nothing is tested)."""
+        return self.n_colliding / self.n_tested if self.n_tested else 0.0
+
+
+class GraspProblem:
+    """Everything needed to price grasp sequences for one draped ply.
+
+    Args:
+        result: The fully draped ply with its stages, partition and grasp points.
+        field: The mold's distance field.
+        material: The ply's material (the partial-drape model's parameters).
+        settings: Weights and discretisation.
+        solve_options: Partial-drape solver options.
+
+    Raises:
+        InfeasibleError: a stage leaves a robot without any grasp point.
+    """
+
+    def __init__(
+        self,
+        result: DrapeResult,
+        field: DistanceField,
+        material: Material | None = None,
+        settings: GraspSettings | None = None,
+        solve_options: SolveOptions | None = None,
+    ):
+        self.result = result
+        self.field = field
+        self.settings = settings if settings is not None else GraspSettings()
+        self.nodes = result.drape.nodes
+        self.stage = result.expert.stage
+        self.partition = result.expert.partition
+        self.n_stages = result.expert.n_stages
+        self.rows, self.cols = result.drape.shape
+        self.link_m = result.drape.link_m
+        self.model = PlyModel(self.rows, self.cols, self.link_m, material)
+        self.solver = DrapeSolver(self.model, solve_options)
+        self.grasp_points = result.expert.grasp_points
+        m = self.model
+        self.particle_weight_n = m.particle_mass_kg * GRAVITY_MPS2
+        self.energy_ref_j = (
+            m.particle_mass_kg * m.n * GRAVITY_MPS2 * self.settings.energy_ref_height_m
+        )
+        self._frames = np.array([self._frame(g) for g in self.grasp_points]).reshape(-1, 3, 3)
+        for robot in (GRASP1, GRASP2):
+            for s in range(1, self.n_stages + 1):
+                if not self.nodes_of(robot, s):
+                    raise InfeasibleError(
+                        f"stage {s} leaves no grasp point for {ROBOT_NAMES[robot]}: every grasp "
+                        "point on its edges is conformed by then; use fewer stages, allow more "
+                        "edges (expert.grasp_edges) or move the partition"
+                    )
+
+    # --- grasp points and locations ------------------------------------------------------
+    def nodes_of(self, robot: int, stage: int) -> list[int]:
+        """Indices of the grasp points ``robot`` may hold during ``stage`` (the graph's nodes)."""
+        return [g.index for g in self.grasp_points if g.robot == robot and g.available(stage)]
+
+    def _frame(self, g) -> np.ndarray:
+        """Columns X (along the edge), Y (horizontal, out of the ply), Z (up) at a grasp point."""
+        a, b = g.nodes
+        ex = self.nodes[b] - self.nodes[a]
+        ex /= np.linalg.norm(ex)
+        ra, ca = a
+        # the neighbour one link inside the ply from node a
+        inner = {
+            "y_min": (ra + 1, ca),
+            "y_max": (ra - 1, ca),
+            "x_min": (ra, ca + 1),
+            "x_max": (ra, ca - 1),
+        }[g.edge]
+        out = self.nodes[a] - self.nodes[inner]
+        ey = np.array([out[0], out[1], 0.0])
+        exh = np.array([ex[0], ex[1], 0.0])
+        if np.linalg.norm(exh) > 1e-9:
+            exh /= np.linalg.norm(exh)
+            ey -= (ey @ exh) * exh
+        if np.linalg.norm(ey) < 1e-9:  # an edge hanging straight down a vertical face
+            ey = np.cross([0.0, 0.0, 1.0], exh if np.linalg.norm(exh) > 1e-9 else [1.0, 0, 0])
+        ey /= np.linalg.norm(ey)
+        return np.column_stack([ex, ey, [0.0, 0.0, 1.0]])
+
+    def location(self, gp: int, yz: tuple[float, float]) -> np.ndarray:
+        """Grasp location (mold frame, m) of grasp point ``gp`` at lattice offsets ``(y, z)``."""
+        f = self._frames[gp]
+        return self.grasp_points[gp].position + yz[0] * f[:, 1] + yz[1] * f[:, 2]
+
+    def grasp_targets(self, gp: int, yz: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+        """Return the positions of the grasp point's two nodes when held at ``yz``.
+
+        They are one link apart along the edge, centred on the location.
+        """
+        c = self.location(gp, yz)
+        half = 0.5 * self.link_m * self._frames[gp][:, 0]
+        return c - half, c + half
+
+    def heuristic_start(self, robot: int, stage: int, gp: int, z: float) -> tuple[float, float]:
+        """Return a start location at height ``z`` for the location search.
+
+        Y is chosen so the flap from the nearest held particle to the gripper is ``slack`` of
+        its length along the ply (taut flaps stretch, slack ones lie down on the mold).
+        """
+        fixed = self.fixed_mask(robot, stage)
+        g = self.grasp_points[gp]
+        rr, cc = np.nonzero(fixed)
+        (ra, ca), (rb, cb) = g.nodes
+        d_mat = np.hypot(rr - 0.5 * (ra + rb), cc - 0.5 * (ca + cb))
+        k = int(np.argmin(d_mat))
+        anchor = self.nodes[rr[k], cc[k]]
+        reach = self.settings.slack * d_mat[k] * self.link_m
+        f = self._frames[gp]
+        q = g.position + z * f[:, 2] - anchor
+        qy = float(q @ f[:, 1])
+        disc = qy * qy - float(q @ q) + reach * reach
+        y = -qy + math.sqrt(disc) if disc >= 0 else -qy
+        return self.snap((y, z))
+
+    def snap(self, yz: tuple[float, float]) -> tuple[float, float]:
+        """The nearest lattice location inside the bounds."""
+        s = self.settings
+        y = round(float(np.clip(yz[0], -s.y_range_m, s.y_range_m)) / s.step_m) * s.step_m
+        z = round(float(np.clip(yz[1], 0.0, s.max_height_m)) / s.step_m) * s.step_m
+        return (round(y, 9), round(z, 9))
+
+    def in_bounds(self, yz: tuple[float, float]) -> bool:
+        """Whether a location lies inside the search box."""
+        s = self.settings
+        return abs(yz[0]) <= s.y_range_m + 1e-12 and -1e-12 <= yz[1] <= s.max_height_m + 1e-12
+
+    # --- masks ------------------------------------------------------------------------------
+    def fixed_mask(self, robot: int | None, stage: int) -> np.ndarray:
+        """Particles held at their draped positions during ``stage`` (grasp nodes not included).
+
+        Conformed particles (stages before ``stage``) always; for one robot's plan also the
+        other robot's partition (Sec. 6.4); ``robot=None`` is the combined plan.
+        """
+        fixed = self.stage < stage
+        if robot is not None:
+            fixed = fixed | (self.partition == (GRASP2 if robot == GRASP1 else GRASP1))
+        return fixed
+
+    def tested_mask(self, robot: int | None, stage: int) -> np.ndarray:
+        """Return the free particles whose contact with the mold counts.
+
+        Those due in a later stage than ``stage``, on the robot's side (or anywhere, for the
+        combined plan).
+        """
+        tested = self.stage > stage
+        if robot is not None:
+            tested &= (self.partition == robot) | (self.partition == ON_LINE)
+        return tested
+
+    # --- evaluation -----------------------------------------------------------------------
+    def solve(
+        self,
+        robot: int | None,
+        stage: int,
+        holds: list[tuple[int, tuple[float, float]]],
+        warm: SolveResult | np.ndarray | None = None,
+    ) -> SolveResult:
+        """Solve the ply state of ``stage`` with grasp points held at lattice locations."""
+        fixed = self.fixed_mask(robot, stage).copy()
+        targets = self.nodes.copy()
+        for gp, yz in holds:
+            a, b = self.grasp_points[gp].nodes
+            pa, pb = self.grasp_targets(gp, yz)
+            fixed[a] = fixed[b] = True
+            targets[a], targets[b] = pa, pb
+        return self.solver.solve(fixed, targets, warm=warm)
+
+    def price(self, robot: int | None, stage: int, state: SolveResult) -> StageEval:
+        """The stage term of Eq. 3 for a solved state."""
+        s = self.settings
+        x = state.positions
+        b = state.breakdown
+        free = ~state.fixed
+        lift = float(((x[..., 2] - self.nodes[..., 2]) * free).sum()) * self.particle_weight_n
+        energy = abs(b.spring_j + b.shear_j + b.bending_j + lift)
+        tested = self.tested_mask(robot, stage) & free
+        if tested.any():
+            d = self.field.distance(x[tested])
+            colliding = np.zeros_like(tested)
+            colliding[tested] = d < s.collision_threshold_m
+        else:
+            colliding = np.zeros_like(tested)
+        n_c, n_f = int(colliding.sum()), int(tested.sum())
+        cost = s.w_energy * energy / self.energy_ref_j / self.n_stages
+        cost += s.w_collision * (n_c / n_f if n_f else 0.0)
+        if not state.converged:
+            cost = math.inf  # an unconverged state is not a state of the ply; never choose it
+        return StageEval(cost, energy, n_c, n_f, state.converged, colliding)
+
+    def transition_cost(self, loc_a: np.ndarray, loc_b: np.ndarray) -> float:
+        """``w3 * ||l_a - l_b|| / d_ref``: the regrasp term of Eq. 3 between two stages."""
+        s = self.settings
+        return s.w_regrasp * float(np.linalg.norm(loc_a - loc_b)) / s.regrasp_ref_m

@@ -1,0 +1,512 @@
+"""State-space search for grasp sequences (Sec. 6.5-6.6).
+
+Location assignment, the ordering heuristic, the anytime Algorithm 1, and the brute-force and
+random baselines.
+
+The graph has one layer per stage and one node per grasp point available in it; a node's cost
+is found by a location assignment search (steepest descent over a Y/Z lattice, each step a
+partial-drape solve). A grasp sequence is a path through the layers; the best path over the
+evaluated nodes is a dynamic programme. Simulations run on worker processes, one per core.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from plans.drape.solver import SolveResult
+from plans.errors import JobError
+from plans.grasp.problem import GraspProblem, StageEval
+
+YZ = tuple[float, float]
+
+
+@dataclass(frozen=True)
+class Probe:
+    """The ordering heuristic's look at one node: the better of two heights (PrioritizeNodes).
+
+    Attributes:
+        gp: Grasp point index.
+        yz: The better start location.
+        cost: Its stage cost.
+    """
+
+    gp: int
+    yz: YZ
+    cost: float
+
+
+@dataclass(frozen=True)
+class NodeResult:
+    """A node after its location assignment search.
+
+    Attributes:
+        stage: Stage (1-based).
+        gp: Grasp point index.
+        yz: Chosen lattice location (Y forward/back, Z height), m.
+        location: The location in the mold frame (3,), m.
+        cost: Stage cost at the location.
+        energy_j: Ply energy there, J.
+        n_colliding: Colliding free particles there.
+        n_tested: Free particles tested for contact.
+        converged: Whether the chosen state's solve converged.
+        solves: Partial-drape solves the search took.
+        unconverged: Solves among them that did not converge.
+    """
+
+    stage: int
+    gp: int
+    yz: YZ
+    location: np.ndarray
+    cost: float
+    energy_j: float
+    n_colliding: int
+    n_tested: int
+    converged: bool
+    solves: int
+    unconverged: int
+
+
+@dataclass(frozen=True)
+class Path:
+    """A grasp sequence: one evaluated node per stage, and its Eq. 3 cost."""
+
+    nodes: tuple[NodeResult, ...]
+    cost: float
+
+
+# --- work done on a worker ---------------------------------------------------------------------
+class _Worker:
+    """Runs simulations and keeps the last solved state per (robot, stage, grasp point)."""
+
+    def __init__(self, problem: GraspProblem):
+        self.p = problem
+        self.cache: dict[tuple, SolveResult] = {}
+        self.solves = 0
+        self.unconverged = 0
+
+    def _warm(self, robot, stage: int, gp: int | None) -> SolveResult | None:
+        for key in (
+            (robot, stage, gp),
+            (robot, stage, None),
+            (robot, stage - 1, gp),
+            (robot, stage + 1, gp),
+        ):
+            state = self.cache.get(key)
+            if state is not None:
+                return state
+        return None
+
+    def _eval(self, robot, stage: int, holds, warm) -> tuple[StageEval, SolveResult]:
+        state = self.p.solve(robot, stage, holds, warm=warm)
+        self.solves += 1
+        self.unconverged += not state.converged
+        return self.p.price(robot, stage, state), state
+
+    def probe(self, robot: int, stage: int, gps: list[int], heights: list[float]) -> list[Probe]:
+        out = []
+        for gp in gps:
+            best: Probe | None = None
+            for z in heights:
+                yz = self.p.heuristic_start(robot, stage, gp, z)
+                ev, state = self._eval(robot, stage, [(gp, yz)], self._warm(robot, stage, gp))
+                self.cache[(robot, stage, gp)] = state
+                self.cache[(robot, stage, None)] = state
+                if best is None or ev.cost < best.cost:
+                    best = Probe(gp, yz, ev.cost)
+            out.append(best)
+        return out
+
+    def search(self, robot: int, stage: int, gp: int, start: YZ) -> NodeResult:
+        """Location assignment: steepest descent over the Y/Z lattice from ``start``.
+
+        The descent runs on a coarse lattice first (4 steps), then halves the step down to
+        the lattice's own; every coarse point is a lattice point, so the result is a local
+        minimum of the lattice, reached with far fewer solves than unit steps.
+        """
+        p = self.p
+        s0, u0 = self.solves, self.unconverged
+        cur = p.snap(start)
+        evals: dict[YZ, tuple[StageEval, SolveResult]] = {}
+        evals[cur] = self._eval(robot, stage, [(gp, cur)], self._warm(robot, stage, gp))
+        moves = 0
+        for mult in (4, 2, 1):
+            step = mult * p.settings.step_m
+            while moves < p.settings.max_local_steps:
+                warm = evals[cur][1]
+                nbs = []
+                for dy, dz in ((0.0, step), (0.0, -step), (step, 0.0), (-step, 0.0)):
+                    nb = p.snap((cur[0] + dy, cur[1] + dz))
+                    if nb == cur or not p.in_bounds(nb):
+                        continue
+                    if nb not in evals:
+                        evals[nb] = self._eval(robot, stage, [(gp, nb)], warm)
+                    nbs.append(nb)
+                best = min(nbs, key=lambda k: evals[k][0].cost, default=cur)
+                if evals[best][0].cost < evals[cur][0].cost - 1e-12:
+                    cur = best
+                    moves += 1
+                else:
+                    break
+        ev, state = evals[cur]
+        self.cache[(robot, stage, gp)] = state
+        self.cache[(robot, stage, None)] = state
+        return NodeResult(
+            stage=stage,
+            gp=gp,
+            yz=cur,
+            location=p.location(gp, cur),
+            cost=ev.cost,
+            energy_j=ev.energy_j,
+            n_colliding=ev.n_colliding,
+            n_tested=ev.n_tested,
+            converged=ev.converged,
+            solves=self.solves - s0,
+            unconverged=self.unconverged - u0,
+        )
+
+    def combined(self, stage: int, holds: list[tuple[int, YZ]]) -> tuple[list, StageEval, int]:
+        """Refine both grippers together on the shared ply (Fig. 17).
+
+        Coordinate descent of the stage cost over both locations, from the two robots'
+        nominal locations.
+        """
+        p = self.p
+        step = p.settings.step_m
+        cur = [(gp, p.snap(yz)) for gp, yz in holds]
+        s0 = self.solves
+        ev, state = self._eval(None, stage, cur, self._warm(None, stage, None))
+        evals = {tuple(cur): (ev, state)}
+        for _ in range(p.settings.max_local_steps):
+            best_key, best = tuple(cur), evals[tuple(cur)]
+            for k in range(len(cur)):
+                for dy, dz in ((0.0, step), (0.0, -step), (step, 0.0), (-step, 0.0)):
+                    gp, yz = cur[k]
+                    nb = p.snap((yz[0] + dy, yz[1] + dz))
+                    if nb == yz or not p.in_bounds(nb):
+                        continue
+                    cand = list(cur)
+                    cand[k] = (gp, nb)
+                    key = tuple(cand)
+                    if key not in evals:
+                        evals[key] = self._eval(None, stage, cand, evals[tuple(cur)][1])
+                    if evals[key][0].cost < best[0].cost - 1e-12:
+                        best_key, best = key, evals[key]
+            if best_key == tuple(cur):
+                break
+            cur = list(best_key)
+        ev, state = evals[tuple(cur)]
+        self.cache[(None, stage, None)] = state
+        return cur, ev, self.solves - s0
+
+    def combined_state(self, stage: int, holds: list[tuple[int, YZ]]) -> np.ndarray:
+        state = self.p.solve(None, stage, holds, warm=self._warm(None, stage, None))
+        return state.positions
+
+
+_PROBLEM: GraspProblem | None = None
+_WORKER: _Worker | None = None
+
+
+def _init_worker() -> None:
+    global _WORKER
+    assert _PROBLEM is not None
+    _WORKER = _Worker(_PROBLEM)
+
+
+def _call(method: str, args: tuple):
+    assert _WORKER is not None
+    return getattr(_WORKER, method)(*args)
+
+
+class Evaluator:
+    """Runs worker calls on ``workers`` processes, each stage always on the same one.
+
+    Routing a stage to a fixed worker keeps that worker's warm starts for it, and makes the
+    results the same from run to run for a given number of workers.
+    """
+
+    def __init__(self, problem: GraspProblem, workers: int | None = None):
+        n = workers if workers is not None else min(2, os.cpu_count() or 1)
+        self.n = max(1, int(n))
+        self.problem = problem
+        self._local: _Worker | None = None
+        self._pools: list[ProcessPoolExecutor] = []
+        if self.n == 1 or "fork" not in mp.get_all_start_methods():
+            self.n = 1
+            self._local = _Worker(problem)
+        else:
+            global _PROBLEM
+            _PROBLEM = problem  # inherited by the forked workers, never pickled
+            ctx = mp.get_context("fork")
+            self._pools = [
+                ProcessPoolExecutor(1, mp_context=ctx, initializer=_init_worker)
+                for _ in range(self.n)
+            ]
+
+    def map(self, calls: list[tuple[int, str, tuple]]) -> list:
+        """Run ``(stage, method, args)`` calls; results in the same order."""
+        if self._local is not None:
+            return [getattr(self._local, m)(*a) for _, m, a in calls]
+        futures = [self._pools[s % self.n].submit(_call, m, a) for s, m, a in calls]
+        return [f.result() for f in futures]
+
+    def close(self) -> None:
+        """Stop the workers."""
+        for pool in self._pools:
+            pool.shutdown(wait=True, cancel_futures=True)
+        self._pools = []
+
+    def __enter__(self) -> Evaluator:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# --- paths -----------------------------------------------------------------------------------
+def best_path(problem: GraspProblem, evaluated: dict[int, dict[int, NodeResult]]) -> Path:
+    """Shortest path through the layers of evaluated nodes (node costs plus regrasp costs)."""
+    stages = sorted(evaluated)
+    prev: list[tuple[float, tuple[NodeResult, ...]]] = []
+    for s in stages:
+        layer = list(evaluated[s].values())
+        cur = []
+        for node in layer:
+            if not prev:
+                cur.append((node.cost, (node,)))
+                continue
+            cands = [
+                (c + problem.transition_cost(seq[-1].location, node.location), seq)
+                for c, seq in prev
+            ]
+            c, seq = min(cands, key=lambda t: t[0])
+            cur.append((c + node.cost, seq + (node,)))
+        prev = cur
+    cost, seq = min(prev, key=lambda t: t[0])
+    return Path(seq, cost)
+
+
+def path_cost(problem: GraspProblem, nodes: list[NodeResult]) -> float:
+    """Eq. 3 cost of a given sequence."""
+    c = sum(n.cost for n in nodes)
+    c += sum(
+        problem.transition_cost(a.location, b.location)
+        for a, b in zip(nodes, nodes[1:], strict=False)
+    )
+    return c
+
+
+@dataclass
+class RobotSearch:
+    """The outcome of planning one robot.
+
+    Attributes:
+        robot: 0 (grasp1) or 1 (grasp2).
+        method: ``ours``, ``brute_force`` or ``random``.
+        path: The best grasp sequence found.
+        initial_cost: Cost of the first complete path.
+        nodes_total: Nodes in the graph (grasp points summed over stages).
+        nodes_evaluated: Nodes given a location assignment search.
+        solves: Partial-drape solves, all phases.
+        unconverged: Solves that did not converge.
+        time_s: Wall time, s.
+        stop_reason: Why the anytime loop stopped.
+        history: ``(time_s, cost)`` each time the path improved.
+        probes: The ordering heuristic's results per stage.
+        evaluated: Every evaluated node, per stage.
+    """
+
+    robot: int
+    method: str
+    path: Path
+    initial_cost: float
+    nodes_total: int
+    nodes_evaluated: int
+    solves: int
+    unconverged: int
+    time_s: float
+    stop_reason: str
+    history: list[tuple[float, float]] = field(default_factory=list)
+    probes: dict[int, list[Probe]] = field(default_factory=dict, repr=False)
+    evaluated: dict[int, dict[int, NodeResult]] = field(default_factory=dict, repr=False)
+
+
+def _probe_all(problem, ev: Evaluator, robot: int) -> dict[int, list[Probe]]:
+    s = problem.settings
+    heights = [s.max_height_m / 3.0, 2.0 * s.max_height_m / 3.0]  # PrioritizeNodes
+    stages = list(range(1, problem.n_stages + 1))
+    calls = [(st, "probe", (robot, st, problem.nodes_of(robot, st), heights)) for st in stages]
+    return dict(zip(stages, ev.map(calls), strict=True))
+
+
+def _solves(results) -> tuple[int, int]:
+    return sum(r.solves for r in results), sum(r.unconverged for r in results)
+
+
+def plan_robot(
+    problem: GraspProblem,
+    robot: int,
+    evaluator: Evaluator,
+    time_limit_s: float = 60.0,
+    patience: int = 2,
+) -> RobotSearch:
+    """Our approach for one robot: PrioritizeNodes, GenInitialPath, then Algorithm 1.
+
+    Each round evaluates the next node of every stage whose boolean is set (in parallel); a
+    stage whose node did not lower the path's cost has its boolean cleared. When all are
+    clear they are set again; the loop stops on the time limit, when every node has been
+    evaluated, or after ``patience`` rounds of all stages without an improvement.
+    """
+    if not time_limit_s > 0:
+        raise JobError(f"time limit must be positive; got {time_limit_s:g} s")
+    t0 = time.perf_counter()
+    stages = list(range(1, problem.n_stages + 1))
+    probes = _probe_all(problem, evaluator, robot)
+    queue = {s: sorted(probes[s], key=lambda pr: pr.cost) for s in stages}
+    heuristic = {s: {pr.gp: pr for pr in probes[s]} for s in stages}
+    nodes_total = sum(len(probes[s]) for s in stages)
+    n_probe_solves = 2 * nodes_total
+
+    def search_calls(picks: dict[int, Probe]):
+        return [(s, "search", (robot, s, pr.gp, pr.yz)) for s, pr in picks.items()]
+
+    first = {s: queue[s].pop(0) for s in stages}  # GenInitialPath
+    results = evaluator.map(search_calls(first))
+    evaluated = {s: {r.gp: r} for s, r in zip(stages, results, strict=True)}
+    path = best_path(problem, evaluated)
+    initial = path.cost
+    history = [(time.perf_counter() - t0, path.cost)]
+    solves, unconv = _solves(results)
+    flags = {s: True for s in stages}
+    idle_rounds = 0
+    stop = "all nodes evaluated"
+    while True:
+        if time.perf_counter() - t0 >= time_limit_s:
+            stop = "time limit"
+            break
+        if not any(queue.values()):
+            stop = "all nodes evaluated"
+            break
+        active = [s for s in stages if flags[s] and queue[s]]
+        if not active:
+            idle_rounds += 1
+            if idle_rounds >= patience:
+                stop = "no further improvement"
+                break
+            flags = {s: True for s in stages}
+            continue
+        picks = {s: queue[s].pop(0) for s in active}
+        results = evaluator.map(search_calls(picks))
+        a, b = _solves(results)
+        solves, unconv = solves + a, unconv + b
+        improved_any = False
+        for s, res in zip(active, results, strict=True):
+            evaluated[s][res.gp] = res
+            new = best_path(problem, evaluated)  # UpdatePath
+            if new.cost < path.cost - 1e-12:
+                path = new
+                flags[s] = True
+                improved_any = True
+                history.append((time.perf_counter() - t0, path.cost))
+            else:
+                flags[s] = False
+            _update_order(problem, queue, heuristic, evaluated, path, s)
+        if improved_any:
+            idle_rounds = 0
+    return RobotSearch(
+        robot=robot,
+        method="ours",
+        path=path,
+        initial_cost=initial,
+        nodes_total=nodes_total,
+        nodes_evaluated=sum(len(v) for v in evaluated.values()),
+        solves=solves + n_probe_solves,
+        unconverged=unconv,
+        time_s=time.perf_counter() - t0,
+        stop_reason=stop,
+        history=history,
+        probes=probes,
+        evaluated=evaluated,
+    )
+
+
+def _update_order(problem, queue, heuristic, evaluated, path: Path, s: int) -> None:
+    """UpdateOrder: re-rank the stage's remaining nodes with what the evaluations taught.
+
+    The heuristic's error on the nodes evaluated so far (their searched over probed cost)
+    corrects the others' predictions, and each candidate is charged the regrasp cost to the
+    current path's neighbours, which is what decides between nodes of similar cost.
+    """
+    if not queue[s]:
+        return
+    ratios = [
+        r.cost / heuristic[s][gp].cost
+        for gp, r in evaluated[s].items()
+        if math.isfinite(r.cost) and heuristic[s][gp].cost > 1e-12
+    ]
+    ratio = float(np.median(ratios)) if ratios else 1.0
+    by_stage = {n.stage: n for n in path.nodes}
+
+    def predicted(pr: Probe) -> float:
+        loc = problem.location(pr.gp, pr.yz)
+        c = pr.cost * ratio
+        for t in (s - 1, s + 1):
+            if t in by_stage:
+                c += problem.transition_cost(by_stage[t].location, loc)
+        return c
+
+    queue[s].sort(key=predicted)
+
+
+def brute_force(problem: GraspProblem, robot: int, evaluator: Evaluator) -> RobotSearch:
+    """Baseline: every node probed and searched, and the best path over all of them.
+
+    That path is the optimum of the discretised problem.
+    """
+    t0 = time.perf_counter()
+    stages = list(range(1, problem.n_stages + 1))
+    probes = _probe_all(problem, evaluator, robot)
+    calls = [(s, "search", (robot, s, pr.gp, pr.yz)) for s in stages for pr in probes[s]]
+    results = evaluator.map(calls)
+    evaluated: dict[int, dict[int, NodeResult]] = {s: {} for s in stages}
+    for r in results:
+        evaluated[r.stage][r.gp] = r
+    path = best_path(problem, evaluated)
+    n = sum(len(v) for v in evaluated.values())
+    solves, unconv = _solves(results)
+    return RobotSearch(
+        robot=robot,
+        method="brute_force",
+        path=path,
+        initial_cost=path.cost,
+        nodes_total=n,
+        nodes_evaluated=n,
+        solves=solves + 2 * n,
+        unconverged=unconv,
+        time_s=time.perf_counter() - t0,
+        stop_reason="all nodes evaluated",
+        probes=probes,
+        evaluated=evaluated,
+    )
+
+
+def random_initial_path(
+    problem: GraspProblem, robot: int, evaluator: Evaluator, rng: np.random.Generator
+) -> Path:
+    """Baseline of Table 3: a random node per stage, each given its location search."""
+    stages = list(range(1, problem.n_stages + 1))
+    picks = {s: int(rng.choice(problem.nodes_of(robot, s))) for s in stages}
+    s_ = problem.settings
+    calls = [
+        (s, "search", (robot, s, gp, problem.heuristic_start(robot, s, gp, s_.max_height_m / 2.0)))
+        for s, gp in picks.items()
+    ]
+    results = evaluator.map(calls)
+    return Path(tuple(results), path_cost(problem, list(results)))

@@ -1,0 +1,146 @@
+import math
+
+import numpy as np
+import pytest
+
+from plans.drape.result import drape_job
+from plans.errors import InfeasibleError, JobError
+from plans.grasp.plan import classify, plan_grasps
+from plans.grasp.problem import GraspProblem, GraspSettings
+from plans.grasp.search import (
+    Evaluator,
+    best_path,
+    brute_force,
+    path_cost,
+    plan_robot,
+    random_initial_path,
+)
+from plans.job import ExpertSpec, Job, MoldSpec, PlySpec
+
+
+def small_job(stages=3, edges=None):
+    return Job(
+        name="small",
+        mold=MoldSpec(builtin="sphere"),
+        ply=PlySpec(0.08, 0.08, 0.01),
+        expert=ExpertSpec(n_stages=stages, grasp_edges=edges),
+    )
+
+
+@pytest.fixture(scope="module")
+def small():
+    mold, res = drape_job(small_job())
+    settings = GraspSettings(max_height_m=0.06, step_m=0.01, y_range_m=0.06)
+    return GraspProblem(res, mold.distance_field(), settings=settings)
+
+
+def test_lifting_a_grasp_point_raises_energy_and_lowers_contact(small):
+    p = small
+    gp = p.nodes_of(0, 2)[len(p.nodes_of(0, 2)) // 2]
+    low = p.price(0, 2, p.solve(0, 2, [(gp, (0.0, 0.0))]))
+    high = p.price(0, 2, p.solve(0, 2, [(gp, p.heuristic_start(0, 2, gp, 0.04))]))
+    assert high.energy_j > low.energy_j
+    assert high.n_colliding <= low.n_colliding
+    assert low.n_colliding > 0  # left on the mold, the flap lies on it
+
+
+def test_search_matches_brute_force_on_a_small_case(small):
+    with Evaluator(small, workers=1) as ev:
+        bf = brute_force(small, 0, ev)
+        ours = plan_robot(small, 0, ev, time_limit_s=60.0)
+    assert bf.nodes_evaluated == bf.nodes_total
+    assert ours.nodes_evaluated <= bf.nodes_total
+    assert ours.path.cost <= bf.path.cost * 1.01 + 1e-12
+    assert ours.path.cost >= bf.path.cost - 1e-9  # brute force is the optimum
+    assert ours.initial_cost >= ours.path.cost
+    assert [n.stage for n in ours.path.nodes] == [1, 2, 3]
+
+
+def test_best_path_is_the_shortest_path(small):
+    with Evaluator(small, workers=1) as ev:
+        bf = brute_force(small, 1, ev)
+    # any other choice of one evaluated node per stage costs at least as much
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        nodes = [
+            list(bf.evaluated[s].values())[rng.integers(len(bf.evaluated[s]))]
+            for s in sorted(bf.evaluated)
+        ]
+        assert path_cost(small, nodes) >= bf.path.cost - 1e-12
+    assert best_path(small, bf.evaluated).cost == pytest.approx(
+        path_cost(small, list(bf.path.nodes))
+    )
+
+
+def test_random_initial_path_is_a_valid_sequence(small):
+    with Evaluator(small, workers=1) as ev:
+        path = random_initial_path(small, 0, ev, np.random.default_rng(3))
+    assert [n.stage for n in path.nodes] == [1, 2, 3]
+    assert all(small.grasp_points[n.gp].available(n.stage) for n in path.nodes)
+
+
+def test_plan_is_reproducible_and_classified(small):
+    a = plan_grasps(small, time_limit_s=30.0, workers=1)
+    b = plan_grasps(small, time_limit_s=30.0, workers=1)
+    assert [g.gp for g in a.robots[0]] == [g.gp for g in b.robots[0]]
+    np.testing.assert_allclose([g.location for g in a.robots[1]], [g.location for g in b.robots[1]])
+    assert a.robots[0][0].action == "grasp"
+    assert {g.action for r in a.robots for g in r[1:]} <= {"hold", "reposition", "regrasp"}
+    summary = a.summary(small.partition)
+    for key in (
+        "name",
+        "nodes_total",
+        "nodes_evaluated",
+        "cost",
+        "initial_cost",
+        "regrasps",
+        "repositions",
+        "colliding_particles",
+    ):
+        assert key in summary["robots"][0]
+
+
+def test_classify():
+    a, b = np.zeros(3), np.ones(3)
+    assert classify([(1, a), (1, a), (1, b), (2, b)]) == ["grasp", "hold", "reposition", "regrasp"]
+
+
+def test_parallel_workers_give_a_plan(small):
+    with Evaluator(small, workers=2) as ev:
+        ours = plan_robot(small, 1, ev, time_limit_s=30.0)
+    assert math.isfinite(ours.path.cost)
+
+
+def test_time_limit_must_be_positive(small):
+    with Evaluator(small, workers=1) as ev, pytest.raises(JobError, match="positive"):
+        plan_robot(small, 0, ev, time_limit_s=0.0)
+
+
+def test_stages_that_leave_no_grasp_point_are_an_error():
+    # grasp2 may only hold the y_max edge, which lies in the last stage: stage 1.. have none
+    mold, res = drape_job(small_job(stages=3, edges={"grasp1": ("x_min",), "grasp2": ("x_max",)}))
+    res_edges = res
+    # make a stage with no grasp point: drop all grasp points of grasp2 but one conformed early
+    gps = tuple(g for g in res_edges.expert.grasp_points if g.robot == 0) + tuple(
+        type(g)(g.index, g.nodes, g.position, g.edge, g.robot, 1)
+        for g in res_edges.expert.grasp_points
+        if g.robot == 1
+    )
+    expert = type(res.expert)(
+        res.expert.n_stages,
+        res.expert.stage,
+        res.expert.partition,
+        res.expert.geodesic,
+        gps,
+        res.expert.automatic,
+    )
+    res2 = type(res)(
+        res.job_name, res.mold_name, res.drape, expert, res.paths, res.locking_angle_rad, res.gap_m
+    )
+    with pytest.raises(InfeasibleError, match="stage 2 leaves no grasp point for grasp2"):
+        GraspProblem(res2, mold.distance_field())
+
+
+def test_weights_must_sum_to_one():
+    with pytest.raises(JobError, match="sum to 1"):
+        GraspSettings(w_energy=0.5, w_collision=0.5, w_regrasp=0.5)
