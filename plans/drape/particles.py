@@ -212,36 +212,66 @@ def _exp_capped(z: np.ndarray, cap: float) -> tuple[np.ndarray, np.ndarray, np.n
     return val, ez, np.where(over, 0.0, ez)
 
 
-def _cos_derivatives(u: np.ndarray, v: np.ndarray, hessian: bool):
-    """Cosine of the angle between ``u`` and ``v`` (each ``(t, 3)``) and its derivatives.
+def _angle_geometry(u: np.ndarray, v: np.ndarray):
+    """Cosine of the angle between ``u`` and ``v`` (each ``(t, 3)``) and its gradients.
 
-    Returns ``c (t,)``, ``gu, gv (t, 3)`` and, if asked, the blocks ``Huu, Huv, Hvv (t, 3, 3)``
-    of the Hessian in ``(u, v)`` (``Hvu = Huv^T``).
+    Returns ``c (t,)``, ``gu, gv (t, 3)`` and what the Hessian needs besides: ``1/|u|, 1/|v|``
+    ``(t,)`` and the unit vectors ``uh, vh (t, 3)``.
     """
-    au = np.sqrt(np.einsum("ti,ti->t", u, u))
-    av = np.sqrt(np.einsum("ti,ti->t", v, v))
-    uh = u / au[:, None]
-    vh = v / av[:, None]
+    iu = 1.0 / np.sqrt(np.einsum("ti,ti->t", u, u))
+    iv = 1.0 / np.sqrt(np.einsum("ti,ti->t", v, v))
+    uh = u * iu[:, None]
+    vh = v * iv[:, None]
     c = np.einsum("ti,ti->t", uh, vh)
-    gu = (vh - c[:, None] * uh) / au[:, None]
-    gv = (uh - c[:, None] * vh) / av[:, None]
-    if not hessian:
-        return c, gu, gv, None, None, None
-    eye = np.eye(3)
-    uu = uh[:, :, None] * uh[:, None, :]
-    vv = vh[:, :, None] * vh[:, None, :]
-    ug = uh[:, :, None] * gu[:, None, :]
-    vg = vh[:, :, None] * gv[:, None, :]
-    huu = -(ug + ug.transpose(0, 2, 1)) / au[:, None, None] - (
-        c / (au * au)
-    )[:, None, None] * (eye - uu)
-    hvv = -(vg + vg.transpose(0, 2, 1)) / av[:, None, None] - (
-        c / (av * av)
-    )[:, None, None] * (eye - vv)
-    huv = (eye - uu - vv + c[:, None, None] * (uh[:, :, None] * vh[:, None, :])) / (au * av)[
-        :, None, None
-    ]
-    return c, gu, gv, huu, huv, hvv
+    gu = (vh - c[:, None] * uh) * iu[:, None]
+    gv = (uh - c[:, None] * vh) * iv[:, None]
+    return c, gu, gv, iu, iv, uh, vh
+
+
+def _outer(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[:, :, None] * b[:, None, :]
+
+
+def _angle_blocks(hinge: bool, d1: np.ndarray, d2: np.ndarray, geom) -> np.ndarray:
+    """Hessian blocks ``(t, 9, 9)`` of ``e(c)`` over a term's three particles.
+
+    ``d1, d2`` are ``de/dc`` and ``d2e/dc2``. In the link vectors ``(u, v)`` the Hessian is
+    ``e'' g g^T + e' H_c``, and every block of ``H_c`` lies in the span of the identity and
+    the outer products of ``uh, vh`` (``gu, gv`` are combinations of them), so each block is two
+    or three outer products of scaled vectors plus a multiple of the identity. For a corner
+    ``u = x1 - x0, v = x2 - x0``; for a hinge ``u = x1 - x0, v = x2 - x1``. Block rows sum to
+    zero (the energy does not change under translation), which gives the diagonal blocks.
+    """
+    c, gu, gv, iu, iv, uh, vh = geom
+    s_u = (d1 * iu)[:, None]
+    s_v = (d1 * iv)[:, None]
+    k_u = d1 * c * iu * iu
+    k_v = d1 * c * iv * iv
+    r = d1 * iu * iv
+    w2 = d2[:, None]
+    a_uu = _outer(gu, w2 * gu - s_u * uh) + _outer(uh, k_u[:, None] * uh - s_u * gu)
+    a_vv = _outer(gv, w2 * gv - s_v * vh) + _outer(vh, k_v[:, None] * vh - s_v * gv)
+    a_uv = _outer(gu, w2 * gv) - _outer(uh, s_u * gv) - _outer(vh, r[:, None] * vh)
+    di = np.arange(3)
+    a_uu[:, di, di] -= k_u[:, None]
+    a_vv[:, di, di] -= k_v[:, None]
+    a_uv[:, di, di] += r[:, None]
+    if hinge:
+        b01, b02, b12 = a_uv - a_uu, -a_uv, a_uv - a_vv
+    else:
+        b01, b02, b12 = -(a_uu + a_uv.transpose(0, 2, 1)), -(a_uv + a_vv), a_uv
+    b10, b20, b21 = b01.transpose(0, 2, 1), b02.transpose(0, 2, 1), b12.transpose(0, 2, 1)
+    out = np.empty((c.shape[0], 3, 3, 3, 3))
+    out[:, 0, :, 1] = b01
+    out[:, 1, :, 0] = b10
+    out[:, 0, :, 2] = b02
+    out[:, 2, :, 0] = b20
+    out[:, 1, :, 2] = b12
+    out[:, 2, :, 1] = b21
+    out[:, 0, :, 0] = -(b01 + b02)
+    out[:, 1, :, 1] = -(b10 + b12)
+    out[:, 2, :, 2] = -(b20 + b21)
+    return out.reshape(-1, 9, 9)
 
 
 def _grid_terms(rows: int, cols: int):
@@ -441,8 +471,10 @@ class PlyModel:
             eb = self._bend(ch, terms.hinge_scale)[0]
             parts = (e_spring, float(es.sum()), float(eb.sum()), e_grav)
             return parts, None, None
-        cc, cgu, cgv, chuu, chuv, chvv = _cos_derivatives(cu, cv, want_h)
-        hc, hgu, hgv, hhuu, hhuv, hhvv = _cos_derivatives(hu, hv, want_h)
+        cgeom = _angle_geometry(cu, cv)
+        hgeom = _angle_geometry(hu, hv)
+        cc, cgu, cgv = cgeom[:3]
+        hc, hgu, hgv = hgeom[:3]
         es, ds1, ds2 = shear_energy_of_cos(cc, self._shear_scale, m.shear_a, m.shear_b)
         eb, db1, db2 = self._bend(hc, terms.hinge_scale)
         parts = (e_spring, float(es.sum()), float(eb.sum()), e_grav)
@@ -464,8 +496,8 @@ class PlyModel:
         if not exact:
             trans = np.maximum(trans, 0.0)
         blk_links = _link_blocks(2.0 * k * (dd + trans[:, None, None] * (np.eye(3) - dd)))
-        blk_corners = _spread_hess(_B_CORNER, ds1, ds2, cgu, cgv, chuu, chuv, chvv)
-        blk_hinges = _spread_hess(_B_HINGE, db1, db2, hgu, hgv, hhuu, hhuv, hhvv)
+        blk_corners = _angle_blocks(False, ds1, ds2, cgeom)
+        blk_hinges = _angle_blocks(True, db1, db2, hgeom)
         blocks = (blk_links, blk_hinges, blk_corners)
         if order >= 3:
             # What clamping a compressed spring's negative transverse stiffness adds: the
@@ -548,36 +580,3 @@ def _spread_grad(b: np.ndarray, gu: np.ndarray, gv: np.ndarray) -> np.ndarray:
     return (b[0][None, :, None] * gu[:, None, :] + b[1][None, :, None] * gv[:, None, :]).reshape(
         -1, 9
     )
-
-
-def _spread_hess(b, d1, d2, gu, gv, huu, huv, hvv) -> np.ndarray:
-    """Per-term Hessian blocks ``(t, 9, 9)`` of ``e(c(u, v))`` for particle coefficients ``b``.
-
-    The Hessian in ``(u, v)`` is ``e'' g g^T + e' H_c``; particle ``m`` enters ``u`` and ``v``
-    with the coefficients ``b[0, m]`` and ``b[1, m]`` (each -1, 0 or 1), so a particle block is a
-    signed sum of the four ``(u, v)`` blocks. Only the upper blocks are summed; the lower ones
-    are their transposes.
-    """
-    w1 = d1[:, None, None]
-    w2 = d2[:, None, None]
-    a = {
-        (0, 0): w2 * (gu[:, :, None] * gu[:, None, :]) + w1 * huu,
-        (1, 1): w2 * (gv[:, :, None] * gv[:, None, :]) + w1 * hvv,
-        (0, 1): w2 * (gu[:, :, None] * gv[:, None, :]) + w1 * huv,
-    }
-    a[(1, 0)] = a[(0, 1)].transpose(0, 2, 1)
-    out = np.empty((d1.shape[0], 3, 3, 3, 3))
-    for m in range(3):
-        for n in range(m, 3):
-            acc = None
-            for al in range(2):
-                for be in range(2):
-                    coef = b[al, m] * b[be, n]
-                    if coef == 0.0:
-                        continue
-                    term = a[(al, be)] if coef == 1.0 else -a[(al, be)]
-                    acc = term if acc is None else acc + term
-            out[:, m, :, n, :] = acc
-            if n != m:
-                out[:, n, :, m, :] = acc.transpose(0, 2, 1)
-    return out.reshape(-1, 9, 9)
