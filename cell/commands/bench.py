@@ -13,6 +13,7 @@ BENCH_MODULES: tuple[str, ...] = (
     "cell.bench.ik",
     "cell.bench.capability",
     "cell.bench.drape",
+    "cell.bench.grasp",
     "cell.bench.sim",
 )
 
