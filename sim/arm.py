@@ -12,7 +12,6 @@ import numpy as np
 import pybullet as pb
 
 from plans.robot.model import Iiwa14
-from plans.robot.se3 import log3
 from sim.urdf import FINGER_LINKS, ROLLER_LINK, TCP_LINK, ToolSpec, arm_urdf
 
 N_JOINTS = 7
@@ -35,6 +34,11 @@ NULL_STIFFNESS_NM_RAD = 5.0
 #: a compliant cover, as real drape rollers have, makes the contact force continuous.
 ROLLER_CONTACT_STIFFNESS_N_M = 4.0e4
 ROLLER_CONTACT_DAMPING_NS_M = 400.0
+
+
+_EYE7 = np.eye(N_JOINTS)
+_JJT_REG = 1e-6 * np.eye(6)
+_ZEROS7 = [0.0] * N_JOINTS
 
 
 @dataclass(frozen=True)
@@ -205,6 +209,9 @@ class Arm:
                 physicsClientId=self.client,
             )  # fmt: skip
         self.impedance = imp
+        self._damping_n_s_m = 2.0 * imp.damping_ratio * np.sqrt(
+            np.asarray(imp.stiffness_n_m) * APPARENT_MASS_KG
+        )
         self._hold_T = self.tcp_kinematics(q)[0]
         self._hold_q = q
 
@@ -260,22 +267,25 @@ class Arm:
         T, J = self.tcp_kinematics(q)
         twist = J @ qd
         R_d = T_d[:3, :3]
-        K = R_d @ np.diag(imp.stiffness_n_m) @ R_d.T
-        D = R_d @ np.diag(2.0 * imp.damping_ratio * np.sqrt(imp.stiffness_n_m * APPARENT_MASS_KG))
-        D = D @ R_d.T
-        force = K @ (T_d[:3, 3] - T[:3, 3]) - D @ twist[:3] + imp.contact_force_n * R_d[:, 2]
-        rot_err = log3(R_d @ T[:3, :3].T)
+        # The spring and damper act along the commanded tool axes; work in that frame.
+        e_tool = R_d.T @ (T_d[:3, 3] - T[:3, 3])
+        v_tool = R_d.T @ twist[:3]
+        f_tool = imp.stiffness_n_m * e_tool - self._damping_n_s_m * v_tool
+        f_tool[2] += imp.contact_force_n
+        force = R_d @ f_tool
+        # Orientation error as the skew part of R_d R^T (sin of the angle about its axis):
+        # exact enough for a restoring moment, and free of a log's branch cuts.
+        E = R_d @ T[:3, :3].T
+        rot_err = 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
         moment = ROT_STIFFNESS_NM_RAD * rot_err - ROT_DAMPING_NMS_RAD * twist[3:]
         tau = J.T @ np.concatenate([force, moment])
         # Nullspace of the task: I - J^T (J J^T)^-1 J, damping the elbow's self-motion.
-        JJt = J @ J.T + 1e-6 * np.eye(6)
-        null = np.eye(N_JOINTS) - J.T @ np.linalg.solve(JJt, J)
+        JJt = J @ J.T + _JJT_REG
+        null = _EYE7 - J.T @ np.linalg.solve(JJt, J)
         tau += null @ (NULL_STIFFNESS_NM_RAD * (q_null - q) - NULL_DAMPING_NMS_RAD * qd)
         # Gravity and Coriolis of the arm and its tool, from the simulator's own model.
-        tau += np.asarray(
-            pb.calculateInverseDynamics(
-                self.body, q.tolist(), qd.tolist(), [0.0] * N_JOINTS, physicsClientId=self.client
-            )
+        tau += pb.calculateInverseDynamics(
+            self.body, q.tolist(), qd.tolist(), _ZEROS7, physicsClientId=self.client
         )
         tau = np.clip(tau, -self.max_torque_nm, self.max_torque_nm)
         self._torque_cmd = tau

@@ -91,11 +91,12 @@ def apply_noise(
     depth_m: np.ndarray, noise: DepthNoise, rng: np.random.Generator
 ) -> np.ndarray:
     """The measured depth image (float32, 0 = no measurement) from the true depth, m."""
-    z = np.array(depth_m, dtype=np.float64)
+    z = np.asarray(depth_m, dtype=np.float32)
     valid = np.isfinite(z) & (z >= noise.min_range_m) & (z <= noise.max_range_m)
+    z = np.where(valid, z, np.float32(0.0))
     if noise.sigma_rel > 0:
-        z = z + rng.standard_normal(z.shape) * (noise.sigma_rel * np.where(valid, z, 0.0))
+        # float32 draws: the sensor's own resolution is far coarser than their rounding.
+        z = z * (1.0 + np.float32(noise.sigma_rel) * rng.standard_normal(z.shape, np.float32))
     if noise.dropout > 0:
-        valid &= rng.random(z.shape) >= noise.dropout
-    out = np.where(valid, z, 0.0).astype(np.float32)
-    return out
+        valid &= rng.random(z.shape, np.float32) >= noise.dropout
+    return np.where(valid, z, np.float32(0.0)).astype(np.float32)

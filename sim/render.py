@@ -12,6 +12,7 @@ import numpy as np
 import pybullet as pb
 
 from sim.camera import Pinhole, buffer_to_depth, projection_matrix, view_matrix
+from sim.urdf import ToolSpec, arm_urdf
 
 
 class _Client:
@@ -33,10 +34,16 @@ class SceneRenderer:
     Args:
         near_m: Near clipping plane, m.
         far_m: Far clipping plane, m (beyond it nothing is seen).
+        arm_triangles: Triangles per arm link in the rendered arms (None: the full meshes).
+            The iiwa's visual meshes have 1-3 thousand per link, detail far below what a
+            depth camera at a metre resolves; rasterising them dominated a frame.
     """
 
-    def __init__(self, near_m: float = 0.1, far_m: float = 4.0) -> None:
+    def __init__(
+        self, near_m: float = 0.1, far_m: float = 4.0, arm_triangles: int | None = 600
+    ) -> None:
         self.near_m, self.far_m = float(near_m), float(far_m)
+        self.arm_triangles = arm_triangles
         self._static = _Client()
         self._dynamic = _Client()
         self._static_version = 0
@@ -86,13 +93,16 @@ class SceneRenderer:
         )  # fmt: skip
         self._invalidate()
 
-    def add_arm(self, name: str, urdf: str, T_world_robot: np.ndarray) -> None:
+    def add_arm(self, name: str, tool: ToolSpec, T_world_robot: np.ndarray) -> None:
         """A visual mirror of an arm (its joints are copied before every frame)."""
         c = self._dynamic.id
         body = pb.loadURDF(
-            urdf, T_world_robot[:3, 3].tolist(), _quat(T_world_robot[:3, :3]),
-            useFixedBase=True, physicsClientId=c,
-        )  # fmt: skip
+            arm_urdf(tool, self.arm_triangles),
+            T_world_robot[:3, 3].tolist(),
+            _quat(T_world_robot[:3, :3]),
+            useFixedBase=True,
+            physicsClientId=c,
+        )
         self._arms[name] = (body, list(range(7)))
 
     def _invalidate(self) -> None:

@@ -128,16 +128,43 @@ def _tool_xml(tool: ToolSpec) -> str:
     return "\n".join(parts)
 
 
-def arm_urdf(tool: ToolSpec) -> str:
-    """Write (once per process and tool) the URDF of an iiwa 14 with ``tool``; return its path."""
-    key = f"iiwa14_{tool.kind}_{abs(hash(tool)) % 10**8}.urdf"
+def _decimated(src: Path, triangles: int) -> Path:
+    """A copy of an OBJ mesh simplified to about ``triangles`` triangles (cached)."""
+    out = _scratch() / f"{src.stem}_lod{triangles}.obj"
+    if not out.exists():
+        import open3d as o3d
+
+        mesh = o3d.io.read_triangle_mesh(str(src))
+        if len(mesh.triangles) > triangles:
+            mesh = mesh.simplify_quadric_decimation(target_number_of_triangles=triangles)
+        tmp = out.with_name(out.stem + ".tmp.obj")
+        o3d.io.write_triangle_mesh(str(tmp), mesh, write_triangle_uvs=False)
+        os.replace(tmp, out)
+    return out
+
+
+def arm_urdf(tool: ToolSpec, visual_triangles: int | None = None) -> str:
+    """Write (once per process and tool) the URDF of an iiwa 14 with ``tool``; return its path.
+
+    Args:
+        tool: The tool on the flange.
+        visual_triangles: Simplify each link's visual mesh to about this many triangles (for
+            rendering only; collision meshes are never touched). None keeps the originals.
+    """
+    key = f"iiwa14_{tool.kind}_{visual_triangles}_{abs(hash(tool)) % 10**8}.urdf"
     path = _scratch() / key
     if path.exists():
         return str(path)
     src = Path(default_urdf_path())
     text = src.read_text()
+    meshes = src.parent / "meshes"
+    if visual_triangles is not None:
+        # Visual meshes are the OBJ files; collision meshes are STL and keep their paths.
+        for obj in sorted(meshes.glob("link_*.obj")):
+            lod = _decimated(obj, visual_triangles)
+            text = text.replace(f'filename="meshes/{obj.name}"', f'filename="{lod}"')
     # The copy lives elsewhere, so its relative mesh paths must point back at pybullet_data.
-    text = text.replace('filename="meshes/', f'filename="{src.parent / "meshes"}{os.sep}')
+    text = text.replace('filename="meshes/', f'filename="{meshes}{os.sep}')
     end = text.rindex("</robot>")
     text = text[:end] + _tool_xml(tool) + "\n" + text[end:]
     tmp = path.with_suffix(".tmp")

@@ -25,7 +25,7 @@ from sim.camera import DepthNoise, Pinhole, apply_noise
 from sim.heater import HeaterModel
 from sim.ply import EmulatedPly, MaterialMismatch, RollerState
 from sim.render import SceneRenderer
-from sim.urdf import ROLLER_LINK, ToolSpec, arm_urdf
+from sim.urdf import ROLLER_LINK, ToolSpec
 
 log = logging.getLogger(__name__)
 
@@ -205,7 +205,7 @@ class World:
             pb.setCollisionFilterPair(arm.body, self.table, -1, -1, 0, physicsClientId=self.client)
             pb.setCollisionFilterPair(arm.body, self.table, 0, -1, 0, physicsClientId=self.client)
             self.arms[name] = arm
-            self.renderer.add_arm(name, arm_urdf(spec), arm.T_world_robot)
+            self.renderer.add_arm(name, spec, arm.T_world_robot)
             return arm
 
     def add_gripper(self, name: str, arm: str | None) -> GripperModel:
