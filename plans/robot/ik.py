@@ -1,8 +1,8 @@
 """Constrained inverse kinematics for the iiwa (paper Sec. 7.7.2, Eqs. 7-10, Table 7).
 
-A damped least-squares (Levenberg-Marquardt) solver with analytic derivatives, joint limits as
-hard bounds and the process constraints as smooth one-sided penalties, applied successively.
-Every returned configuration lies within the joint limits; a failure names the constraint.
+Damped least squares (Levenberg-Marquardt) with analytic derivatives: the pose task first, the
+process constraints as one-sided penalties in its null space, joint limits as hard bounds.
+A returned configuration always lies within the joint limits; a failure names the constraint.
 """
 
 from __future__ import annotations
