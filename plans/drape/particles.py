@@ -100,6 +100,10 @@ class CollisionReport:
     n_colliding: int
     n_free: int
 
+    def __post_init__(self) -> None:
+        if not 0 <= self.n_colliding <= self.n_free:
+            raise ValueError(f"{self.n_colliding} colliding of {self.n_free} free particles")
+
     @property
     def fraction(self) -> float:
         """``n_c / n_f`` (0 when there is no free particle)."""

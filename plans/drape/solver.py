@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg as sla
@@ -94,6 +94,7 @@ class SolveResult:
         breakdown: Energy by term.
         start: ``"cold"`` (generated guess) or ``"warm"`` (from a previous state).
         message: Why the solve stopped.
+        n_free: Number of free particles.
     """
 
     positions: np.ndarray
@@ -106,7 +107,15 @@ class SolveResult:
     breakdown: EnergyBreakdown
     start: str
     message: str = ""
-    n_free: int = field(default=0)
+    n_free: int = 0
+
+    def __post_init__(self) -> None:
+        if self.positions.shape != (*self.fixed.shape, 3):
+            raise ValueError(
+                f"positions {self.positions.shape} do not match the mask {self.fixed.shape}"
+            )
+        if self.start not in ("cold", "warm"):
+            raise ValueError(f"start is {self.start!r}; use 'cold' or 'warm'")
 
 
 class FreeObjective:
