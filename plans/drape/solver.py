@@ -64,14 +64,18 @@ class SolveOptions:
         max_step_links: Largest particle displacement of one Newton step, in link lengths;
             longer steps are scaled down (a trust region in all but name).
         contact: Optional soft contact penalty.
+        mask_cache: How many boundary-condition masks keep their precomputed structures.
     """
 
     max_iter: int = 300
     gtol_rel: float = 1e-4
     max_step_links: float = 2.0
     contact: ContactPenalty | None = None
+    mask_cache: int = 64
 
     def __post_init__(self) -> None:
+        if self.mask_cache < 1:
+            raise JobError(f"solve options need mask_cache >= 1; got {self.mask_cache}")
         if self.max_iter < 0 or not self.gtol_rel > 0.0 or not self.max_step_links > 0.0:
             raise JobError(
                 f"solve options need max_iter >= 0, gtol_rel > 0, max_step_links > 0; got "
@@ -193,7 +197,7 @@ class _MaskPlan:
         ok_all = np.concatenate(valid)
         uniq, inv = np.unique(lin_all[ok_all], return_inverse=True)
         self.nnz = uniq.size
-        pos = np.full(lin_all.size, self.nnz, dtype=np.int64)
+        pos = np.full(lin_all.size, self.nnz, dtype=np.int32)
         pos[ok_all] = inv
         self.pos = pos
         self.indices = (uniq % ndof).astype(np.int32)
@@ -273,8 +277,10 @@ class _MaskPlan:
 class DrapeSolver:
     """Minimises Eq. 2 of a :class:`PlyModel` for given fixed particles.
 
-    Per-mask structures (term subsets, CSR pattern, Laplacian factor) are built on the first
-    solve with that mask and reused, so repeated solves on one stage cost only the Newton steps.
+    Per-mask structures (term subsets, CSR pattern, band layout, Laplacian factor; a few MB for
+    500 free particles) are built on the first solve with that mask and kept for the
+    ``options.mask_cache`` most recent masks, so repeated solves on one stage cost only the
+    Newton steps. A solver is not thread-safe: use one per thread or process.
 
     Args:
         model: The ply model.
@@ -292,7 +298,7 @@ class DrapeSolver:
         if plan is None:
             plan = _MaskPlan(self.model, fixed)
             self._plans[key] = plan
-            if len(self._plans) > 32:
+            if len(self._plans) > self.options.mask_cache:
                 self._plans.popitem(last=False)
         else:
             self._plans.move_to_end(key)
