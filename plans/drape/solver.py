@@ -348,7 +348,7 @@ class DrapeSolver:
         uv_fix = uv[plan.fixed_idx]
         uv_mean, p_mean = uv_fix.mean(axis=0), p_fix.mean(axis=0)
         duv, dp = uv_fix - uv_mean, p_fix - p_mean
-        a_map = _affine_map(duv, dp, m.link_m)
+        a_map = _affine_map(duv, dp, m.link_m, uv.mean(axis=0) - uv_mean)
         x = p_mean + (uv - uv_mean) @ a_map.T
         x[plan.fixed_idx] = p_fix
         if plan.nf == 0:
@@ -651,11 +651,13 @@ class DrapeSolver:
         )
 
 
-def _affine_map(duv: np.ndarray, dp: np.ndarray, link_m: float) -> np.ndarray:
+def _affine_map(duv: np.ndarray, dp: np.ndarray, link_m: float, bulk: np.ndarray) -> np.ndarray:
     """Least-squares linear map ``(3, 2)`` of centred rest coordinates onto centred targets.
 
     ``duv`` has shape ``(k, 2)``, ``dp`` ``(k, 3)``. When the fixed particles are collinear (or
-    single) the map is completed by a horizontal direction.
+    single), as when only grippers hold the ply, the map is completed so that the rest of the
+    ply (on the side of ``bulk``, the centred rest centroid of all particles) hangs straight
+    down from the fixed line: close to the answer, not a horizontal ply that must swing down.
     """
     tol = 1e-9 * link_m
     if len(duv) > 1:
@@ -670,8 +672,16 @@ def _affine_map(duv: np.ndarray, dp: np.ndarray, link_m: float) -> np.ndarray:
     a = (dp.T @ proj) / denom if denom > tol**2 else np.array([d[0], d[1], 0.0])
     if np.linalg.norm(a) < 1e-6:
         a = np.array([d[0], d[1], 0.0])
-    b = np.cross([0.0, 0.0, 1.0], a)
-    if np.linalg.norm(b) < 1e-9:
-        b = np.array([0.0, 1.0, 0.0])
+    n_dir = np.array([-d[1], d[0]])
+    ah = a / np.linalg.norm(a)
+    down = np.array([0.0, 0.0, -1.0])
+    b = down - (down @ ah) * ah
+    if np.linalg.norm(b) < 1e-6:  # the fixed line is vertical: lay the rest out horizontally
+        b = np.cross([0.0, 0.0, 1.0], ah)
+        if np.linalg.norm(b) < 1e-9:
+            b = np.array([0.0, 1.0, 0.0])
     b = b / np.linalg.norm(b)
-    return np.outer(a, d) + np.outer(b, np.array([-d[1], d[0]]))
+    side = float(bulk @ n_dir)
+    if side < 0.0:
+        b = -b
+    return np.outer(a, d) + np.outer(b, n_dir)

@@ -173,3 +173,19 @@ def test_bad_input_is_refused_with_a_clear_error():
         solver.solve(fixed, bad)
     with pytest.raises(JobError):
         SolveOptions(max_iter=-1)
+
+
+def test_a_ply_held_only_by_grippers_hangs_down_like_a_curtain():
+    # Only two grasp pairs on one edge are fixed (the fully unconformed stage): the cold start
+    # hangs the ply below the held line, so it takes few steps, and the ply hangs its length.
+    rows = 12
+    model = PlyModel(rows, 12, 0.025)
+    fixed = np.zeros(model.shape, bool)
+    fixed[-1, 2:4] = fixed[-1, -4:-2] = True
+    targets = model.rest_positions()
+    targets[..., 2] = 0.4
+    res = DrapeSolver(model).solve(fixed, targets)
+    assert res.converged and res.iterations <= 15
+    drop = 0.4 - res.positions[..., 2].min()
+    assert drop == pytest.approx((rows - 1) * 0.025, rel=0.03)
+    assert (res.positions[0, :, 2] < res.positions[-1, :, 2]).all()
