@@ -97,6 +97,15 @@ class IkTarget:
 
     _M_target_base: pin.SE3 = field(init=False, repr=False, compare=False)
 
+    @property
+    def _centre(self) -> IkTarget:
+        """The same waypoint without tolerance: the TCP frame on the waypoint frame."""
+        c = self.__dict__.get("_centre_target")
+        if c is None:
+            c = IkTarget(self.T_base_target, self.T_flange_tcp)
+            object.__setattr__(self, "_centre_target", c)  # derived data, not state
+        return c
+
     def __post_init__(self) -> None:
         object.__setattr__(self, "T_base_target", _rigid("T_base_target", self.T_base_target))
         object.__setattr__(self, "T_flange_tcp", _rigid("T_flange_tcp", self.T_flange_tcp))
@@ -407,6 +416,13 @@ class ConstrainedIk:
                 q = self.rng.uniform(lo, hi)
             elif attempt > 0:
                 q = np.clip(q_start + self.rng.normal(0.0, 0.25, N_JOINTS), lo, hi)
+            if target.cone_rad is not None:
+                if self._residuals(target, q, ctx, flags)[4]:
+                    return q, iterations, attempt, True
+                # Aim at the cone's centre first: the 6-D problem converges in fewer steps,
+                # and the tolerance is then only spent where a constraint needs it.
+                q, _, it, _ = self._lm(target._centre, q, ctx, flags, lo, hi)
+                iterations += it
             q, rank, it, done = self._lm(target, q, ctx, flags, lo, hi)
             iterations += it
             if rank < best_rank:
