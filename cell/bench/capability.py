@@ -31,7 +31,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def measure(samples: int, recall_n: int, queries: int, seed: int) -> dict:
+def measure(
+    samples: int, recall_n: int, queries: int, seed: int, progress=None
+) -> dict:
     """Build a map and measure it; returns the figures."""
     from plans.robot.capability import (
         CapabilityMap,
@@ -46,7 +48,7 @@ def measure(samples: int, recall_n: int, queries: int, seed: int) -> dict:
         raise LayupError("--samples, --recall-n and --queries must be at least 1")
     robot = Iiwa14()
     t0 = time.perf_counter()
-    cmap = build_capability_map(robot, n_samples=samples, seed=seed)
+    cmap = build_capability_map(robot, n_samples=samples, seed=seed, progress=progress)
     build_s = time.perf_counter() - t0
     with tempfile.TemporaryDirectory() as tmp:
         path = cmap.save(os.path.join(tmp, "capability.npz"))
@@ -115,11 +117,22 @@ def measure(samples: int, recall_n: int, queries: int, seed: int) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     """Print the capability-map figures as a table or JSON."""
-    out = measure(int(args.samples), int(args.recall_n), args.queries, args.seed)
+    from rich.console import Console
+    from rich.progress import Progress
+
+    # Progress goes to stderr so that --json output stays clean.
+    with Progress(console=Console(stderr=True), transient=True) as bar:
+        tasks: dict[str, int] = {}
+
+        def report(stage: str, frac: float) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=1.0)
+            bar.update(tasks[stage], completed=frac)
+
+        out = measure(int(args.samples), int(args.recall_n), args.queries, args.seed, report)
     if args.json:
         print(json.dumps(out))
         return 0
-    from rich.console import Console
     from rich.table import Table
 
     table = Table(title=f"capability map of the iiwa 14 ({out['samples']:.0e} samples)")

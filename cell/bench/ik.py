@@ -110,11 +110,12 @@ def run(args: argparse.Namespace) -> int:
     from rich.table import Table
 
     table = Table(title=f"IK on {args.n} random reachable poses of the iiwa 14 (seed {args.seed})")
-    for col in ("case", "success %", "median ms", "p95 ms", "mean ms", "median iters", "failed"):
-        table.add_column(col)
+    table.add_column("case", no_wrap=True)
+    for col in ("success %", "median ms", "p95 ms", "mean ms", "iters", "failed"):
+        table.add_column(col, justify="right")
     cases = (
         ("6-D flange pose", out["ik_pose"]),
-        ("roller, 1-axis 10 deg cone, 25 N", out["ik_roller"]),
+        ("roller 1-axis 10deg, 25 N", out["ik_roller"]),
     )
     for name, r in cases:
         table.add_row(
@@ -128,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
         )
     ref = out["reference"]
     table.add_row(
-        f"reference: {ref['solver']}", f"{100 * ref['success']:.2f}", f"{ref['median_ms']:.2f}",
+        f"reference {ref['solver']}", f"{100 * ref['success']:.2f}", f"{ref['median_ms']:.2f}",
         "", "", "", "",
     )
     fk = out["fk"]

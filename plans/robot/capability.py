@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -256,6 +257,15 @@ class CapabilityMap:
         bits = np.unpackbits(self.cells[vv], axis=1)[:, : self.bins.n_cells]
         rolls = bits.reshape(len(vv), self.bins.n_directions, self.bins.n_roll)
         return ok & rolls[np.arange(len(vv)), k].any(axis=1)
+
+    def capacity(self, p_base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return the speed (m/s) and force (N) bounds of the voxels at ``p_base`` (n, 3).
+
+        Zero outside the map: a process needing more than this in a voxel cannot be served
+        by any configuration the map has seen there.
+        """
+        vv, ok = self._voxels(p_base)
+        return np.where(ok, self.speed_mps[vv], 0.0), np.where(ok, self.force_n[vv], 0.0)
 
     def accepts_axes(
         self, p_base: np.ndarray, R_base: np.ndarray, axes: tuple[int, ...] = (2,)
@@ -685,6 +695,12 @@ def build_capability_map(
         min_manipulability,
         meta,
     )
+
+
+def default_cache_path() -> Path:
+    """Where the planner keeps its map: ``$XDG_CACHE_HOME/layup`` (default ``~/.cache``)."""
+    root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(root) / "layup" / f"iiwa14-capability-v{FORMAT_VERSION}.npz"
 
 
 def load_or_build(

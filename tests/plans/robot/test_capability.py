@@ -122,3 +122,14 @@ def test_grid_and_bins():
         OrientationBins(1, 1)
     with pytest.raises(LayupError):
         build_capability_map(Iiwa14(), n_samples=0)
+
+
+def test_capacity_query_and_cache_location(robot, cmap, monkeypatch, tmp_path):
+    from plans.robot.capability import default_cache_path
+
+    p = robot.fk_batch(robot.random_configurations(np.random.default_rng(10), 200))[:, :3, 3]
+    speed, force = cmap.capacity(np.vstack([p, [[5.0, 0.0, 0.0]]]))
+    assert np.all(speed[:-1] > 0.0) and np.all(force[:-1] > 0.0)
+    assert speed[-1] == 0.0 and force[-1] == 0.0  # outside the map nothing is available
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert default_cache_path().parent == tmp_path / "layup"
