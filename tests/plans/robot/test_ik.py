@@ -153,6 +153,16 @@ def test_instantaneous_velocity(roller_robot, roller):
     res = ik.solve(target, Q_ROLL, twist=60.0 * slow)
     assert res.failed is Constraint.VELOCITY and res.violation > 0.0
 
+    def speed_ratio(q, twist):
+        J = roller_robot.jacobian(q, roller.T_flange_tcp)
+        return np.max(np.abs(np.linalg.pinv(J) @ twist) / roller_robot.limits.qd_max)
+
+    # 8 % beyond a joint speed limit at the start: the redundancy finds a configuration within.
+    along_x = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    twist = 1.08 / speed_ratio(Q_ROLL, along_x) * along_x
+    res = ik.solve(target, Q_ROLL, twist=twist)
+    assert res.success and speed_ratio(res.q, twist) <= 1.0
+
 
 def test_force_constraint_binds_and_reports(roller_robot, roller):
     target = _roller_target(roller_robot, roller, Q_ROLL)
