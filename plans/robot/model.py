@@ -197,7 +197,6 @@ class Iiwa14:
         placements = [model.jointPlacements[j] for j in range(1, model.njoints)]
         self._R_place = np.array([M.rotation for M in placements])  # (7, 3, 3)
         self._p_place = np.array([M.translation for M in placements])  # (7, 3)
-        self._T_place = np.array([M.homogeneous for M in placements])
 
     def _fresh_model(self) -> pin.Model:
         path = self.urdf_path
@@ -305,16 +304,6 @@ class Iiwa14:
     def manipulability(self, q: np.ndarray, T_flange_tcp: np.ndarray | None = None) -> float:
         """Return sqrt(det(J J^T)) at ``q`` for the TCP (or flange) Jacobian."""
         return manipulability_single(self.jacobian(q, T_flange_tcp))
-
-    def joint_frames(self) -> tuple[np.ndarray, np.ndarray]:
-        """Return joint axes and origins ``(z (7, 3), o (7, 3))`` in the base frame.
-
-        Valid for the configuration of the most recent single-configuration call.
-        """
-        data = self._data
-        z = np.array([data.oMi[j].rotation[:, 2] for j in range(1, N_JOINTS + 1)])
-        o = np.array([data.oMi[j].translation for j in range(1, N_JOINTS + 1)])
-        return z, o
 
     def gravity_torques(self, q: np.ndarray) -> np.ndarray:
         """Return the joint torques (N m, (7,)) that hold the arm and payload still at ``q``."""
