@@ -78,6 +78,9 @@ class EmulatedPly:
         tack_band_m: How far outside the roller's surface a node still counts as under it, m.
         reach_m: Largest distance from the fingers' TCP to a node the fingers can take, m.
         max_iter: Newton steps per update (warm-started, so a handful suffices).
+        accept_force_n: Largest residual force on a particle accepted from an unfinished update,
+            N; above it the update solves on with a full Newton budget. 0.05 N stretches a link
+            by some 25 um at the default 2000 N/m: invisible, where a failed start is metres.
     """
 
     def __init__(
@@ -93,6 +96,7 @@ class EmulatedPly:
         tack_band_m: float = 0.004,
         reach_m: float = 0.025,
         max_iter: int = 8,
+        accept_force_n: float = 0.05,
     ) -> None:
         self.draped = np.array(draped_mold, dtype=float)
         rows, cols, _ = self.draped.shape
@@ -103,6 +107,7 @@ class EmulatedPly:
         self.solver = DrapeSolver(self.model, SolveOptions(max_iter=max_iter, contact=contact))
         self.tack_force_n = float(tack_force_n) / self.mismatch.tack_scale
         self.tack_band_m, self.reach_m = float(tack_band_m), float(reach_m)
+        self.accept_force_n = float(accept_force_n)
         self.grasp_pairs = None if grasp_pairs is None else np.asarray(grasp_pairs, dtype=int)
         self.tacked = np.zeros((rows, cols), bool)
         if initially_tacked is not None:
@@ -214,9 +219,20 @@ class EmulatedPly:
         if not fixed.any():
             # Nothing holds the ply: it has no equilibrium; leave it where it is.
             return self.positions
-        warm = self.last_result if self.last_result is not None else None
+        warm = None
+        if self.last_result is not None:
+            # Start from the last state with the fixed nodes already at their new places: the
+            # solver's first-order predictor (used when handed its own last result) was seen to
+            # start a held-corner lift ~4 kN out of balance, which 8 steps do not recover.
+            warm = np.array(self.last_result.positions)
+            warm[fixed] = targets[fixed]
         # The first solve starts cold and needs the full Newton budget.
-        res = self.solver.solve(fixed, targets, warm=warm, max_iter=None if warm else 60)
+        budget = None if warm is not None else 60
+        res = self.solver.solve(fixed, targets, warm=warm, max_iter=budget)
+        if not res.converged and res.grad_norm_n > self.accept_force_n:
+            # A large move of the held nodes can leave the few warm Newton steps far from
+            # equilibrium; finish the solve now rather than show a stretched ply for updates.
+            res = self.solver.solve(fixed, targets, warm=res, max_iter=60)
         self.last_result = res
         return np.array(res.positions)
 

@@ -50,7 +50,7 @@ class SceneRenderer:
         self._cache: dict[tuple, np.ndarray] = {}
         self._arms: dict[str, tuple[int, list[int]]] = {}
         self._ply_body: int | None = None
-        self._ply_faces: np.ndarray | None = None
+        self._ply_vertices: np.ndarray | None = None
         self._static_bodies: dict[str, int] = {}
 
     def close(self) -> None:
@@ -118,8 +118,16 @@ class SceneRenderer:
             pb.resetJointState(body, j, float(q_rad[j]), physicsClientId=self._dynamic.id)
 
     def sync_ply(self, vertices_world: np.ndarray | None, faces: np.ndarray | None) -> None:
-        """Replace the ply's render mesh (or remove it with ``None``)."""
+        """Replace the ply's render mesh (or remove it with ``None``).
+
+        PyBullet cannot move a visual mesh's vertices nor free a visual shape, so a changed ply
+        is a new shape: only rebuilt when the ply moved since the last frame.
+        """
         c = self._dynamic.id
+        last = self._ply_vertices
+        if vertices_world is not None and last is not None and np.array_equal(last, vertices_world):
+            return
+        self._ply_vertices = None if vertices_world is None else np.array(vertices_world)
         if self._ply_body is not None:
             pb.removeBody(self._ply_body, physicsClientId=c)
             self._ply_body = None

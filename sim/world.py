@@ -162,7 +162,11 @@ class World:
     def _make_ply(self) -> EmulatedPly:
         d = self.drape
         stage = np.asarray(d.expert.stage)
-        first = stage == stage.min()
+        # The layup starts with the seed region tacked; a single seed node would leave the ply
+        # hanging from a point, so take the first stages up to a patch of at least 3 x 3.
+        levels = np.unique(stage)
+        counts = np.array([(stage <= s).sum() for s in levels])
+        first = stage <= levels[min(int(np.searchsorted(counts, 9)), len(levels) - 1)]
         pairs = np.array([gp.nodes for gp in d.expert.grasp_points], dtype=int)
         dist = self.mold.distance_field() if self.options.ply_contact else None
         job = builtin_job(self.options.mold)

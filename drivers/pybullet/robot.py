@@ -61,6 +61,8 @@ class PyBulletRobot(SimDevice, Robot):
                     max_torque_nm=self.limits.max_torque_nm,
                     max_speed_rad_s=self.limits.max_speed_rad_s,
                 )  # fmt: skip
+                # The servo engages and holds the arm against gravity before anyone asks.
+                world.step(5)
             self.arm = arm
 
     def _on_deactivate(self) -> None:
