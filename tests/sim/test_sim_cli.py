@@ -27,3 +27,16 @@ def test_layup_sim_bad_input_is_exit_2(capsys):
     assert main(["sim", "--mold", "nope"]) == 2
     assert "unknown mold" in capsys.readouterr().err
     assert main(["sim", "--seconds", "-1"]) == 2
+
+
+@pytest.mark.slow
+def test_smoke_scenario_is_deterministic_for_a_seed():
+    from cell.commands.sim import DEFAULT_CONFIG, run_smoke
+    from cell.config import load_config
+
+    config = load_config(DEFAULT_CONFIG)
+    runs = [vars(run_smoke(config, "D", 0.6, seed=11)) for _ in range(2)]
+    for r in runs:
+        for k in ("realtime_factor", "wall_time_s"):
+            r.pop(k)
+    assert runs[0] == runs[1]
