@@ -1,8 +1,6 @@
-"""The emulated depth camera: pinhole projection for PyBullet, depth-buffer conversion, noise.
+"""The emulated depth camera's optics and sensor: projection, depth in metres, noise, dropouts.
 
-Turns a rendered OpenGL depth buffer into metric depth along the optical axis with a
-RealSense-like noise model (depth-proportional Gaussian, random dropouts), seeded per frame.
-It does not render (see ``sim.render``) and does not know the HAL's frame type.
+Noise and dropouts are seeded per frame. It neither renders (``sim.render``) nor knows the HAL.
 """
 
 from __future__ import annotations

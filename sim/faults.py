@@ -1,8 +1,6 @@
-"""Fault injection for the emulated cell: what can go wrong, when, and for how long.
+"""Fault injection for the emulated cell: faults as values, scheduled or triggered, seeded.
 
-Faults are plain values scheduled on the emulator clock or triggered at once; the world asks
-the injector which are in force and applies their effects. Random schedules take a seed.
-Nothing here touches PyBullet or the HAL directly.
+The world applies their effects; nothing here touches PyBullet or the HAL.
 """
 
 from __future__ import annotations

@@ -1,8 +1,6 @@
 """The ply in the emulated cell: the planner's particle model driven by what the tools do.
 
-Nodes under the pressed roller tack to the mold, gripped nodes follow the fingers, nodes stuck
-to opened fingers stay until the air jet releases them, and the rest settle quasi-statically
-with ``plans.drape.solver`` (warm-started). It is never part of PyBullet's rigid-body solver.
+Roller tacks, fingers hold, the air jet releases, the rest settles; never in PyBullet's solver.
 """
 
 from __future__ import annotations

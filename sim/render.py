@@ -1,9 +1,6 @@
-"""Depth rendering of the emulated cell with PyBullet's TinyRenderer (DIRECT mode, no GPU).
+"""Depth rendering of the cell with TinyRenderer (DIRECT mode), static bodies cached per pose.
 
-The static part of the cell (table, mold) is rendered once per camera and pose into a cached
-depth image; each frame renders only the moving bodies (arms, ply) in a mirror client and
-composites by taking the nearer depth per pixel, which is exactly what one z-buffered pass of
-the whole scene gives. It renders only; noise and the HAL frame live elsewhere.
+Moving bodies render per frame in a mirror client, composited by nearer depth; no noise, no HAL.
 """
 
 from __future__ import annotations

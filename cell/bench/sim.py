@@ -1,8 +1,6 @@
-"""``layup bench sim``: how much faster than real time the emulated cell runs.
+"""``layup bench sim``: the emulated cell's real-time factor and where its time goes.
 
-Three arms at 1 kHz physics, impedance control on the draping robot pressing and rolling on the
-mold, the ply settling, and the camera capturing at 5 Hz at its configured intrinsics. The
-baseline is wall time; the same run also reports the cost of each part. It changes nothing.
+Three arms at 1 kHz, impedance rolling, the ply, camera at 5 Hz at its configured intrinsics.
 """
 
 from __future__ import annotations

@@ -1,8 +1,6 @@
-"""``layup sim``: a scripted smoke scenario on the emulated cell, driven through the HAL fakes.
+"""``layup sim``: a scripted smoke scenario on the emulated cell, through the HAL fakes.
 
-The draping robot rolls a drape path of the mold at 20 N under impedance control, a gripper
-grasps a ply corner, lifts it and lets go with the air jet, the heater reaches 45 C and the
-camera takes a frame. It wires config, emulator and drivers; it holds no control logic.
+Rolls at 20 N, grasps, lifts, releases by air jet, heats, captures; wiring only, no control law.
 """
 
 from __future__ import annotations
