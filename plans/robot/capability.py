@@ -569,6 +569,8 @@ def build_capability_map(
     boundary_voxels: int = 300,
     ik_per_voxel: int = 3,
     pool: str = "faces",
+    densify: int = 2_000_000,
+    densify_below: int = 300,
     margin_rad: float = np.deg2rad(2.0),
     min_manipulability: float = 0.0,
     progress: Progress | None = None,
@@ -593,6 +595,9 @@ def build_capability_map(
         pool: orientation cells pooled from "none", the 6 "faces" or "all" 26 neighbours
             (reachable orientations change smoothly with position; a finite sample of one
             voxel misses some that its neighbours' samples hold).
+        densify: extra samples drawn by perturbing, by 0.05 rad per joint, samples of voxels
+            with fewer than ``densify_below`` samples (0 turns this off).
+        densify_below: what counts as a thinly sampled voxel.
         margin_rad: angular slack of the paper's cones at query time.
         min_manipulability: singularity filter applied at query time.
         progress: called with (stage, fraction done) as the build proceeds.
@@ -653,17 +658,43 @@ def build_capability_map(
         orient_pass(Q_extra)
 
     axis = acc.principal_axes()
+    thin = (acc.count > 0) & (acc.count < densify_below)
+    seeds: list[np.ndarray] = []
+
+    def angle_pass(Q: np.ndarray, collect: bool) -> None:
+        T = robot.fk_batch(Q)
+        v = grid.index(T[:, :3, 3])
+        acc.add_angles(v, np.swapaxes(T[:, :3, :3], 1, 2), axis)
+        # Voxels reached only outside the Jacobian subset get their statistics here.
+        missing = (v >= 0) & (acc.stats_count[np.maximum(v, 0)] == 0)
+        if missing.any():
+            acc.add_stats(_sample_stats(robot, Q[missing], grid))
+        if collect:
+            seeds.append(Q[(v >= 0) & thin[np.maximum(v, 0)]])
+
     for k in range(n_chunks + 1):
         Q = chunk_q(k) if k < n_chunks else Q_extra
         if len(Q):
+            angle_pass(Q, collect=densify > 0)
+        report("orientation cones", min(k + 1, n_chunks) / n_chunks)
+    if densify > 0 and seeds:
+        # Thinly sampled voxels (the workspace's edges) are densified by small joint-space
+        # perturbations of the samples that reached them: cheap, and exactly where uniform
+        # sampling leaves orientations unseen. Their cones are taken about the axes above.
+        Q_seed = np.concatenate(seeds)
+        Q_seed = Q_seed[rng.permutation(len(Q_seed))[: max(1, densify // 4)]]
+        lim = robot.limits
+        for start in range(0, densify, chunk):
+            m = min(chunk, densify - start)
+            base = Q_seed[rng.integers(0, len(Q_seed), m)]
+            Q = np.clip(base + rng.normal(0.0, 0.05, base.shape), lim.q_min, lim.q_max)
             T = robot.fk_batch(Q)
             v = grid.index(T[:, :3, 3])
-            acc.add_angles(v, np.swapaxes(T[:, :3, :3], 1, 2), axis)
-            # Voxels reached only outside the Jacobian subset get their statistics here.
-            missing = (v >= 0) & (acc.stats_count[np.maximum(v, 0)] == 0)
-            if missing.any():
-                acc.add_stats(_sample_stats(robot, Q[missing], grid))
-        report("orientation cones", min(k + 1, n_chunks) / n_chunks)
+            keep = v >= 0
+            acc.count += np.bincount(v[keep], minlength=V)
+            occupied_cells[v[keep], bins.cells(T[keep, :3, :3])] = True
+            angle_pass(Q, collect=False)
+            report("edge densification", min(start + m, densify) / densify)
     occupied = acc.count > 0
     beta = np.where(occupied[:, None, None], acc.beta, 0.0)
     if pool != "none":
@@ -678,6 +709,7 @@ def build_capability_map(
         "n_ik_samples": int(len(Q_extra)),
         "seed": seed,
         "pool": pool,
+        "densify": densify,
         "sparse_voxels_filled": int(len(sparse)),
         "boundary_voxels_probed": int(len(boundary)),
     }

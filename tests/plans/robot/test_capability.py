@@ -15,7 +15,7 @@ from plans.robot.capability import (
 from plans.robot.model import Iiwa14
 
 BUILD = dict(n_samples=300_000, n_stats=100_000, voxel_m=0.1, seed=3, chunk=100_000,
-             fill_voxels=20, boundary_voxels=20, ik_per_voxel=2, pool="all")
+             densify=100_000, fill_voxels=20, boundary_voxels=20, ik_per_voxel=2, pool="all")
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +27,9 @@ def robot():
 def cmap(robot):
     stages = []
     cm = build_capability_map(robot, progress=lambda s, f: stages.append(s), **BUILD)
-    assert {"sampling", "uniformity fill", "boundary", "orientation cones"} <= set(stages)
+    expected = {"sampling", "uniformity fill", "boundary", "orientation cones"}
+    expected.add("edge densification")
+    assert expected <= set(stages)
     return cm
 
 
