@@ -445,11 +445,19 @@ class PlyModel:
 
     # -- the core ---------------------------------------------------------------------------
 
-    def _evaluate(self, xf: np.ndarray, terms: _Terms, order: int, exact: bool = True):
+    def _evaluate(
+        self,
+        xf: np.ndarray,
+        terms: _Terms,
+        order: int,
+        exact: bool = True,
+        spring_scale: float = 1.0,
+    ):
         """Energy parts, full gradient ``(3 n,)`` and per-term Hessian blocks of ``terms``.
 
         ``xf`` has shape ``(n, 3)``. Blocks are ``(links (m, 6, 6), hinges (h, 9, 9),
-        corners (t, 9, 9))`` in each term's particle-major DOF order.
+        corners (t, 9, 9))`` in each term's particle-major DOF order. ``spring_scale``
+        multiplies the spring constant (the solver's cold-start continuation).
         """
         m = self.material
         ndof = 3 * self.n
@@ -458,7 +466,7 @@ class PlyModel:
         d = xf[j] - xf[i]
         ell = np.sqrt(np.einsum("ti,ti->t", d, d))
         stretch = ell - self.link_m
-        k = m.spring_k_n_m
+        k = m.spring_k_n_m * spring_scale
         e_spring = float(k * np.dot(stretch, stretch))
         # Gravity over every particle (fixed ones add a constant).
         e_grav = float(self.particle_mass_kg * self.gravity_mps2 * xf[:, 2].sum())

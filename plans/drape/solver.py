@@ -65,6 +65,9 @@ class SolveOptions:
             longer steps are scaled down (a trust region in all but name).
         contact: Optional soft contact penalty.
         mask_cache: How many boundary-condition masks keep their precomputed structures.
+        cold_spring_scale: A cold solve first settles the ply with the spring constant scaled
+            by this (1 turns the continuation off), ...
+        cold_gtol_rel: ... to a force tolerance of this many particle weights.
     """
 
     max_iter: int = 300
@@ -72,10 +75,17 @@ class SolveOptions:
     max_step_links: float = 2.0
     contact: ContactPenalty | None = None
     mask_cache: int = 64
+    cold_spring_scale: float = 0.03
+    cold_gtol_rel: float = 1.0
 
     def __post_init__(self) -> None:
         if self.mask_cache < 1:
             raise JobError(f"solve options need mask_cache >= 1; got {self.mask_cache}")
+        if not (0.0 < self.cold_spring_scale <= 1.0 and self.cold_gtol_rel > 0.0):
+            raise JobError(
+                "solve options need 0 < cold_spring_scale <= 1 and cold_gtol_rel > 0; got "
+                f"{self.cold_spring_scale}, {self.cold_gtol_rel}"
+            )
         if self.max_iter < 0 or not self.gtol_rel > 0.0 or not self.max_step_links > 0.0:
             raise JobError(
                 f"solve options need max_iter >= 0, gtol_rel > 0, max_step_links > 0; got "
@@ -291,6 +301,7 @@ class DrapeSolver:
         self.model = model
         self.options = options if options is not None else SolveOptions()
         self._plans: OrderedDict[bytes, _MaskPlan] = OrderedDict()
+        self._k_scale = 1.0
 
     def _plan(self, fixed: np.ndarray) -> _MaskPlan:
         key = np.packbits(fixed).tobytes()
@@ -450,7 +461,7 @@ class DrapeSolver:
         return e, g.ravel(), hb
 
     def _energy0(self, plan: _MaskPlan, x: np.ndarray) -> float:
-        parts, _, _ = self.model._evaluate(x, plan.terms, order=0)
+        parts, _, _ = self.model._evaluate(x, plan.terms, order=0, spring_scale=self._k_scale)
         e = sum(parts)
         if self.options.contact is not None:
             e += self._contact(plan, x, 0)[0]
@@ -458,7 +469,7 @@ class DrapeSolver:
 
     def _evaluate1(self, plan: _MaskPlan, x: np.ndarray) -> tuple[float, np.ndarray]:
         """Energy and free gradient ``(3 nf,)`` only (for a convergence check)."""
-        parts, g, _ = self.model._evaluate(x, plan.terms, order=1)
+        parts, g, _ = self.model._evaluate(x, plan.terms, order=1, spring_scale=self._k_scale)
         e = sum(parts)
         gf = g[plan.free_dofs]
         if self.options.contact is not None:
@@ -468,7 +479,9 @@ class DrapeSolver:
 
     def _evaluate2(self, plan: _MaskPlan, x: np.ndarray):
         """Energy, free gradient ``(3 nf,)``, exact Hessian CSR data, spring-clamp blocks."""
-        parts, g, blocks = self.model._evaluate(x, plan.terms, order=3)
+        parts, g, blocks = self.model._evaluate(
+            x, plan.terms, order=3, spring_scale=self._k_scale
+        )
         e = sum(parts)
         gf = g[plan.free_dofs]
         vals = np.concatenate([b.ravel() for b in blocks[:3]])
@@ -562,6 +575,76 @@ class DrapeSolver:
         with single_threaded_blas():
             return self._solve(fixed, targets, warm, max_iter)
 
+    def _strained(self, plan: _MaskPlan, x: np.ndarray) -> bool:
+        """Whether a start guess is far from equilibrium and worth a continuation.
+
+        That is, whether it stores more spring energy than lifting the whole ply by its own
+        size would take (a guess squeezed onto its fixed particles; not one hung from a line).
+        """
+        m = self.model
+        spring = m._evaluate(x, plan.terms, order=0)[0][0]
+        weight = m.particle_weight_n * m.n
+        return spring > weight * max(m.rows, m.cols) * m.link_m
+
+    def _newton(self, plan: _MaskPlan, x: np.ndarray, limit: int, gtol: float, max_step, state):
+        """Newton iterations from ``x`` until the force tolerance or ``limit`` steps.
+
+        Returns ``(x, steps, converged, message, max force, gradient, last factor)``.
+        """
+        it, converged, message = 0, False, ""
+        e, g, data, clamp = self._evaluate2(plan, x)
+        lu = None
+        while True:
+            gnorm = float(np.abs(g).max())
+            if gnorm <= gtol:
+                converged, message = True, "force tolerance met"
+                break
+            if it >= limit:
+                message = f"not converged after {it} Newton steps (max force {gnorm:.3g} N)"
+                break
+            p, lu = self._newton_direction(plan, data, clamp, g, state)
+            step_len = float(np.sqrt((p.reshape(-1, 3) ** 2).sum(axis=1)).max())
+            if step_len > max_step:
+                p *= max_step / step_len
+            slope = float(g @ p)
+            alpha, accepted = 1.0, False
+            slack = 1e-13 * max(abs(e), 1e-9)
+            x_trial = x.copy()
+            for _ in range(30):
+                x_trial[plan.free_idx] = x[plan.free_idx] + alpha * p.reshape(-1, 3)
+                e_trial = self._energy0(plan, x_trial)
+                if e_trial <= e + 1e-4 * alpha * slope + slack:
+                    accepted = True
+                    break
+                # Minimum of the quadratic through e, slope and e_trial, within [0.1, 0.5].
+                denom = 2.0 * (e_trial - e - alpha * slope)
+                a_new = -slope * alpha * alpha / denom if denom > 0 else 0.5 * alpha
+                alpha = min(max(a_new, 0.1 * alpha), 0.5 * alpha)
+            it += 1
+            if not accepted:
+                # Close to the minimum the energy decrease of a step can fall below the
+                # rounding error of the energy itself; then judge the full step by the force.
+                x_trial[plan.free_idx] = x[plan.free_idx] + p.reshape(-1, 3)
+                e_full, g_full = self._evaluate1(plan, x_trial)
+                if float(np.abs(g_full).max()) < 0.5 * gnorm and e_full <= e + 1e-9 * abs(e):
+                    accepted, alpha = True, 1.0
+            if not accepted:
+                message = f"line search failed after {it} Newton steps (max force {gnorm:.3g} N)"
+                break
+            # A full step means the quadratic model is good: try the exact Hessian next.
+            full = alpha == 1.0 and step_len <= max_step
+            likely_done = full and state["exact"] and gnorm < 1e3 * gtol
+            state["exact"] = full
+            x = x_trial
+            if likely_done:
+                # Near quadratic convergence the next gradient is usually within tolerance:
+                # check it before paying for a Hessian.
+                e, g = self._evaluate1(plan, x)
+                if float(np.abs(g).max()) <= gtol:
+                    continue
+            e, g, data, clamp = self._evaluate2(plan, x)
+        return x, it, converged, message, gnorm, g, lu
+
     def _solve(self, fixed, targets, warm, max_iter) -> SolveResult:
         t0 = time.perf_counter()
         fixed_f, targets_f = self._check(fixed, targets)
@@ -577,58 +660,29 @@ class DrapeSolver:
         limit = opts.max_iter if max_iter is None else int(max_iter)
         gtol = opts.gtol_rel * self.model.particle_weight_n
         max_step = opts.max_step_links * self.model.link_m
-        it, converged, message = 0, False, ""
-        gnorm = 0.0
-        state = {"exact": start == "warm", "tau": 0.0}
+        it, converged, message, gnorm = 0, False, "", 0.0
         if plan.nf == 0:
             converged, message = True, "every particle is fixed"
         else:
-            e, g, data, clamp = self._evaluate2(plan, x)
-            lu = None
-            while True:
-                gnorm = float(np.abs(g).max())
-                if gnorm <= gtol:
-                    converged, message = True, "force tolerance met"
-                    break
-                if it >= limit:
-                    message = f"not converged after {it} Newton steps (max force {gnorm:.3g} N)"
-                    break
-                p, lu = self._newton_direction(plan, data, clamp, g, state)
-                step_len = float(np.sqrt((p.reshape(-1, 3) ** 2).sum(axis=1)).max())
-                if step_len > max_step:
-                    p *= max_step / step_len
-                slope = float(g @ p)
-                alpha, accepted = 1.0, False
-                slack = 1e-13 * max(abs(e), 1e-9)
-                x_trial = x.copy()
-                for _ in range(30):
-                    x_trial[plan.free_idx] = x[plan.free_idx] + alpha * p.reshape(-1, 3)
-                    e_trial = self._energy0(plan, x_trial)
-                    if e_trial <= e + 1e-4 * alpha * slope + slack:
-                        accepted = True
-                        break
-                    # Minimum of the quadratic through e, slope and e_trial, within [0.1, 0.5].
-                    denom = 2.0 * (e_trial - e - alpha * slope)
-                    a_new = -slope * alpha * alpha / denom if denom > 0 else 0.5 * alpha
-                    alpha = min(max(a_new, 0.1 * alpha), 0.5 * alpha)
-                it += 1
-                if not accepted:
-                    message = (
-                        f"line search failed after {it} Newton steps (max force {gnorm:.3g} N)"
+            if start == "cold" and opts.cold_spring_scale < 1.0 and self._strained(plan, x):
+                # Continuation: settle the ply with soft springs first. The soft ply sags and
+                # swings into shape in fewer Newton steps (the stiff springs no longer make
+                # every large move a curved valley); the stiff solve then starts close by.
+                self._k_scale = opts.cold_spring_scale
+                try:
+                    soft_tol = opts.cold_gtol_rel * self.model.particle_weight_n
+                    x, it, _, _, _, _, _ = self._newton(
+                        plan, x, limit, max(soft_tol, gtol), max_step, {"exact": False, "tau": 0.0}
                     )
-                    break
-                # A full step means the quadratic model is good: try the exact Hessian next.
-                full = alpha == 1.0 and step_len <= max_step
-                likely_done = full and state["exact"] and gnorm < 1e3 * gtol
-                state["exact"] = full
-                x = x_trial
-                if likely_done:
-                    # Near quadratic convergence the next gradient is usually within tolerance:
-                    # check it before paying for a Hessian.
-                    e, g = self._evaluate1(plan, x)
-                    if float(np.abs(g).max()) <= gtol:
-                        continue
-                e, g, data, clamp = self._evaluate2(plan, x)
+                finally:
+                    self._k_scale = 1.0
+            state = {"exact": start == "warm", "tau": 0.0}
+            x, it2, converged, message, gnorm, g, lu = self._newton(
+                plan, x, limit - it, gtol, max_step, state
+            )
+            it += it2
+            if not converged and it >= limit:
+                message = f"not converged after {it} Newton steps (max force {gnorm:.3g} N)"
             plan.last = (x.copy(), g.copy(), lu) if converged and lu is not None else None
         pos = x.reshape(*self.model.shape, 3)
         bd = self.model.energy_breakdown(pos)
