@@ -59,7 +59,8 @@ class ExpertInput:
         n_stages: Number of stages excluding stage 0.
         stage: Stage at which each node is conformed, ``(rows, cols)`` ints in 1..n_stages.
         partition: Robot side of each node, ``(rows, cols)``: 0 grasp1, 1 grasp2, -1 on the line.
-        geodesic: Geodesic distance of each node from the seed along the draped ply, m.
+        geodesic: Geodesic distance of each node along the draped ply from the seed (or from
+            the partition line, for bands grown from it), m.
         grasp_points: Every grasp point, on the edges each robot may grasp.
         automatic: Which parts were generated (``stages``, ``partition``, ``grasp_edges``).
     """
@@ -76,8 +77,14 @@ class ExpertInput:
         return tuple(g for g in self.grasp_points if g.robot == robot)
 
 
-def geodesic_distance(nodes: np.ndarray, seed_node: tuple[int, int]) -> np.ndarray:
-    """Shortest distances (m) along the draped net ``(rows, cols, 3)`` from the seed node."""
+def geodesic_distance(nodes: np.ndarray, source: tuple[int, int] | np.ndarray) -> np.ndarray:
+    """Shortest distances (m) along the draped net ``(rows, cols, 3)``.
+
+    Args:
+        nodes: The draped net.
+        source: The node ``(row, col)`` to measure from, or a mask ``(rows, cols)`` of nodes
+            (the distance to the nearest of them).
+    """
     rows, cols = nodes.shape[:2]
     idx = np.arange(rows * cols).reshape(rows, cols)
     src, dst, w = [], [], []
@@ -96,7 +103,11 @@ def geodesic_distance(nodes: np.ndarray, seed_node: tuple[int, int]) -> np.ndarr
         (np.concatenate(w), (np.concatenate(src), np.concatenate(dst))),
         shape=(rows * cols, rows * cols),
     ).tocsr()
-    dist = dijkstra(g, directed=False, indices=int(idx[seed_node]))
+    if isinstance(source, np.ndarray) and source.dtype == bool:
+        starts = idx[source].tolist()
+        dist = dijkstra(g, directed=False, indices=starts, min_only=True)
+    else:
+        dist = dijkstra(g, directed=False, indices=int(idx[tuple(source)]))
     return dist.reshape(rows, cols)
 
 
@@ -156,13 +167,18 @@ def axis_partition(shape: tuple[int, int], seed_node: tuple[int, int]) -> np.nda
     return np.where(side < 0, GRASP1, np.where(side > 0, GRASP2, ON_LINE)).astype(np.int8)
 
 
-def line_partition(nodes: np.ndarray, line, link_m: float) -> np.ndarray:
-    """Split the ply by the expert's directed line in the top view: grasp1 on its left."""
+def line_side(nodes: np.ndarray, line) -> np.ndarray:
+    """Signed top-view distance (m) of nodes from a directed line, positive on its left."""
     (ax, ay), (bx, by) = line
     d = np.array([bx - ax, by - ay])
     d /= np.linalg.norm(d)
     rel = nodes[..., :2] - np.array([ax, ay])
-    side = d[0] * rel[..., 1] - d[1] * rel[..., 0]
+    return d[0] * rel[..., 1] - d[1] * rel[..., 0]
+
+
+def line_partition(nodes: np.ndarray, line, link_m: float) -> np.ndarray:
+    """Split the ply by the expert's directed line in the top view: grasp1 on its left."""
+    side = line_side(nodes, line)
     tol = 0.25 * link_m
     part = np.where(side > tol, GRASP1, np.where(side < -tol, GRASP2, ON_LINE)).astype(np.int8)
     for label, name in ((GRASP1, "grasp1 (left)"), (GRASP2, "grasp2 (right)")):
@@ -245,16 +261,6 @@ def expert_input(
             built-in mold); by default one band per three links of geodesic radius.
     """
     auto = []
-    geo = geodesic_distance(drape.nodes, drape.seed_node)
-    if spec.stage_polygons is not None:
-        stage = polygon_stages(drape.nodes, spec.stage_polygons)
-        n = len(spec.stage_polygons)
-    else:
-        n = spec.n_stages if spec.n_stages is not None else default_stages
-        if n is None:
-            n = default_stage_count(float(geo.max()), drape.link_m)
-        stage = band_stages(geo, n)
-        auto.append("stages")
     edges = spec.grasp_edges
     if spec.partition_line is not None:
         part = line_partition(drape.nodes, spec.partition_line, drape.link_m)
@@ -265,8 +271,28 @@ def expert_input(
             # Each grasping robot stands on its side of the mold and holds the far edge of its
             # half, the edge parallel to the partition (the paper's experts pick these too).
             rows, cols = drape.shape
-            edges = ({"grasp1": ("x_min",), "grasp2": ("x_max",)} if rows >= cols
-                     else {"grasp1": ("y_min",), "grasp2": ("y_max",)})
+            edges = (
+                {"grasp1": ("x_min",), "grasp2": ("x_max",)}
+                if rows >= cols
+                else {"grasp1": ("y_min",), "grasp2": ("y_max",)}
+            )
+    if spec.band_origin == "partition":
+        line = part == ON_LINE
+        if not line.any():  # the expert's line runs between nodes: take the nearest ones
+            dist = np.abs(line_side(drape.nodes, spec.partition_line))
+            line = dist <= dist.min() + 0.5 * drape.link_m
+        geo = geodesic_distance(drape.nodes, line)
+    else:
+        geo = geodesic_distance(drape.nodes, drape.seed_node)
+    if spec.stage_polygons is not None:
+        stage = polygon_stages(drape.nodes, spec.stage_polygons)
+        n = len(spec.stage_polygons)
+    else:
+        n = spec.n_stages if spec.n_stages is not None else default_stages
+        if n is None:
+            n = default_stage_count(float(geo.max()), drape.link_m)
+        stage = band_stages(geo, n)
+        auto.insert(0, "stages")
     if spec.grasp_edges is None:
         auto.append("grasp_edges")
     gps = grasp_points(drape, stage, part, edges)

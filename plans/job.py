@@ -83,7 +83,10 @@ class ExpertSpec:
     """The expert input of Sec. 5; anything left as ``None`` is generated automatically.
 
     Attributes:
-        n_stages: Number of drape stages (bands of geodesic distance from the seed).
+        n_stages: Number of drape stages (bands of geodesic distance).
+        band_origin: What the bands grow from: ``seed`` (rings round the seed) or
+            ``partition`` (strips either side of the partition line, so each grasping robot
+            holds one flap that shrinks towards its far edge).
         stage_polygons: Explicit stage regions in the mold's top view, in drape order; each
             ``(k, 2)`` array of (x, y) m. A node belongs to the first polygon holding it.
         partition_line: Two points (x, y) m; grasp1 holds the ply left of the directed line.
@@ -92,6 +95,7 @@ class ExpertSpec:
     """
 
     n_stages: int | None = None
+    band_origin: str = "seed"
     stage_polygons: tuple[tuple[tuple[float, float], ...], ...] | None = None
     partition_line: tuple[tuple[float, float], tuple[float, float]] | None = None
     grasp_edges: dict[str, tuple[str, ...]] | None = None
@@ -332,7 +336,10 @@ def parse_job(text: str, source: str = "<job>", base_dir: Path | None = None) ->
 
 
 def _parse_expert(r: _Reader) -> ExpertSpec:
-    r.only({"stages", "partition", "grasp_edges", "drape_paths"})
+    r.only({"stages", "band_origin", "partition", "grasp_edges", "drape_paths"})
+    origin = r.string("band_origin", "seed")
+    if origin not in ("seed", "partition"):
+        raise r.fail("band_origin", f"'expert.band_origin' = '{origin}'; use seed or partition")
     n_stages = None
     polygons = None
     if "stages" in r.data:
@@ -414,7 +421,7 @@ def _parse_expert(r: _Reader) -> ExpertSpec:
             "drape_paths",
             f"'expert.drape_paths' has {len(paths)} stages but 'expert.stages' is {n_stages}",
         )
-    return ExpertSpec(n_stages, polygons, line, edges, paths)
+    return ExpertSpec(n_stages, origin, polygons, line, edges, paths)
 
 
 def load_job(path: str | Path) -> Job:

@@ -203,7 +203,7 @@ def auto_drape_paths(
         t_max = float(min(t_r, t_c))
         t = np.linspace(0.0, t_max, max(2, int(t_max * 8) + 1))
         g = np.maximum.accumulate(_bilinear_grid(geodesic_m, rs + t * dr, cs + t * dc))
-        if g[-1] <= r_in:
+        if r_in > 0 and g[-1] <= r_in:
             return None  # the band does not reach this far in this direction
         t_in = float(np.interp(r_in, g, t)) if r_in > 0 else 0.0
         t_out = float(np.interp(r_out, g, t)) if r_out < g[-1] else t_max

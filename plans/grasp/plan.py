@@ -221,10 +221,7 @@ def plan_grasps(
         t1 = time.perf_counter()
         stages = list(range(1, problem.n_stages + 1))
         nominal = {s.robot: {n.stage: n for n in s.path.nodes} for s in searches}
-        calls = [
-            (st, "combined", (st, [(nominal[r][st].gp, nominal[r][st].yz) for r in (0, 1)]))
-            for st in stages
-        ]
+        calls = [(st, "combined", (st, _candidates(searches, nominal, st))) for st in stages]
         refined = ev.map(calls)
         states = ev.map(
             [
@@ -264,7 +261,7 @@ def plan_grasps(
             )
         )
         if ev_.n_colliding:
-            reason = _why(problem, st, holds)
+            reason = _why(problem, st, holds, ev_.colliding)
             problems.append(
                 f"stage {st}: {ev_.n_colliding} unconformed particles still touch the mold "
                 f"with both grippers refined; {reason}"
@@ -274,8 +271,32 @@ def plan_grasps(
     return GraspPlan(searches, robots, combined, time.perf_counter() - t0, t2 - t1, problems)
 
 
-def _why(problem: GraspProblem, stage: int, holds) -> str:
+def _candidates(searches, nominal, stage: int, k: int = 2) -> list[list[tuple]]:
+    """Return the grasp pairs to try on the shared ply.
+
+    The nominal pair first, then the pairs of each robot's ``k`` best evaluated nodes.
+    """
+    best = []
+    for s in searches:
+        nodes = sorted(s.evaluated.get(stage, {}).values(), key=lambda n: n.cost)[:k]
+        nom = nominal[s.robot][stage]
+        best.append([nom] + [n for n in nodes if n.gp != nom.gp])
+    pairs = [[(a.gp, a.yz), (b.gp, b.yz)] for a in best[0][:k] for b in best[1][:k]]
+    return pairs
+
+
+def _why(problem: GraspProblem, stage: int, holds, colliding: np.ndarray) -> str:
     s = problem.settings
+    held = np.array([n for gp, _ in holds for n in problem.grasp_points[gp].nodes])
+    rc = np.argwhere(colliding)
+    far = np.hypot(rc[:, None, 0] - held[None, :, 0], rc[:, None, 1] - held[None, :, 1]).min(1)
+    if np.median(far) > 3.0:
+        return (
+            f"most of them lie over {np.median(far):.0f} links from both grippers, where "
+            "two grippers give the free ply no support - stages that leave long free edges "
+            "(rings about the seed most of all) need other stages: try "
+            "expert.band_origin: partition, stage polygons or more stages"
+        )
     at_top = [gp for gp, yz in holds if yz[1] >= s.max_height_m - 1e-9]
     if at_top:
         return (

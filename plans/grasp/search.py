@@ -171,18 +171,25 @@ class _Worker:
             unconverged=self.unconverged - u0,
         )
 
-    def combined(self, stage: int, holds: list[tuple[int, YZ]]) -> tuple[list, StageEval, int]:
+    def combined(
+        self, stage: int, candidates: list[list[tuple[int, YZ]]]
+    ) -> tuple[list, StageEval, int]:
         """Refine both grippers together on the shared ply (Fig. 17).
 
-        Coordinate descent of the stage cost over both locations, from the two robots'
-        nominal locations.
+        Each candidate pair (the two robots' nominal grasps first, then pairs of their next
+        best nodes of the stage) is simulated on the whole ply; the best is refined by
+        coordinate descent of the stage cost over both locations.
         """
         p = self.p
         step = p.settings.step_m
-        cur = [(gp, p.snap(yz)) for gp, yz in holds]
         s0 = self.solves
-        ev, state = self._eval(None, stage, cur, self._warm(None, stage, None))
-        evals = {tuple(cur): (ev, state)}
+        evals: dict[tuple, tuple[StageEval, SolveResult]] = {}
+        for holds in candidates:
+            key = tuple((gp, p.snap(yz)) for gp, yz in holds)
+            if key not in evals:
+                evals[key] = self._eval(None, stage, list(key), self._warm(None, stage, None))
+                self.cache[(None, stage, None)] = evals[key][1]
+        cur = list(min(evals, key=lambda k: evals[k][0].cost))
         for _ in range(p.settings.max_local_steps):
             best_key, best = tuple(cur), evals[tuple(cur)]
             for k in range(len(cur)):

@@ -108,3 +108,12 @@ def test_no_grasp_point_left_is_an_error(drape_d):
     spec = ExpertSpec(grasp_edges={"grasp1": ("x_min",), "grasp2": ("x_min",)})
     with pytest.raises(JobError, match="no grasp point is left for grasp2"):
         expert_input(drape_d, spec, 12)
+
+
+def test_bands_from_the_partition_line(drape_d):
+    ex = expert_input(drape_d, ExpertSpec(band_origin="partition"), 6)
+    # strips parallel to the partition (a column of the net) growing towards the far edges
+    for c in range(17):
+        assert len(set(ex.stage[:, c].tolist())) <= 2  # a strip crosses a column at most once
+    assert (ex.stage[:, 8] == 1).all()
+    assert ex.stage[8, 0] == ex.stage[8, 16] == 6
