@@ -1,8 +1,7 @@
 """``layup bench drape``: partial-drape solve time against free particles (the paper's Fig. 18).
 
-Measures our Newton solve (cold and warm) beside its baselines in the same run: L-BFGS, the
-paper's optimiser, with our analytic gradient, and the finite-difference gradient the paper used.
-It only measures and reports; it changes no planning code or setting.
+Measures our Newton solve beside its baselines in the same run (L-BFGS, the finite-difference
+gradient); it only measures and reports, and changes no planning code or setting.
 """
 
 from __future__ import annotations

@@ -1,9 +1,7 @@
 """Scoped single-threaded OpenBLAS for the drape solver's small banded factorisations.
 
-The solver's LAPACK calls are small (a band of ~150 by ~1500); OpenBLAS threads only add
-synchronisation there, and on a busy two-core machine they made a solve several times slower.
-This only lowers OpenBLAS's thread count while a solve runs and restores it afterwards; it
-does nothing where OpenBLAS is not found (other BLAS builds, non-Linux systems).
+It lowers OpenBLAS's thread count only while a solve runs and restores it afterwards; where
+no OpenBLAS is found (other BLAS builds, non-Linux systems) it does nothing.
 """
 
 from __future__ import annotations
@@ -54,7 +52,11 @@ def _find() -> list[tuple[ctypes._CFuncPtr, ctypes._CFuncPtr]]:
 
 @contextlib.contextmanager
 def single_threaded_blas() -> Iterator[None]:
-    """Run the body with OpenBLAS limited to one thread; nests; restores the old counts."""
+    """Run the body with OpenBLAS limited to one thread; nests; restores the old counts.
+
+    The solver's LAPACK calls are small (a band of ~150 by ~1500); OpenBLAS threads only add
+    synchronisation there, and on a busy two-core machine they made a solve several times slower.
+    """
     global _HANDLES, _DEPTH, _SAVED
     with _LOCK:
         if _HANDLES is None:

@@ -1,14 +1,7 @@
-"""Bending calibration of the particle model against a cantilever bending-length test.
+"""Bending calibration of the particle model against a simulated cantilever bending-length test.
 
-Simulates ASTM D1388 (option A, fixed angle 41.5 degrees) on a strip of the model and finds the
-bending-energy scale that gives a target bending length. Simulation only: no lab data, no I/O.
-
-The test: a strip lies on a horizontal platform and is pushed over its edge until the line from
-the edge to the strip's tip makes 41.5 degrees with the horizontal; the overhang is then twice
-the bending length ``c``. For a linear elastic strip ``c = (G / w)**(1/3)`` with ``G`` the
-flexural rigidity per width and ``w`` the weight per area. The model's bending law (the smoothed
-Eq. 5 fit) is not linear, so the scale is found by simulating the test rather than by that
-formula; ``G = w c**3`` is still reported as the rigidity of the equivalent elastic strip.
+Finds the bending-energy scale that gives a strip a target ASTM D1388 bending length.
+Simulation only: no lab data, no I/O, and it never changes the default material itself.
 """
 
 from __future__ import annotations
@@ -117,6 +110,13 @@ def calibrate_bend_scale(
     width_m: float = 0.025,
 ) -> float:
     """Bending-energy scale (J per Eq. 5 unit) that gives ``material`` a bending length.
+
+    The test (ASTM D1388, option A): a strip lies on a horizontal platform and is pushed over
+    its edge until the line from the edge to the strip's tip makes 41.5 degrees with the
+    horizontal; the overhang is then twice the bending length ``c``. For a linear elastic strip
+    ``c = (G / w)**(1/3)`` with ``G`` the flexural rigidity per width and ``w`` the weight per
+    area. The smoothed Eq. 5 is not linear, so the scale is found by simulating the test rather
+    than by that formula; ``G = w c**3`` is the rigidity of the equivalent elastic strip.
 
     The strip of overhang ``2 * bending_length_m`` is solved for trial scales; its tip angle
     falls as the scale grows, and the scale is bisected in log until the angle is 41.5 degrees.

@@ -1,27 +1,7 @@
 """Particle model of a ply (paper Sec. 6.3, Eq. 2): energy, analytic gradient, sparse Hessian.
 
-Pure vectorised numpy/scipy on a rectangular particle grid. It evaluates the energy and its
-derivatives and answers collision queries; it does not minimise (see ``plans.drape.solver``).
-
-Conventions: a ply state is an array of particle positions ``x`` of shape ``(rows, cols, 3)`` in
-the mold frame (m, z up). Particle ``(r, c)`` rests at ``(c * link_m, r * link_m, 0)``; flat
-indices are row-major (``r * cols + c``) and degree of freedom ``3 * index + axis``.
-
-The energy of one state (J) is the sum of
-
-* springs: ``k * (|x_j - x_i| - L)**2`` on every Manhattan link;
-* shear: at every cell corner, the angle ``theta`` between its two links enters through the
-  Eq. 4 fit made symmetric about 90 degrees, ``(f(theta) + f(pi - theta)) / 2 - f(pi / 2)``
-  with ``f(theta) = shear_a * exp(-shear_b * theta)``. For a planar cell the sum over its four
-  corners equals the sum of the raw fit over the four corners, so the paper's numbers are kept,
-  but every corner has its own minimum at 90 degrees (the raw fit at one corner per cell drives
-  the cell to shear without bound);
-* bending: at every hinge (three particles in a row or column) the deflection enters the Eq. 5
-  fit through a smooth surrogate (see :func:`bend_energy_of_cos`);
-* gravity: ``m * g * z`` with ``m = areal mass * ply area / number of particles``.
-
-Both fits are rescaled from the material's ``fit_link_length_m`` to the mesh's link length so
-that the energy per area at a given curvature and shear angle does not depend on the mesh.
+Evaluates energy, derivatives and collision queries on a particle grid; it does not minimise
+(``plans.drape.solver`` does) and knows a mold only through a distance-query protocol.
 """
 
 from __future__ import annotations
@@ -342,6 +322,26 @@ class _Terms:
 
 class PlyModel:
     """Energy of a rectangular particle grid of one material (Eq. 2).
+
+    A ply state is an array of particle positions ``x`` of shape ``(rows, cols, 3)`` in the mold
+    frame (m, z up). Particle ``(r, c)`` rests at ``(c * link_m, r * link_m, 0)``; flat indices
+    are row-major (``r * cols + c``) and degree of freedom ``3 * index + axis``.
+
+    The energy of one state (J) is the sum of
+
+    * springs: ``k * (|x_j - x_i| - L)**2`` on every Manhattan link;
+    * shear: at every cell corner, the angle ``theta`` between its two links enters through the
+      Eq. 4 fit made symmetric about 90 degrees, ``(f(theta) + f(pi - theta)) / 2 - f(pi / 2)``
+      with ``f(theta) = shear_a * exp(-shear_b * theta)``. For a planar cell the sum over its
+      four corners equals the raw fit summed over them, so the paper's numbers are kept, but
+      every corner has its own minimum at 90 degrees (the raw fit at one corner per cell drives
+      the cell to shear without bound);
+    * bending: at every hinge (three particles in a row or column) the deflection enters the
+      Eq. 5 fit through a smooth surrogate (see :func:`bend_energy_of_cos`);
+    * gravity: ``m * g * z`` with ``m = areal mass * ply area / number of particles``.
+
+    Both fits are rescaled from the material's ``fit_link_length_m`` to the mesh's link length
+    so that the energy per area at a given curvature and shear angle does not depend on the mesh.
 
     Args:
         rows, cols: Grid shape (particles), each at least 2.

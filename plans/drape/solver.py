@@ -1,8 +1,7 @@
 """Quasi-static partial-drape solve: the minimum of Eq. 2 under fixed-particle boundary conditions.
 
-Newton's method on the free particles with the model's sparse analytic Hessian, an inertia-checked
-diagonal shift and a backtracking line search. It never raises on a solve that fails to converge:
-the result says so. It holds no mold or stage logic; callers pass the mask and the positions.
+Newton's method with the sparse analytic Hessian; a solve that does not converge says so in its
+result rather than raising. No mold or stage logic: callers pass the mask and the positions.
 """
 
 from __future__ import annotations
@@ -286,6 +285,11 @@ class _MaskPlan:
 
 class DrapeSolver:
     """Minimises Eq. 2 of a :class:`PlyModel` for given fixed particles.
+
+    Newton's method on the free particles: the exact sparse Hessian when it is positive
+    definite, else with compressed springs clamped, else shifted; a banded Cholesky in reverse
+    Cuthill-McKee order; a backtracking line search; sagged cold starts with a soft-spring
+    continuation; warm starts with a first-order predictor. See ``docs/drape-model.md``.
 
     Per-mask structures (term subsets, CSR pattern, band layout, Laplacian factor; a few MB for
     500 free particles) are built on the first solve with that mask and kept for the
