@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import time
 from pathlib import Path
 
@@ -116,21 +117,25 @@ def _measure(n_free: int, moves: int, baseline: bool) -> dict:
     solver = DrapeSolver(model)
     solver._plan(fixed.reshape(-1))  # the per-mask setup a fresh stage pays once
     setup_s = time.perf_counter() - t0
-    cold_times, cold = [], None
+    cold_times, cold_cpu, cold = [], [], None
     for _ in range(3):
+        c0 = time.process_time()
         cold = solver.solve(fixed, targets)
+        cold_cpu.append(time.process_time() - c0)
         cold_times.append(cold.time_s)
     fresh = DrapeSolver(model).solve(fixed, targets)
     # Warm: a location-assignment walk of the grasp point, 10 mm steps in height and depth.
     rng = np.random.default_rng(0)
-    state, warm_t, warm_it, warm_ok = cold, [], [], 0
+    state, warm_t, warm_cpu, warm_it, warm_ok = cold, [], [], [], 0
     here = targets.copy()
     for _ in range(moves):
         step = rng.choice([-0.01, 0.01], size=2)
         here = here.copy()
         here[-1, grasp, 1] += step[0]
         here[-1, grasp, 2] += step[1]
+        c0 = time.process_time()
         res = solver.solve(fixed, here, warm=state)
+        warm_cpu.append(time.process_time() - c0)
         warm_t.append(res.time_s)
         warm_it.append(res.iterations)
         warm_ok += int(res.converged)
@@ -145,11 +150,14 @@ def _measure(n_free: int, moves: int, baseline: bool) -> dict:
         "cols": model.cols,
         "setup_s": setup_s,
         "cold_s": float(np.median(cold_times)),
+        "cold_cpu_s": float(np.median(cold_cpu)),
         "cold_fresh_s": fresh.time_s,
         "cold_iters": cold.iterations,
         "cold_converged": bool(cold.converged and fresh.converged),
         "warm_median_s": float(np.median(warm_t)),
         "warm_max_s": float(np.max(warm_t)),
+        "warm_median_cpu_s": float(np.median(warm_cpu)),
+        "load_avg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
         "warm_median_iters": float(np.median(warm_it)),
         "warm_converged": warm_ok / max(moves, 1),
         "grad_s": grad_s,
@@ -208,11 +216,12 @@ def _table(rows: list[dict]) -> None:
         ("free", "n_free", "{:d}"),
         ("grid", "grid", "{}"),
         ("cold ms", "cold_s", "ms"),
+        ("cpu", "cold_cpu_s", "ms"),
         ("steps", "cold_iters", "{:d}"),
         ("warm med ms", "warm_median_s", "ms"),
+        ("cpu", "warm_median_cpu_s", "ms"),
         ("warm max ms", "warm_max_s", "ms"),
         ("steps", "warm_median_iters", "{:g}"),
-        ("grad ms", "grad_s", "ms"),
         ("grad+hess ms", "grad_hess_s", "ms"),
     ]
     base = [
@@ -241,9 +250,12 @@ def _table(rows: list[dict]) -> None:
     bad = [r["n_free"] for r in rows if not r["cold_converged"] or r["warm_converged"] < 1.0]
     if bad:
         console.print(f"[red]solves that did not converge at n_free = {bad}[/red]")
+    load = rows[0].get("load_avg_1min")
     console.print(
-        "targets: warm median <= 50 ms and cold <= 500 ms up to 500 free particles; "
-        "est. = L-BFGS evaluations x one finite-difference gradient"
+        "targets: warm median <= 50 ms and cold <= 500 ms up to 500 free particles (wall time; "
+        "cpu = process time, which other jobs on the machine inflate less); est. = L-BFGS "
+        "evaluations x one finite-difference gradient"
+        + (f"; load average at start {load:.1f} on {os.cpu_count()} cores" if load else "")
     )
 
 
