@@ -652,10 +652,12 @@ class ConstrainedIk:
         if active.collision:
             clr, dclr = self.spheres.clearance_and_jacobian(q, self.field, self.T_mold_base)
             need = self._required_clearance()
-            short = need + _BAND_M - clr
+            # Contact spheres touch the part by design: no band, or pressing would count.
+            contact = self.spheres.spheres.contact
+            short = need + np.where(contact, 0.0, _BAND_M) - clr
             bad = short > 0.0
             if bad.any():
-                hard |= bool(np.any(need + _MARGIN_M - clr > 0.0))
+                hard |= bool(np.any(need + np.where(contact, 0.0, _MARGIN_M) - clr > 0.0))
                 rows.append(_W_PEN / _BAND_M * short[bad])
                 jacs.append(-_W_PEN / _BAND_M * dclr[bad])
         if not rows:
