@@ -353,7 +353,8 @@ class _Cylinder:
         return np.hypot(radial, np.maximum(np.abs(p[:, 1]) - self.h, 0.0))
 
 
-def test_roller_path_over_a_cylinder_with_tcp_assignment(roller_robot, roller):
+@pytest.mark.parametrize("sequence", list(ConstraintSequence))
+def test_roller_path_over_a_cylinder_with_tcp_assignment(roller_robot, roller, sequence):
     from plans.robot.se3 import invert, translation
     from plans.robot.tcp_assignment import assign_tcps
 
@@ -379,7 +380,7 @@ def test_roller_path_over_a_cylinder_with_tcp_assignment(roller_robot, roller):
     ]
     spheres = SphereModel(roller_robot, roller)
     settings = IkSettings(contact_force_n=25.0, min_manipulability=0.01)
-    ik = ConstrainedIk(roller_robot, settings, spheres, mold, T_mold_base)
+    ik = ConstrainedIk(roller_robot, settings, spheres, mold, T_mold_base, sequence=sequence)
     q0 = np.array([np.pi / 2, 0.5, 0.0, -1.4, 0.0, 1.0, 0.0])
     res = solve_path(ik, targets, q0, speed_mps=0.04)
     assert res.success, res.results[res.first_failure].violations
