@@ -1,1 +1,1 @@
-"""can."""
+"""``drivers.can``: real heater and gripper over python-can, with a device simulator."""
