@@ -146,16 +146,17 @@ class EmulatedPly:
         tcp = T_world_tcp[:3, 3]
         d = np.linalg.norm(p_world - tcp, axis=1).reshape(self.shape)
         free = ~self.tacked
+        nodes = None
         if self.grasp_pairs is not None:
             pairs = self.grasp_pairs
             ok = free[pairs[:, :, 0], pairs[:, :, 1]].all(axis=1)
             dist = d[pairs[:, :, 0], pairs[:, :, 1]].max(axis=1)
             dist[~ok] = np.inf
             best = int(np.argmin(dist))
-            if not np.isfinite(dist[best]) or dist[best] > self.reach_m:
-                return 0
-            nodes = pairs[best]
-        else:
+            if dist[best] <= self.reach_m:
+                nodes = pairs[best]
+        if nodes is None:
+            # No planned grasp point between the fingers: they pinch whatever ply is there.
             flat = np.where(free, d, np.inf).reshape(-1)
             order = np.argsort(flat)[:2]
             order = order[flat[order] <= self.reach_m]

@@ -31,6 +31,8 @@ log = logging.getLogger(__name__)
 
 #: Half size of the table top, m; its top face is the world's z = 0 plane.
 TABLE_HALF_EXTENTS_M = (1.2, 1.2, 0.02)
+#: Largest mold render mesh handed to PyBullet, vertices.
+MAX_RENDER_VERTICES = 60_000
 #: A folded arm pose clear of the mold, rad.
 Q_PARK = np.array([0.0, 0.35, 0.0, -1.7, 0.0, 1.1, 0.0])
 
@@ -143,6 +145,11 @@ class World:
         )
         self.mold_body = pb.createMultiBody(0, col, -1, *_pose(self.T_world_mold),
                                             physicsClientId=c)  # fmt: skip
+        if len(verts) > MAX_RENDER_VERTICES:
+            # PyBullet refuses visual meshes past about 10^5 vertices; a coarser grid (still
+            # finer than a camera pixel's footprint on the mold) renders the same surface.
+            step = 0.0025 * 1.05 * float(np.sqrt(len(verts) / MAX_RENDER_VERTICES))
+            verts, faces = heightfield_solid_mesh(mold, step)
         self.renderer.add_static_mesh("mold", verts, faces, self.T_world_mold)
         self.arms: dict[str, Arm] = {}
         self.grippers: dict[str, GripperModel] = {}

@@ -24,6 +24,8 @@ DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "sim.yaml"
 DRAPE_FORCE_N = 20.0
 STIFFNESS_N_M = (3000.0, 3000.0, 2000.0)
 ROLL_SPEED_MPS = 0.03
+#: Height of the fingertips above the mold when taking a ply corner lying on it, m.
+FINGER_CLEARANCE_M = 0.015
 #: A waypoint frame has z along the outward surface normal; the roller's TCP presses along its
 #: own z, into the surface: the TCP target is the waypoint frame turned half a turn about x.
 R_WAYPOINT_TCP = rot_x(np.pi)[:3, :3]
@@ -162,36 +164,51 @@ def run_smoke(config: CellConfig, mold: str = "D", seconds: float = 3.0, seed: i
         world.close()
 
 
-def choose_path(world, T_world_robot: np.ndarray):
-    """The longest drape stroke nearest the robot (short strokes are rolled back and forth)."""
+def candidate_paths(world, T_world_robot: np.ndarray) -> list:
+    """Drape strokes, long ones first and nearest the robot first among equals in length."""
     paths = world.drape.paths
     lengths = np.array([p.length_m for p in paths])
     T = world.T_world_mold_nominal
     base = T_world_robot[:3, 3]
-    cands = [i for i in range(len(paths)) if lengths[i] >= 0.8 * lengths.max()]
-    dist = [np.linalg.norm((T[:3, :3] @ paths[i].positions.mean(0) + T[:3, 3] - base)[:2])
-            for i in cands]  # fmt: skip
-    return paths[cands[int(np.argmin(dist))]]
+    dist = np.array([np.linalg.norm((T[:3, :3] @ p.positions.mean(0) + T[:3, 3] - base)[:2])
+                     for p in paths])  # fmt: skip
+    long = lengths >= 0.8 * lengths.max()
+    order = sorted(range(len(paths)), key=lambda i: (not long[i], dist[i]))
+    return [paths[i] for i in order]
 
 
 def roll_plan(world, robot: Robot):
-    """IK of the approach, contact and stroke configurations for the draping robot."""
+    """IK of the approach and stroke configurations for the draping robot.
+
+    Tries the strokes of :func:`candidate_paths` in turn and takes the first one the robot
+    reaches at its placement.
+
+    Raises:
+        InfeasibleError: No stroke is reachable from the robot's placement.
+    """
     arm = world.arms[robot.name]
     roller = arm.tool.roller
     planner = Planner(arm.T_world_robot, roller, DRAPE_FORCE_N)
-    path = choose_path(world, arm.T_world_robot)
     T_wm = world.T_world_mold_nominal
-    P = path.positions @ T_wm[:3, :3].T + T_wm[:3, 3]
-    R = np.einsum("ij,njk->nik", T_wm[:3, :3], path.rotations) @ R_WAYPOINT_TCP
     q = robot.joint_state().positions_rad
-    above = _pose(R[0], P[0] - 0.04 * R[0][:, 2])
-    q_above = planner.solve(above, q)
-    Q = []
-    guess = q_above
-    for i in range(len(P)):
-        guess = planner.solve(_pose(R[i], P[i]), guess)
-        Q.append(guess)
-    return q_above, np.array(Q), P
+    last: InfeasibleError | None = None
+    for path in candidate_paths(world, arm.T_world_robot)[:12]:
+        P = path.positions @ T_wm[:3, :3].T + T_wm[:3, 3]
+        R = np.einsum("ij,njk->nik", T_wm[:3, :3], path.rotations) @ R_WAYPOINT_TCP
+        try:
+            q_above = planner.solve(_pose(R[0], P[0] - 0.04 * R[0][:, 2]), q)
+            Q, guess = [], q_above
+            for i in range(len(P)):
+                guess = planner.solve(_pose(R[i], P[i]), guess)
+                Q.append(guess)
+        except InfeasibleError as exc:
+            last = exc
+            continue
+        return q_above, np.array(Q), P
+    raise InfeasibleError(
+        f"no drape stroke of mold '{world.mold.name}' is reachable by {robot.name!r} at its "
+        f"placement: {last}; move the robot (T_world_robot) closer"
+    )
 
 
 def _roll(world, robot: Robot, seconds: float):
@@ -233,6 +250,11 @@ class _ForceProbe:
             self.out.append(self.world.roller_force_n(self.arm))
 
 
+def _over_mold(world, p_mold: np.ndarray) -> bool:
+    lo, hi = world.mold.mesh_arrays()[0].min(axis=0), world.mold.mesh_arrays()[0].max(axis=0)
+    return bool(np.all(p_mold[:2] >= lo[:2]) and np.all(p_mold[:2] <= hi[:2]))
+
+
 def _grasp_corner(world, robot: Robot, gripper) -> tuple[int, float, int]:
     arm = world.arms[robot.name]
     tool = arm.tool.gripper
@@ -242,6 +264,7 @@ def _grasp_corner(world, robot: Robot, gripper) -> tuple[int, float, int]:
     pw = ply.positions_world(T_wm).reshape(*ply.shape, 3)
     rows, cols = ply.shape
     corners = [(0, 0), (0, cols - 1), (rows - 1, 0), (rows - 1, cols - 1)]
+    corners = [rc for rc in corners if not ply.tacked[rc]] or corners
     base = arm.T_world_robot[:3, 3]
     corner = min(corners, key=lambda rc: np.linalg.norm(pw[rc][:2] - base[:2]))
     target = pw[corner]
@@ -249,8 +272,16 @@ def _grasp_corner(world, robot: Robot, gripper) -> tuple[int, float, int]:
     R_down = rot_x(np.pi)[:3, :3]
     q = robot.joint_state().positions_rad
     q_above = planner.solve(_pose(R_down, target + [0, 0, 0.06]), q)
-    q_at = planner.solve(_pose(R_down, target), q_above)
     _move_to(robot, q_above)
+    # The ply settles on while the arm approaches: aim at where the corner is now.
+    target = ply.positions_world(world.T_world_mold).reshape(*ply.shape, 3)[corner].copy()
+    # Fingertips stop short of the mold where the corner lies on it (the fingers' reach takes
+    # the ply from there); the arm would otherwise push the fingers into the mold.
+    T_mw = np.linalg.inv(world.T_world_mold)
+    p_mold = T_mw[:3, :3] @ target + T_mw[:3, 3]
+    surface = float(world.mold.height(p_mold[None, :2])[0]) if _over_mold(world, p_mold) else -1.0
+    target[2] = max(target[2], world.T_world_mold[2, 3] + surface + FINGER_CLEARANCE_M)
+    q_at = planner.solve(_pose(R_down, target), robot.joint_state().positions_rad)
     _move_to(robot, q_at)
     state = gripper.close_fingers()
     grasped = len(ply.held_nodes(gripper.name)) if state is GripState.HOLDING else 0
