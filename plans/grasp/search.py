@@ -177,11 +177,11 @@ class _Worker:
         """Refine both grippers together on the shared ply (Fig. 17).
 
         Each candidate pair (the two robots' nominal grasps first, then pairs of their next
-        best nodes of the stage) is simulated on the whole ply; the best is refined by
-        coordinate descent of the stage cost over both locations.
+        best nodes of the stage) is simulated on the whole ply; while the best still touches
+        the mold it is refined by coordinate descent of the stage cost over both locations,
+        on a coarse lattice and then the fine one.
         """
         p = self.p
-        step = p.settings.step_m
         s0 = self.solves
         evals: dict[tuple, tuple[StageEval, SolveResult]] = {}
         for holds in candidates:
@@ -190,24 +190,30 @@ class _Worker:
                 evals[key] = self._eval(None, stage, list(key), self._warm(None, stage, None))
                 self.cache[(None, stage, None)] = evals[key][1]
         cur = list(min(evals, key=lambda k: evals[k][0].cost))
-        for _ in range(p.settings.max_local_steps):
-            best_key, best = tuple(cur), evals[tuple(cur)]
-            for k in range(len(cur)):
-                for dy, dz in ((0.0, step), (0.0, -step), (step, 0.0), (-step, 0.0)):
-                    gp, yz = cur[k]
-                    nb = p.snap((yz[0] + dy, yz[1] + dz))
-                    if nb == yz or not p.in_bounds(nb):
-                        continue
-                    cand = list(cur)
-                    cand[k] = (gp, nb)
-                    key = tuple(cand)
-                    if key not in evals:
-                        evals[key] = self._eval(None, stage, cand, evals[tuple(cur)][1])
-                    if evals[key][0].cost < best[0].cost - 1e-12:
-                        best_key, best = key, evals[key]
-            if best_key == tuple(cur):
-                break
-            cur = list(best_key)
+        # Refinement is for keeping the shared ply off the mold (Fig. 17): a pair that already
+        # does is kept as the robots planned it.
+        moves = 0
+        for mult in (2, 1):
+            step = mult * p.settings.step_m
+            while evals[tuple(cur)][0].n_colliding and moves < p.settings.max_local_steps:
+                best_key, best = tuple(cur), evals[tuple(cur)]
+                for k in range(len(cur)):
+                    for dy, dz in ((0.0, step), (0.0, -step), (step, 0.0), (-step, 0.0)):
+                        gp, yz = cur[k]
+                        nb = p.snap((yz[0] + dy, yz[1] + dz))
+                        if nb == yz or not p.in_bounds(nb):
+                            continue
+                        cand = list(cur)
+                        cand[k] = (gp, nb)
+                        key = tuple(cand)
+                        if key not in evals:
+                            evals[key] = self._eval(None, stage, cand, evals[tuple(cur)][1])
+                        if evals[key][0].cost < best[0].cost - 1e-12:
+                            best_key, best = key, evals[key]
+                if best_key == tuple(cur):
+                    break
+                cur = list(best_key)
+                moves += 1
         ev, state = evals[tuple(cur)]
         self.cache[(None, stage, None)] = state
         return cur, ev, self.solves - s0
