@@ -19,7 +19,7 @@ def test_layup_sim_json_meets_the_force_target(capsys):
     assert out["force_std_n"] < 2.0
     assert out["heater_c"] == pytest.approx(45.0, abs=0.2)
     assert out["grasped_nodes"] == 2 and out["released_nodes"] == 2
-    assert out["lift_m"] > 0.05
+    assert out["lift_m"] > 0.04  # to 6 cm above the corner from fingertips just above it
     assert out["points"] > 100_000
 
 
