@@ -7,6 +7,7 @@ looked up by the drivers. It imports ``plans`` (mold, ply, robot model), never `
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import threading
 import time
@@ -17,7 +18,7 @@ import numpy as np
 import pybullet as pb
 
 from plans.drape.result import DrapeResult, drape_job
-from plans.job import builtin_job
+from plans.job import Job, builtin_job
 from plans.mold import Mold, heightfield_solid_mesh
 from sim import faults as flt
 from sim.arm import IIWA14_MAX_SPEED_DEG_S, IIWA14_MAX_TORQUE_NM, Arm
@@ -126,8 +127,10 @@ class World:
         self.table = pb.createMultiBody(0, box, -1, T_table[:3, 3].tolist(), physicsClientId=c)
         self.renderer.add_static_box("table", np.array(TABLE_HALF_EXTENTS_M), T_table)
         if mold is None or drape is None:
-            job = builtin_job(opt.mold)
-            mold, drape = drape_job(job, mold)
+            if mold is None:
+                _, mold, drape = _builtin_drape(opt.mold)
+            else:
+                drape = drape_job(builtin_job(opt.mold), mold)[1]
         self.mold, self.drape = mold, drape
         self.T_world_mold_nominal = np.array(opt.T_world_mold, dtype=float)
         self.T_world_mold = self.T_world_mold_nominal.copy()
@@ -176,7 +179,7 @@ class World:
         first = stage <= levels[min(int(np.searchsorted(counts, 9)), len(levels) - 1)]
         pairs = np.array([gp.nodes for gp in d.expert.grasp_points], dtype=int)
         dist = self.mold.distance_field() if self.options.ply_contact else None
-        job = builtin_job(self.options.mold)
+        job = _builtin_drape(self.options.mold)[0]
         return EmulatedPly(
             d.drape.nodes,
             job.ply.link_m,
@@ -483,6 +486,14 @@ class World:
     def with_options(self, **changes: object) -> WorldOptions:
         """A copy of the options with ``changes`` (for building a similar world)."""
         return dataclasses.replace(self.options, **changes)
+
+
+@functools.lru_cache(maxsize=8)
+def _builtin_drape(name: str) -> tuple[Job, Mold, DrapeResult]:
+    """A built-in job, its mold and drape, computed once per process (all read-only)."""
+    job = builtin_job(name)
+    mold, drape = drape_job(job)
+    return job, mold, drape
 
 
 def _pose(T: np.ndarray) -> tuple[list[float], list[float]]:
