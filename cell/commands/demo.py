@@ -1,7 +1,7 @@
 """``layup demo``: the main job end to end on a built-in mold, with a report to look at.
 
-Today the pipeline is the drape (mold, kinematic drape, automatic expert input, drape paths);
-each later planning stage adds its step and pictures here.
+Today the pipeline is the drape (mold, kinematic drape, automatic expert input, drape paths)
+and the grasp plan; each later planning stage adds its step and pictures here.
 """
 
 from __future__ import annotations
@@ -9,9 +9,11 @@ from __future__ import annotations
 import argparse
 import html
 import json
+import sys
 from pathlib import Path
 
 from cell.commands._common import staged_output
+from plans.errors import LayupError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -19,6 +21,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="run the end-to-end demo on a built-in mold")
     p.add_argument("--mold", default="D", metavar="NAME", help="built-in mold (default: D)")
     p.add_argument("--out", default="out/demo", metavar="DIR", help="output folder")
+    p.add_argument(
+        "--grasp-time-limit",
+        type=float,
+        default=20.0,
+        metavar="S",
+        help="time limit of each grasping robot's search, s (default 20)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.set_defaults(func=run)
 
@@ -26,37 +35,67 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     """Plan the built-in job and write its pictures and an HTML report."""
     from plans.drape.result import drape_job
+    from plans.grasp.plan import plan_grasps
+    from plans.grasp.problem import GraspProblem
     from plans.job import builtin_job
-    from plans.plots import plot_drape
+    from plans.plots import plot_drape, plot_grasp_energy, plot_grasp_strip
 
+    if not args.grasp_time_limit > 0:
+        raise LayupError(f"--grasp-time-limit must be positive, not {args.grasp_time_limit:g}")
     job = builtin_job(args.mold)
+    print(f"demo: draping mold {args.mold}", file=sys.stderr)
     mold, result = drape_job(job)
-    summary = {"mold": mold.summary(), "drape": result.metrics()}
+    print("demo: planning the grasps", file=sys.stderr)
+    problem = GraspProblem(result, mold.distance_field(), job.material)
+    plan = plan_grasps(problem, args.grasp_time_limit)
+    summary = {
+        "mold": mold.summary(),
+        "drape": result.metrics(),
+        "grasp": plan.summary(problem.partition),
+    }
     out = Path(args.out)
     with staged_output(out) as tmp:
         result.save(tmp / "drape.npz")
         plot_drape(mold, result, tmp / "drape.png")
+        plan.save(tmp / "grasp.json", problem)
+        plot_grasp_strip(mold, problem, plan, tmp / "grasp.png")
+        plot_grasp_energy(problem, plan, tmp / "energy.png")
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2))
-        (tmp / "report.html").write_text(_report(summary, ["drape.png"]))
+        (tmp / "report.html").write_text(_report(summary))
     if args.json:
         print(json.dumps(summary | {"out": str(out)}))
     else:
-        m = summary["drape"]
+        m, g = summary["drape"], summary["grasp"]
         print(
             f"demo on mold {mold.name}: {m['nodes']} nodes draped (shear max "
             f"{m['max_shear_deg']:.2f} deg), {m['stages']} stages, {m['grasp_points']} grasp "
-            f"points, {m['drape_paths']} drape paths\nreport: {out / 'report.html'}"
+            f"points, {m['drape_paths']} drape paths; grasp plan with "
+            f"{sum(r['regrasps'] for r in g['robots'])} regrasps, "
+            f"{g['colliding_particles']} particle contacts\nreport: {out / 'report.html'}"
         )
     return 0
 
 
-def _report(summary: dict, images: list[str]) -> str:
-    rows = "".join(
-        f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(str(v))}</td></tr>"
-        for k, v in summary["drape"].items()
+def _table(d: dict) -> str:
+    return (
+        "<table>"
+        + "".join(
+            f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(str(v))}</td></tr>"
+            for k, v in d.items()
+        )
+        + "</table>"
     )
-    imgs = "".join(f'<p><img src="{html.escape(i)}" style="max-width:100%"></p>' for i in images)
+
+
+def _img(name: str) -> str:
+    return f'<p><img src="{html.escape(name)}" style="max-width:100%"></p>'
+
+
+def _report(summary: dict) -> str:
     name = html.escape(summary["mold"]["name"])
+    g = summary["grasp"]
+    robots = "".join(f"<h3>{html.escape(r['name'])}</h3>{_table(r)}" for r in g["robots"])
+    problems = "".join(f"<li>{html.escape(p)}</li>" for p in g["problems"]) or "<li>none</li>"
     return (
         "<!doctype html><html><head><meta charset='utf-8'>"
         f"<title>layup demo: mold {name}</title>"
@@ -64,5 +103,8 @@ def _report(summary: dict, images: list[str]) -> str:
         "</style></head><body>"
         f"<h1>layup demo: mold {name}</h1>"
         f"<p>{html.escape(summary['mold']['description'])}</p>"
-        f"<h2>Drape</h2>{imgs}<table>{rows}</table></body></html>"
+        f"<h2>Drape</h2>{_img('drape.png')}{_table(summary['drape'])}"
+        f"<h2>Grasp plan</h2>{_img('grasp.png')}{_img('energy.png')}"
+        f"<p>Stages where the ply still touches the mold:</p><ul>{problems}</ul>{robots}"
+        "</body></html>"
     )
