@@ -1,0 +1,68 @@
+"""The emulated ply's rules: roller tack with its threshold, mismatch scaling, grasp fallback."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from plans.material import Material
+from sim.ply import EmulatedPly, MaterialMismatch, RollerState
+from sim.world import _builtin_drape
+
+
+@pytest.fixture(scope="module")
+def drape():
+    return _builtin_drape("D")
+
+
+def make_ply(drape, **kw):
+    job, _, d = drape
+    seed = np.zeros(d.drape.shape, bool)
+    seed[7:10, 7:10] = True
+    return EmulatedPly(d.drape.nodes, job.ply.link_m, job.material, initially_tacked=seed, **kw)
+
+
+def roller_over(ply, rc, force_n):
+    p = ply.draped[rc]
+    T = np.eye(4)
+    T[:3, 3] = p + [0.0, 0.0, 0.025]  # axle 25 mm above the node, axle along world y
+    return RollerState(T, 0.025, 0.04, force_n)
+
+
+def test_roller_tacks_only_what_it_presses_hard_enough(drape):
+    ply = make_ply(drape)
+    before = ply.tacked.copy()
+    assert ply.tack_under(roller_over(ply, (2, 8), 3.0), np.eye(4)) == 0
+    n = ply.tack_under(roller_over(ply, (2, 8), 20.0), np.eye(4))
+    assert n > 0 and ply.tacked[2, 8]
+    new = ply.tacked & ~before
+    rows, cols = np.nonzero(new)
+    # Within the roller's width across the axle, and near the contact line along the stroke.
+    assert np.all(np.abs(ply.draped[rows, cols, 1] - ply.draped[2, 8, 1]) <= 0.02 + 1e-9)
+    assert np.all(np.abs(ply.draped[rows, cols, 0] - ply.draped[2, 8, 0]) <= 0.016)
+
+
+def test_less_tacky_ply_needs_more_force(drape):
+    ply = make_ply(drape, mismatch=MaterialMismatch(tack_scale=0.25))
+    assert ply.tack_under(roller_over(ply, (2, 8), 15.0), np.eye(4)) == 0
+    assert ply.tack_under(roller_over(ply, (2, 8), 25.0), np.eye(4)) > 0
+
+
+def test_mismatch_scales_the_material():
+    m = MaterialMismatch(stiffness_scale=2.0, bending_scale=0.5).apply(Material())
+    base = Material()
+    assert m.spring_k_n_m == 2 * base.spring_k_n_m
+    assert m.bend_energy_scale_j == 0.5 * base.bend_energy_scale_j
+    with pytest.raises(ValueError):
+        MaterialMismatch(tack_scale=0.0)
+
+
+def test_fingers_take_nearest_nodes_without_a_grasp_point(drape):
+    ply = make_ply(drape)  # no planned grasp points
+    T = np.eye(4)
+    T[:3, 3] = ply.positions[16, 16] + [0.0, 0.0, 0.01]
+    assert ply.grasp("g", T, np.eye(4)) == 2
+    held = {tuple(rc) for rc in ply.held_nodes("g")}
+    assert (16, 16) in held
+    T[:3, 3] = [1.0, 1.0, 1.0]
+    assert ply.grasp("h", T, np.eye(4)) == 0
