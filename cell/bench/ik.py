@@ -111,11 +111,11 @@ def run(args: argparse.Namespace) -> int:
 
     table = Table(title=f"IK on {args.n} random reachable poses of the iiwa 14 (seed {args.seed})")
     table.add_column("case", no_wrap=True)
-    for col in ("success %", "median ms", "p95 ms", "mean ms", "iters", "failed"):
+    for col in ("ok %", "med ms", "p95 ms", "mean ms", "iters", "failed"):
         table.add_column(col, justify="right")
     cases = (
         ("6-D flange pose", out["ik_pose"]),
-        ("roller 1-axis 10deg, 25 N", out["ik_roller"]),
+        ("roller 1-axis 10deg 25N", out["ik_roller"]),
     )
     for name, r in cases:
         table.add_row(
