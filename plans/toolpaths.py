@@ -1,8 +1,9 @@
 """Drape tool paths: geodesic roller strokes on the mold, as waypoints with frames (Sec. 5).
 
 A stroke is the shortest curve on the mold between two end points, found by minimising the
-discrete path energy with the points held on the surface. Each waypoint's frame has z along
-the mold's outward normal, x along the direction of travel and y along the roller's axis.
+discrete path energy with the points held on the surface. Each waypoint's frame is the
+roller's TCP target: z along the surface normal into the mold (the pressing direction), x
+along the direction of travel and y along the roller's axis.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ class DrapePath:
         stage: The stage it conforms (1-based).
         positions: Waypoint positions in the mold frame, ``(n, 3)``, m, on the mold surface.
         rotations: Waypoint frames ``(n, 3, 3)``; columns are the frame's x (travel), y (roller
-            axis) and z (outward normal) axes in the mold frame.
+            axis) and z (surface normal pointing into the mold) axes in the mold frame.
     """
 
     stage: int
@@ -143,10 +144,15 @@ def _shortest_batch(
 
 
 def frames_along(surface: Surface, p_surface: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Positions and frames in the mold frame for a curve of surface-frame points ``(n, 3)``."""
+    """Positions and frames in the mold frame for a curve of surface-frame points ``(n, 3)``.
+
+    The frame is the roller's TCP target: z into the mold (the direction the roller presses,
+    the TCP's z pointing out of the roller at its contact line), x along the travel, y along
+    the roller's axis.
+    """
     n_s = surface.normal_surface(p_surface[:, 0], p_surface[:, 1])
     pos = surface.to_mold(p_surface)
-    z = surface.to_mold(n_s)
+    z = -surface.to_mold(n_s)
     tangent = np.gradient(pos, axis=0)
     x = tangent - np.einsum("ij,ij->i", tangent, z)[:, None] * z
     x /= np.linalg.norm(x, axis=1, keepdims=True)
@@ -178,67 +184,67 @@ def auto_drape_paths(
 ) -> tuple[DrapePath, ...]:
     """Strokes that cover every stage, rolling out from the seed as a technician does.
 
-    Stage ``s`` is the band of geodesic distance between the largest distance of stage
-    ``s - 1`` and that of stage ``s``. Its strokes run radially across the band (in the ply's
-    material directions, straight out of the seed), as many as keep neighbouring strokes one
-    roller width apart at the band's outer edge. Any node of the stage still farther than half
-    a roller width from every stroke (where the ply's edge clips the band) gets a stroke of
-    its own through it, so the roller passes over every node of the stage.
+    Strokes run along rays out of the seed in the ply's material directions, each over the
+    stretch of the ray that lies in the stage (the band of a ring or strip, the part of an
+    expert's polygon), never onto ply of a later stage. A stage gets as many rays as keep
+    neighbouring strokes one roller width apart at its outer edge; any node still farther
+    than half a roller width from every stroke of its stage (where the ply's edge clips the
+    stage) gets a stroke through it, so the roller passes over every node of every stage.
     """
     rows, cols = drape.shape
     rs, cs = drape.seed_node
     n_stages = int(stage.max())
-    outer = np.array([geodesic_m[stage == s].max() for s in range(1, n_stages + 1)])
-    inner = np.concatenate([[0.0], outer[:-1]])
     surface = mold.surface
     nodes_s = surface.to_surface(drape.nodes)
     half_width = 0.5 * process.roller_width_m
     min_len = half_width / drape.link_m  # in links
 
-    def ray_stroke(theta: float, r_in: float, r_out: float, t_reach: float = 0.0):
+    def ray_strokes(theta: float, s: int, t_node: float | None = None):
+        """Strokes of stage ``s`` along one ray: ``[(ends (2, 3), trace (m, 3)), ...]``."""
         dr, dc = math.sin(theta), math.cos(theta)
         # Walk the material ray from the seed to the ply's boundary, in 1/8 links.
         t_r = np.inf if abs(dr) < 1e-12 else ((rows - 1 - rs) / dr if dr > 0 else -rs / dr)
         t_c = np.inf if abs(dc) < 1e-12 else ((cols - 1 - cs) / dc if dc > 0 else -cs / dc)
         t_max = float(min(t_r, t_c))
         t = np.linspace(0.0, t_max, max(2, int(t_max * 8) + 1))
-        g = np.maximum.accumulate(_bilinear_grid(geodesic_m, rs + t * dr, cs + t * dc))
-        if r_in > 0 and g[-1] <= r_in:
-            return None  # the band does not reach this far in this direction
-        t_in = float(np.interp(r_in, g, t)) if r_in > 0 else 0.0
-        t_out = float(np.interp(r_out, g, t)) if r_out < g[-1] else t_max
-        # A band thinner than half a roller width still gets strokes of that length (the
-        # roller cannot press a shorter stroke sensibly), starting a little inside the band
-        # if the ply's edge is near: rolling over conformed ply again does no harm.
-        t_out = min(t_max, max(t_out, t_in + min_len, t_reach))
-        t_in = max(0.0, min(t_in, t_out - min_len))
-        if t_out - t_in < 0.25:
-            return None
-        ends = _bilinear_grid(
-            nodes_s,
-            np.array([rs + t_in * dr, rs + t_out * dr]),
-            np.array([cs + t_in * dc, cs + t_out * dc]),
-        )
-        # The ray mapped through the net is close to the stroke's geodesic: good enough to
-        # decide coverage before the exact curves are solved, all at once, at the end.
-        tt = np.linspace(t_in, t_out, max(2, int((t_out - t_in) * 4) + 1))
-        trace = _bilinear_grid(drape.nodes, rs + tt * dr, cs + tt * dc)
-        return surface.project_surface(ends), trace
+        rr = np.clip(np.rint(rs + t * dr).astype(int), 0, rows - 1)
+        cc = np.clip(np.rint(cs + t * dc).astype(int), 0, cols - 1)
+        inside = stage[rr, cc] == s
+        if t_node is not None:
+            inside &= np.abs(t - t_node) <= max(min_len, 0.5)
+        out = []
+        # Each run of the ray inside the stage is one stroke.
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], inside.astype(int), [0]])))
+        for a, b in zip(edges[::2], edges[1::2] - 1, strict=True):
+            t_in, t_out = float(t[a]), float(t[b])
+            if t_out - t_in < min_len:  # the roller cannot press a shorter stroke sensibly
+                grow = 0.5 * (min_len - (t_out - t_in))
+                t_in, t_out = max(0.0, t_in - grow), min(t_max, t_out + grow)
+            if t_out - t_in < 0.25:
+                continue
+            ends = _bilinear_grid(nodes_s, np.array([rs + t_in * dr, rs + t_out * dr]),
+                                  np.array([cs + t_in * dc, cs + t_out * dc]))
+            # The ray mapped through the net is close to the stroke's geodesic: good enough
+            # to decide coverage before the exact curves are solved, all at once, at the end.
+            tt = np.linspace(t_in, t_out, max(2, int((t_out - t_in) * 4) + 1))
+            trace = _bilinear_grid(drape.nodes, rs + tt * dr, cs + tt * dc)
+            out.append((surface.project_surface(ends), trace))
+        return out
 
-    rr, cc = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
+    geo = geodesic_m
+    rr_all, cc_all = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
     planned: list[tuple[int, np.ndarray]] = []  # (stage, end points in the surface frame)
     for s in range(1, n_stages + 1):
-        r_in, r_out = inner[s - 1], outer[s - 1]
-        n_dir = max(4, int(math.ceil(2.0 * math.pi * r_out / process.roller_width_m)))
+        members = stage == s
+        r_out = float(geo[members].max())
+        n_dir = max(4, int(math.ceil(2.0 * math.pi * max(r_out, half_width)
+                                     / process.roller_width_m)))
         strokes = []
         for theta in np.arange(n_dir) * (2.0 * math.pi / n_dir):
-            st = ray_stroke(float(theta), r_in, r_out)
-            if st is not None:
-                strokes.append(st)
-        members = stage == s
-        for _ in range(4 * rows * cols):  # each pass covers at least the node it aims at
+            strokes.extend(ray_strokes(float(theta), s))
+        nodes = drape.nodes[members]
+        for _ in range(int(members.sum()) + 1):  # each pass covers the node it aims at
             pts = np.concatenate([tr for _, tr in strokes]) if strokes else np.zeros((0, 3))
-            nodes = drape.nodes[members]
             if len(pts):
                 d = np.sqrt(((nodes[:, None, :] - pts[None, :, :]) ** 2).sum(-1)).min(1)
             else:
@@ -247,14 +253,17 @@ def auto_drape_paths(
             if not far.any():
                 break
             k = int(np.argmax(np.where(far, d, -1.0)))
-            r, c = rr[members][k], cc[members][k]
-            theta = math.atan2(r - rs, c - cs)
-            st = ray_stroke(theta, r_in, r_out, t_reach=math.hypot(r - rs, c - cs) + 0.25)
-            if st is None:
+            r, c = rr_all[members][k], cc_all[members][k]
+            if (r, c) == (rs, cs):
+                theta, t_node = 0.0, 0.0
+            else:
+                theta, t_node = math.atan2(r - rs, c - cs), math.hypot(r - rs, c - cs)
+            extra = ray_strokes(theta, s, t_node)
+            if not extra:
                 raise InfeasibleError(  # pragma: no cover - the node lies on its own ray
                     f"cannot route a drape path over node (row {r}, col {c}) of stage {s}"
                 )
-            strokes.append(st)
+            strokes.extend(extra)
         planned.extend((s, ends) for ends, _ in strokes)
     curves = geodesics(
         surface,
@@ -263,7 +272,7 @@ def auto_drape_paths(
         process.waypoint_spacing_m,
     )
     return tuple(
-        DrapePath(s, *frames_along(surface, c)) for (s, _), c in zip(planned, curves, strict=False)
+        DrapePath(s, *frames_along(surface, c)) for (s, _), c in zip(planned, curves, strict=True)
     )
 
 

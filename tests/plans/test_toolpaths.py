@@ -33,7 +33,7 @@ def result_c():
     return drape_job(builtin_job("C"))
 
 
-def test_frames_are_right_handed_with_z_normal_and_x_along_travel(result_c):
+def test_frames_are_right_handed_with_z_into_the_mold_and_x_along_travel(result_c):
     mold, res = result_c
     for p in res.paths:
         R = p.rotations
@@ -41,7 +41,7 @@ def test_frames_are_right_handed_with_z_normal_and_x_along_travel(result_c):
             np.einsum("nji,njk->nik", R, R), np.tile(np.eye(3), (len(R), 1, 1)), atol=1e-9
         )
         np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-9)
-        np.testing.assert_allclose(R[:, :, 2], mold.normal(p.positions[:, :2]), atol=1e-6)
+        np.testing.assert_allclose(R[:, :, 2], -mold.normal(p.positions[:, :2]), atol=1e-6)
         travel = np.diff(p.positions, axis=0)
         assert (np.einsum("ij,ij->i", travel, R[:-1, :, 0]) > 0).all()
         assert np.abs(mold.surface.distance_mold(p.positions)).max() < 1e-6
