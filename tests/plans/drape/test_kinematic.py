@@ -143,3 +143,19 @@ def test_builtin_specs_fit_their_molds():
         job = builtin_job(name)
         assert job.ply.cols == spec.ply_links[0] + 1
         assert job.mold == MoldSpec(builtin=name)
+
+
+def test_a_triangulated_sphere_drapes_like_the_analytic_one(tmp_path):
+    import trimesh
+
+    from plans.mold import load_mesh_mold
+
+    s = trimesh.creation.icosphere(subdivisions=6, radius=0.3)
+    s.apply_translation([0, 0, 0.02 - (0.3 - 0.08)])
+    keep = (s.vertices[s.faces][:, :, 2] >= 0.0).all(1)
+    trimesh.Trimesh(s.vertices, s.faces[keep]).export(tmp_path / "cap.stl")
+    mesh_mold = load_mesh_mold(tmp_path / "cap.stl", units="m")
+    a = drape_net(builtin("sphere").surface, (0.0, 0.0), 21, 21, 0.01)
+    b = drape_net(mesh_mold.surface, (0.0, 0.0), 21, 21, 0.01)
+    assert np.abs(a.nodes - b.nodes).max() < 2e-4
+    assert math.degrees(np.abs(a.shear - b.shear).max()) < 0.1
