@@ -25,12 +25,25 @@ FINGER_LINKS = ("finger_left", "finger_right")
 _tmpdir: Path | None = None
 
 
+#: A child process (the render worker) reuses its parent's folder, named in this variable.
+SCRATCH_ENV = "LAYUP_SIM_SCRATCH"
+
+
 def _scratch() -> Path:
     global _tmpdir
     if _tmpdir is None:
-        _tmpdir = Path(tempfile.mkdtemp(prefix="layup-sim-"))
-        atexit.register(shutil.rmtree, _tmpdir, True)
+        inherited = os.environ.get(SCRATCH_ENV)
+        if inherited and Path(inherited).is_dir():
+            _tmpdir = Path(inherited)  # the parent removes it
+        else:
+            _tmpdir = Path(tempfile.mkdtemp(prefix="layup-sim-"))
+            atexit.register(shutil.rmtree, _tmpdir, True)
     return _tmpdir
+
+
+def scratch_dir() -> Path:
+    """The process's folder for generated URDFs and meshes."""
+    return _scratch()
 
 
 @dataclass(frozen=True)

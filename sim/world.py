@@ -26,6 +26,7 @@ from sim.camera import DepthNoise, Pinhole, apply_noise
 from sim.heater import HeaterModel
 from sim.ply import EmulatedPly, MaterialMismatch, RollerState
 from sim.render import SceneRenderer
+from sim.render_worker import RenderWorker, WorkerScene
 from sim.urdf import ROLLER_LINK, ToolSpec
 
 log = logging.getLogger(__name__)
@@ -53,6 +54,11 @@ class WorldOptions:
         noise: Depth camera error model.
         heater_time_constant_s: Air temperature time constant, s.
         contact_mesh_step_m: Grid step of the mold's collision mesh, m.
+        render_worker: Render depth in a child process. The cameras then stream at
+            ``camera_hz``: every period the world hands the scene to the worker and steps on,
+            and a capture returns the newest frame at least one period old (a streaming
+            camera's one-frame latency; the frame's stamp says when it was taken).
+        camera_hz: Frame rate of the streaming cameras, Hz.
         seed: Seed of every random draw in the world (camera noise, random faults).
     """
 
@@ -66,6 +72,8 @@ class WorldOptions:
     noise: DepthNoise = DepthNoise()
     heater_time_constant_s: float = 1.5
     contact_mesh_step_m: float = 0.01
+    render_worker: bool = False
+    camera_hz: float = 5.0
     seed: int = 0
 
 
@@ -89,6 +97,7 @@ class CameraModel:
     intrinsics: Pinhole
     index: int
     frames: int = 0
+    stream: list[tuple[int, float]] = field(default_factory=list)
 
 
 class CameraFailure(RuntimeError):
@@ -119,7 +128,16 @@ class World:
         c = self.client
         pb.setGravity(0, 0, -9.81, physicsClientId=c)
         pb.setTimeStep(self.dt_s, physicsClientId=c)
-        self.renderer = SceneRenderer()
+        self._worker: RenderWorker | None = None
+        if opt.render_worker:
+            self._worker = RenderWorker()
+            self.renderer = WorkerScene(self._worker)
+        else:
+            self.renderer = SceneRenderer()
+        self._frame_every = max(1, int(round(opt.physics_hz / opt.camera_hz)))
+        self._next_frame_step = self._frame_every
+        self._frame_index = 0
+        self._ply_sent: np.ndarray | None = None
         T_table = np.eye(4)
         T_table[2, 3] = -TABLE_HALF_EXTENTS_M[2]
         box = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=TABLE_HALF_EXTENTS_M,
@@ -285,6 +303,8 @@ class World:
                 self.steps += 1
                 if self.ply is not None and self.steps % self._ply_every == 0:
                     self._update_ply()
+                if self._worker is not None and self.steps >= self._next_frame_step:
+                    self._trigger_frames()
 
     def run(self, seconds: float) -> None:
         """Advance by ``seconds`` of emulator time."""
@@ -472,16 +492,60 @@ class World:
             if drop:
                 return np.zeros((k.height, k.width), np.float32), t
             t0 = time.perf_counter()
-            for name, arm in self.arms.items():
-                self.renderer.sync_arm(name, arm.joint_state()[0])
-            if self.ply is not None:
-                verts = self.ply.positions_world(self.T_world_mold)
-                self.renderer.sync_ply(verts, self.ply.faces())
-            depth = self.renderer.depth(k, cam.T_world_camera)
-            rng = np.random.default_rng([self.options.seed, cam.index, cam.frames])
+            if self._worker is not None:
+                depth, t, index = self._streamed_depth(cam)
+            else:
+                index = cam.frames
+                for name, arm in self.arms.items():
+                    self.renderer.sync_arm(name, arm.joint_state()[0])
+                if self.ply is not None:
+                    verts = self.ply.positions_world(self.T_world_mold)
+                    self.renderer.sync_ply(verts, self.ply.faces())
+                depth = self.renderer.depth(k, cam.T_world_camera)
+            rng = np.random.default_rng([self.options.seed, cam.index, index])
             out = apply_noise(depth, self.options.noise, rng)
             self.render_time_s += time.perf_counter() - t0
             return out, t
+
+    def _snapshot(self) -> tuple[dict[str, np.ndarray], tuple | None]:
+        arm_q = {name: arm.joint_state()[0] for name, arm in self.arms.items()}
+        ply = None
+        if self.ply is not None:
+            verts = self.ply.positions_world(self.T_world_mold)
+            if self._ply_sent is None or not np.array_equal(verts, self._ply_sent):
+                ply = (verts, self.ply.faces())
+                self._ply_sent = verts
+        return arm_q, ply
+
+    def _trigger_frames(self) -> None:
+        """Hand the present scene to the render worker, one frame per camera."""
+        # Frames stay on the camera's clock (multiples of its period) whatever triggered them.
+        self._next_frame_step = (self.steps // self._frame_every + 1) * self._frame_every
+        if not self.cameras:
+            return
+        t0 = time.perf_counter()
+        self._frame_index += 1
+        arm_q, ply = self._snapshot()
+        for cam in self.cameras.values():
+            key = (cam.name, self._frame_index)
+            self._worker.request(key, cam.intrinsics, cam.T_world_camera, arm_q, ply)
+            ply = None
+            cam.stream.append((self._frame_index, self.time_s))
+            del cam.stream[:-3]
+        self._worker.poll()
+        self._worker.discard({(c.name, i) for c in self.cameras.values() for i, _ in c.stream})
+        self.render_time_s += time.perf_counter() - t0
+
+    def _streamed_depth(self, cam: CameraModel) -> tuple[np.ndarray, float, int]:
+        period = self._frame_every * self.dt_s
+        old = [(i, t) for i, t in cam.stream if t <= self.time_s - period + 1e-9]
+        if not old:
+            # Nothing streamed yet: take a frame now and wait for it.
+            self._trigger_frames()
+            old = [cam.stream[-1]]
+        index, stamp = old[-1]
+        depth = self._worker.result((cam.name, index))
+        return depth, stamp, index
 
     def with_options(self, **changes: object) -> WorldOptions:
         """A copy of the options with ``changes`` (for building a similar world)."""

@@ -24,13 +24,24 @@ from cell.config import build_cell, load_config
 from cell.hal import ImpedanceCommand
 
 
-def bench(seconds: float = 4.0, camera_hz: float = 5.0, seed: int = 0) -> dict:
-    """Run the benchmark; return its figures."""
+def bench(
+    seconds: float = 4.0, camera_hz: float = 5.0, seed: int = 0, worker: bool = True
+) -> dict:
+    """Run the benchmark; return its figures.
+
+    Args:
+        seconds: Emulated time to run, s.
+        camera_hz: Camera frame rate, Hz.
+        seed: Emulator seed.
+        worker: Render in a child process while the physics steps on (else in the loop).
+    """
     from drivers.pybullet.worlds import world_for_config
     from sim.world import WorldOptions
 
     config = load_config(DEFAULT_CONFIG)
-    world = world_for_config(config, WorldOptions(seed=seed))
+    world = world_for_config(
+        config, WorldOptions(seed=seed, render_worker=worker, camera_hz=camera_hz)
+    )
     devices = build_cell(config, world=world)
     try:
         for d in devices.values():
@@ -78,6 +89,7 @@ def bench(seconds: float = 4.0, camera_hz: float = 5.0, seed: int = 0) -> dict:
             "physics_hz": 1.0 / world.dt_s,
             "camera_hz": camera_hz,
             "frames": frames,
+            "render_worker": worker,
             "render_ms_per_frame": 1e3 * render / max(frames, 1),
             "ply_share": ply / wall,
             "render_share": render / wall,
@@ -93,7 +105,7 @@ def bench(seconds: float = 4.0, camera_hz: float = 5.0, seed: int = 0) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     """Handle ``layup bench sim``."""
-    res = bench(args.seconds)
+    res = bench(args.seconds, worker=not args.no_worker)
     out = {k: round(v, 4) if isinstance(v, float) else v for k, v in res.items()}
     if args.json:
         print(json.dumps(out, indent=2))
@@ -119,5 +131,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "at 5 Hz) and report how much faster than real time it runs.",
     )
     p.add_argument("--seconds", type=float, default=4.0, help="emulated seconds (default 4)")
+    p.add_argument("--no-worker", action="store_true",
+                   help="render in the physics loop instead of a child process")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=run)

@@ -26,9 +26,8 @@ STIFFNESS_N_M = (3000.0, 3000.0, 2000.0)
 ROLL_SPEED_MPS = 0.03
 #: Height of the fingertips above the mold when taking a ply corner lying on it, m.
 FINGER_CLEARANCE_M = 0.015
-#: A waypoint frame has z along the outward surface normal; the roller's TCP presses along its
-#: own z, into the surface: the TCP target is the waypoint frame turned half a turn about x.
-R_WAYPOINT_TCP = rot_x(np.pi)[:3, :3]
+#: Half a turn about x: turns a frame whose z leaves the surface into one whose z enters it.
+R_FLIP = rot_x(np.pi)[:3, :3]
 
 
 @dataclass
@@ -177,6 +176,20 @@ def candidate_paths(world, T_world_robot: np.ndarray) -> list:
     return [paths[i] for i in order]
 
 
+def _pressing_frames(world, path, R_world: np.ndarray) -> np.ndarray:
+    """Stroke frames with z into the mold (the roller TCP's pressing axis), checked, not assumed.
+
+    The roller presses along its TCP z; a waypoint frame whose z leaves the surface (outward
+    normal) is turned half a turn about its x axis so that the roller still presses into it.
+    """
+    n_mold = world.mold.normal(path.positions[:, :2])
+    n_world = n_mold @ world.T_world_mold_nominal[:3, :3].T
+    out = np.einsum("ni,ni->n", R_world[:, :, 2], n_world) > 0
+    R = R_world.copy()
+    R[out] = R_world[out] @ R_FLIP
+    return R
+
+
 def roll_plan(world, robot: Robot):
     """IK of the approach and stroke configurations for the draping robot.
 
@@ -194,7 +207,8 @@ def roll_plan(world, robot: Robot):
     last: InfeasibleError | None = None
     for path in candidate_paths(world, arm.T_world_robot)[:12]:
         P = path.positions @ T_wm[:3, :3].T + T_wm[:3, 3]
-        R = np.einsum("ij,njk->nik", T_wm[:3, :3], path.rotations) @ R_WAYPOINT_TCP
+        R = np.einsum("ij,njk->nik", T_wm[:3, :3], path.rotations)
+        R = _pressing_frames(world, path, R)
         try:
             q_above = planner.solve(_pose(R[0], P[0] - 0.04 * R[0][:, 2]), q)
             Q, guess = [], q_above

@@ -271,3 +271,28 @@ def test_same_seed_same_run():
             runs.append((arm.joint_state()[0], w.capture("c")[0]))
     np.testing.assert_array_equal(runs[0][0], runs[1][0])
     np.testing.assert_array_equal(runs[0][1], runs[1][1])
+
+
+@pytest.mark.slow
+def test_render_worker_streams_the_same_frames_one_period_late():
+    noise = DepthNoise(sigma_rel=0.0, dropout=0.0)
+    frames = {}
+    for worker in (False, True):
+        with World(WorldOptions(ply=False, noise=noise, render_worker=worker,
+                                camera_hz=5.0)) as w:  # fmt: skip
+            arm = w.add_arm("a", yaw_pose(0.7, 0.55, -140), "gripper")
+            w.add_camera("c", down_camera(0.0, 0.0, 1.4), K)
+            from sim.trajectory import sample_hermite
+
+            q0 = arm.joint_state()[0]
+            q_ref, qd_ref = sample_hermite([0, 1.0], [q0, q0 + 0.3], np.zeros((2, 7)), w.dt_s)
+            arm.follow(q_ref, qd_ref)
+            if worker:
+                w.run(0.5)
+                frames[worker] = w.capture("c")
+            else:
+                w.run(0.2)  # the streamed frame at 0.5 s is the one taken at 0.2 s ...
+                frames[worker] = w.capture("c")
+    (d0, t0), (d1, t1) = frames[False], frames[True]
+    assert t1 == pytest.approx(0.2) and t0 == pytest.approx(0.2)
+    np.testing.assert_allclose(d1, d0, atol=1e-5)  # ... and it is the same picture

@@ -1,0 +1,155 @@
+"""A depth renderer in a child process, so that frames render while the physics steps on.
+
+Holds a ``SceneRenderer`` in the child and forwards scene set-up and frame requests over a
+pipe; results come back in request order. No noise, no clock: the world decides what to render.
+"""
+
+from __future__ import annotations
+
+import ast
+import os
+import subprocess
+import sys
+import time
+from collections import deque
+from multiprocessing.connection import Connection, Pipe
+from typing import Any
+
+import numpy as np
+
+from sim.camera import Pinhole
+from sim.urdf import SCRATCH_ENV, scratch_dir
+
+
+def _serve(conn: Any, near_m: float, far_m: float, arm_triangles: int | None) -> None:
+    from sim.render import SceneRenderer
+
+    renderer = SceneRenderer(near_m, far_m, arm_triangles)
+    try:
+        while True:
+            msg = conn.recv()
+            if msg[0] == "stop":
+                break
+            if msg[0] == "call":
+                getattr(renderer, msg[1])(*msg[2])
+                continue
+            _, key, k, T, arm_q, ply = msg
+            for name, q in arm_q.items():
+                renderer.sync_arm(name, q)
+            if ply is not None:
+                renderer.sync_ply(*ply)
+            conn.send((key, renderer.depth(k, T).astype(np.float32)))
+    except (EOFError, KeyboardInterrupt):
+        pass
+    finally:
+        renderer.close()
+
+
+class RenderWorker:
+    """The child process and its pipe.
+
+    Args:
+        near_m, far_m, arm_triangles: As for :class:`sim.render.SceneRenderer`.
+    """
+
+    def __init__(self, near_m: float = 0.1, far_m: float = 4.0, arm_triangles: int | None = 600):
+        # A fresh interpreter on an inherited pipe: unlike multiprocessing's spawn it does not
+        # re-run the parent's main script, and unlike fork it shares no PyBullet state.
+        self._conn, child = Pipe()
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "sim.render_worker", str(child.fileno()), repr(near_m),
+             repr(far_m), repr(arm_triangles)],
+            pass_fds=[child.fileno()],
+            env={**os.environ, SCRATCH_ENV: str(scratch_dir())},
+        )  # fmt: skip
+        child.close()
+        self._pending: deque[Any] = deque()
+        self._done: dict[Any, np.ndarray] = {}
+
+    def call(self, method: str, *args: Any) -> None:
+        """Run ``SceneRenderer.method(*args)`` in the child (scene set-up; no reply)."""
+        self._conn.send(("call", method, args))
+
+    def request(
+        self,
+        key: Any,
+        k: Pinhole,
+        T_world_camera: np.ndarray,
+        arm_q: dict[str, np.ndarray],
+        ply: tuple[np.ndarray, np.ndarray] | None,
+    ) -> None:
+        """Ask for the true depth of the scene in the given state; collect it with ``result``."""
+        self._conn.send(("frame", key, k, np.asarray(T_world_camera), arm_q, ply))
+        self._pending.append(key)
+
+    def poll(self) -> None:
+        """Collect every finished frame without waiting."""
+        while self._pending and self._conn.poll():
+            key, depth = self._conn.recv()
+            self._pending.popleft()
+            self._done[key] = depth
+
+    def result(self, key: Any) -> np.ndarray:
+        """The depth of frame ``key``, waiting for it if needed (older results are kept)."""
+        while key not in self._done:
+            if key not in self._pending:
+                raise KeyError(f"frame {key!r} was never requested")
+            got, depth = self._conn.recv()
+            self._pending.popleft()
+            self._done[got] = depth
+        return self._done.pop(key)
+
+    def discard(self, keep: set[Any]) -> None:
+        """Forget finished frames not in ``keep``."""
+        for key in [k for k in self._done if k not in keep]:
+            del self._done[key]
+
+    def close(self) -> None:
+        """Stop the child (idempotent)."""
+        if self._proc.poll() is None:
+            try:
+                self._conn.send(("stop",))
+                # Frames nobody collected may fill the pipe and block the child in send():
+                # read them off until it has gone.
+                deadline = time.monotonic() + 5.0
+                while self._proc.poll() is None and time.monotonic() < deadline:
+                    if self._conn.poll(0.01):
+                        self._conn.recv()
+            except (BrokenPipeError, EOFError, OSError):
+                pass
+            if self._proc.poll() is None:
+                self._proc.kill()
+            self._proc.wait()
+        self._conn.close()
+
+
+class WorkerScene:
+    """The in-process face of a worker: the scene set-up calls of ``SceneRenderer``."""
+
+    def __init__(self, worker: RenderWorker) -> None:
+        self.worker = worker
+
+    def add_static_box(self, *args: Any) -> None:
+        """See :meth:`sim.render.SceneRenderer.add_static_box`."""
+        self.worker.call("add_static_box", *args)
+
+    def add_static_mesh(self, *args: Any) -> None:
+        """See :meth:`sim.render.SceneRenderer.add_static_mesh`."""
+        self.worker.call("add_static_mesh", *args)
+
+    def move_static(self, *args: Any) -> None:
+        """See :meth:`sim.render.SceneRenderer.move_static`."""
+        self.worker.call("move_static", *args)
+
+    def add_arm(self, *args: Any) -> None:
+        """See :meth:`sim.render.SceneRenderer.add_arm`."""
+        self.worker.call("add_arm", *args)
+
+    def close(self) -> None:
+        """Stop the worker."""
+        self.worker.close()
+
+
+if __name__ == "__main__":
+    _serve(Connection(int(sys.argv[1])), float(sys.argv[2]), float(sys.argv[3]),
+           ast.literal_eval(sys.argv[4]))  # fmt: skip
