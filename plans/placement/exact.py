@@ -1,0 +1,248 @@
+"""Layer 2 of robot placement (Sec. 7.7.2): exact evaluation of a base pose by constrained IK.
+
+Solves every waypoint of every path with warm starts, under a chosen constraint sequence, and
+gives up on a sample after a failure budget. It never searches over placements.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from plans.errors import LayupError
+from plans.placement.tasks import Task
+from plans.placement.types import Evaluation, Failure, Placement
+from plans.robot.ik import (
+    ConstrainedIk,
+    ConstraintSequence,
+    IkSettings,
+    IkTarget,
+    path_twists,
+    solve_path,
+)
+from plans.robot.model import N_JOINTS, Iiwa14, manipulability_single
+from plans.robot.se3 import invert
+from plans.robot.spheres import (
+    DistanceField,
+    SphereModel,
+    SphereSet,
+    arm_spheres,
+    tool_sphere_set,
+)
+
+_SEED_TABLE = 6000
+_SALT_TABLE = 0x7AB1E
+
+
+def placement_spheres(robot: Iiwa14, tool) -> SphereModel:
+    """Arm and tool spheres without the base link's.
+
+    The base is bolted to the table (z = 0, solid in the mold's field), so its own spheres
+    always touch it; the feasible set keeps the base clear of the mold instead.
+    """
+    arm = arm_spheres(robot)
+    keep = arm.link > 0
+    arm = SphereSet(arm.link[keep], arm.centers_link[keep], arm.radii[keep], arm.contact[keep])
+    return SphereModel(robot, spheres=SphereSet.concat(arm, tool_sphere_set(robot, tool)))
+
+
+class ExactEvaluator:
+    """Evaluates placements of one robot for one task; one instance per process.
+
+    Args:
+        task: what the robot must do.
+        tool: its end effector (roller or gripper); sets payload and collision spheres.
+        field: the mold's distance field (mold frame = world frame).
+        sequence: how the IK applies the constraints (Table 7).
+        max_failures: stop a sample after this many failed waypoints (the paper: two).
+        settings: IK settings; by default the task's force, delta = 0.01 and a 3 mm fork
+            clearance (the TCP assignment keeps 5 mm, leaving room for the cone's tilt).
+        seed: seed of the IK's random restarts and of the start-configuration table.
+    """
+
+    def __init__(
+        self,
+        task: Task,
+        tool,
+        field: DistanceField | None,
+        sequence: ConstraintSequence = ConstraintSequence.SUCCESSIVE,
+        max_failures: int = 2,
+        settings: IkSettings | None = None,
+        seed: int = 0,
+    ) -> None:
+        if max_failures < 1:
+            raise LayupError("max_failures must be >= 1")
+        self.task = task
+        self.tool = tool
+        self.field = field
+        self.sequence = sequence
+        self.max_failures = max_failures
+        self.settings = settings or IkSettings(
+            contact_force_n=task.force_n,
+            min_manipulability=0.01,
+            clearance_m=0.003,
+            max_restarts=6,
+        )
+        self.robot = Iiwa14(payload=tool.payload)
+        self.spheres = placement_spheres(self.robot, tool)
+        self.seed = seed
+        rng = np.random.default_rng([seed, _SALT_TABLE])
+        Q = self.robot.random_configurations(rng, _SEED_TABLE)
+        T = self.robot.fk_batch(Q)
+        self._table_q = Q
+        self._table_p = T[:, :3, 3]
+        self._table_z = T[:, :3, 2]
+        self._table_y = T[:, :3, 1]
+
+    def start_guess(
+        self, T_base_flange: np.ndarray, solved: list[tuple[np.ndarray, np.ndarray]] | None = None
+    ) -> np.ndarray:
+        """A start configuration for a cold waypoint (7,).
+
+        The nearest flange pose among the configurations already solved for this placement
+        (a neighbouring stroke: same branch, few iterations) or, failing a close one, from a
+        fixed random table.
+        """
+        if solved:
+            P = np.array([T[:3, 3] for T, _ in solved[-64:]])
+            d = np.linalg.norm(P - T_base_flange[:3, 3], axis=1)
+            k = int(np.argmin(d))
+            if d[k] < 0.01:
+                return solved[-64:][k][1].copy()
+        d = np.linalg.norm(self._table_p - T_base_flange[:3, 3], axis=1)
+        d = d + 0.1 * (1.0 - self._table_z @ T_base_flange[:3, 2])
+        d = d + 0.05 * (1.0 - self._table_y @ T_base_flange[:3, 1])
+        return self._table_q[int(np.argmin(d))].copy()
+
+    def _ik(self, placement: Placement, k: int) -> ConstrainedIk:
+        return ConstrainedIk(
+            self.robot,
+            self.settings,
+            self.spheres if self.field is not None else None,
+            self.field,
+            placement.T_world_robot,
+            sequence=self.sequence,
+            seed=np.random.default_rng([self.seed, k]),
+        )
+
+    def targets(self, placement: Placement, path: int) -> list[IkTarget]:
+        """The IK targets of one path in the base frame of ``placement``."""
+        T_rw = placement.T_robot_world
+        T_wp = self.task.T_mold_waypoints[path]
+        tcps = self.task.T_flange_tcp[path]
+        return [
+            IkTarget(T_rw @ T, tcp, self.task.cone_rad)
+            for T, tcp in zip(T_wp, tcps, strict=True)
+        ]
+
+    def evaluate(
+        self,
+        placement: Placement,
+        paths: Sequence[int] | None = None,
+        abort: Callable[[], bool] | None = None,
+        failures_so_far: Callable[[], int] | None = None,
+        report_failure: Callable[[], None] | None = None,
+    ) -> Evaluation:
+        """Solve the task's waypoints (all paths, or those listed) at ``placement``.
+
+        Args:
+            placement: the base pose.
+            paths: indices of the paths to solve (default all).
+            abort: polled between paths; True stops the evaluation (another process found
+                the sample failed).
+            failures_so_far: failures already counted for this sample elsewhere.
+            report_failure: called once per failed waypoint (to share the count).
+
+        Returns:
+            The evaluation; ``verified`` only if every listed waypoint was solved.
+        """
+        t0 = time.perf_counter()
+        task = self.task
+        idx = range(len(task.T_mold_waypoints)) if paths is None else paths
+        failures: list[Failure] = []
+        q_paths: list[np.ndarray] = []
+        solved = total = 0
+        min_sigma, speed_ratio, torque_ratio = np.inf, 0.0, 0.0
+        lim = self.robot.limits
+        stopped = False
+        solved_poses: list[tuple[np.ndarray, np.ndarray]] = []
+        for k in idx:
+            targets = self.targets(placement, k)
+            total += len(targets)
+            Q = np.full((len(targets), N_JOINTS), np.nan)
+            q_paths.append(Q)
+            if stopped:
+                continue
+            if abort is not None and abort():
+                stopped = True
+                continue
+            ik = self._ik(placement, k)
+            budget = self.max_failures - len(failures)
+            if failures_so_far is not None:
+                budget = self.max_failures - max(len(failures), failures_so_far())
+            if budget <= 0:
+                stopped = True
+                continue
+            if task.continuous:
+                t = targets[0]
+                q0 = self.start_guess(t.T_base_target @ invert(t.T_flange_tcp), solved_poses)
+                res = solve_path(ik, targets, q0, task.speed_mps, max_failures=budget)
+                results = res.results
+                twists, dts = path_twists(targets, task.speed_mps)
+            else:
+                results = []
+                for t in targets:
+                    q0 = self.start_guess(t.T_base_target @ invert(t.T_flange_tcp), solved_poses)
+                    r = ik.solve(t, q0)
+                    results.append(r)
+                    if not r.success:
+                        budget -= 1
+                        if report_failure is not None:
+                            report_failure()
+                        if budget <= 0:
+                            break
+                twists = dts = None
+            q_prev = None
+            for i, r in enumerate(results):
+                if r.success:
+                    Q[i] = r.q
+                    solved += 1
+                    T, J = self.robot.kinematics(r.q, targets[i].T_flange_tcp)
+                    min_sigma = min(min_sigma, manipulability_single(J))
+                    if i == 0 or not task.continuous:
+                        solved_poses.append((T @ invert(targets[i].T_flange_tcp), r.q))
+                    F = np.zeros(6)
+                    F[:3] = task.force_n * T[:3, 2]
+                    tau = self.robot.gravity_torques(r.q) + J.T @ F
+                    torque_ratio = max(torque_ratio, float(np.max(np.abs(tau) / lim.tau_max)))
+                    if twists is not None:
+                        qd = np.linalg.lstsq(J, twists[i], rcond=None)[0]
+                        speed_ratio = max(speed_ratio, float(np.max(np.abs(qd) / lim.qd_max)))
+                        if q_prev is not None and dts[i] > 0.0:
+                            need = np.abs(r.q - q_prev) / (lim.qd_max * dts[i])
+                            speed_ratio = max(speed_ratio, float(need.max()))
+                else:
+                    v = r.violations[0]
+                    failures.append(Failure(k, i, v.constraint.value, v.detail, v.amount))
+                    if task.continuous and report_failure is not None:
+                        report_failure()
+                q_prev = r.q
+            if len(failures) >= self.max_failures:
+                stopped = True
+        verified = not failures and not stopped and solved == total
+        for Q in q_paths:
+            Q.setflags(write=False)
+        return Evaluation(
+            placement=placement,
+            verified=verified,
+            solved=solved,
+            waypoints=total,
+            failures=tuple(failures),
+            q=tuple(q_paths),
+            min_manipulability=float(min_sigma) if solved else 0.0,
+            max_joint_speed_ratio=speed_ratio,
+            max_torque_ratio=torque_ratio,
+            time_s=time.perf_counter() - t0,
+        )

@@ -1,0 +1,264 @@
+"""Layer 1 of robot placement (Sec. 7.7.1): promising base poses from the capability map.
+
+Random samples in the feasible set, scored over the tolerance cones (waypoint violations, overall
+reachability, manipulability), refined by a local search. Approximate by design: it never
+solves IK; layer 2 decides.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from plans.errors import LayupError
+from plans.placement.tasks import Task
+from plans.placement.types import Placement
+from plans.robot.capability import CapabilityMap
+
+
+@dataclass(frozen=True)
+class FeasibleSet:
+    """Where a base may stand: a ring around the mold footprint, optionally one sector of it.
+
+    Attributes:
+        footprint: mold footprint ``(x_min, x_max, y_min, y_max)`` (m).
+        min_gap_m: smallest distance from the base centre to the footprint (base radius
+            plus clearance) (m).
+        max_gap_m: largest distance from the base centre to the footprint (reach) (m).
+        sector: optional ``(direction_rad, half_width_rad)``: only bases whose bearing from
+            the mold centre lies within the sector.
+        z_range_m: base height range (m); (0, 0) keeps the base on the table top.
+    """
+
+    footprint: tuple[float, float, float, float]
+    min_gap_m: float = 0.15
+    max_gap_m: float = 0.75
+    sector: tuple[float, float] | None = None
+    z_range_m: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        x0, x1, y0, y1 = self.footprint
+        if not (x0 < x1 and y0 < y1):
+            raise LayupError("feasible set footprint must be (x_min, x_max, y_min, y_max)")
+        if not 0.0 <= self.min_gap_m < self.max_gap_m:
+            raise LayupError("feasible set needs 0 <= min_gap_m < max_gap_m")
+        if self.z_range_m[0] > self.z_range_m[1]:
+            raise LayupError("feasible set z_range_m must be (low, high)")
+
+    def gap(self, xy: np.ndarray) -> np.ndarray:
+        """Distance (n,) of points (n, 2) to the footprint rectangle (0 inside) (m)."""
+        x0, x1, y0, y1 = self.footprint
+        dx = np.maximum(np.maximum(x0 - xy[:, 0], xy[:, 0] - x1), 0.0)
+        dy = np.maximum(np.maximum(y0 - xy[:, 1], xy[:, 1] - y1), 0.0)
+        return np.hypot(dx, dy)
+
+    def contains(self, v: np.ndarray) -> np.ndarray:
+        """Whether placement vectors (n, 4) (x, y, yaw, z) lie in the set."""
+        v = np.atleast_2d(v)
+        g = self.gap(v[:, :2])
+        ok = (g >= self.min_gap_m) & (g <= self.max_gap_m)
+        ok &= (v[:, 3] >= self.z_range_m[0] - 1e-12) & (v[:, 3] <= self.z_range_m[1] + 1e-12)
+        if self.sector is not None:
+            c = self.center
+            bearing = np.arctan2(v[:, 1] - c[1], v[:, 0] - c[0])
+            d = (bearing - self.sector[0] + np.pi) % (2.0 * np.pi) - np.pi
+            ok &= np.abs(d) <= self.sector[1]
+        return ok
+
+    @property
+    def center(self) -> np.ndarray:
+        """Centre of the footprint (2,)."""
+        x0, x1, y0, y1 = self.footprint
+        return np.array([0.5 * (x0 + x1), 0.5 * (y0 + y1)])
+
+    def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """``n`` placement vectors (n, 4) drawn uniformly from the set (rejection sampling).
+
+        Yaw is uniform: the base's joint 1 turns +-170 deg, so yaw matters mostly through the
+        gap at the back, which the capability map knows.
+        """
+        x0, x1, y0, y1 = self.footprint
+        r = self.max_gap_m
+        out = np.empty((0, 4))
+        for _ in range(200):
+            m = max(4 * n, 64)
+            v = np.column_stack(
+                [
+                    rng.uniform(x0 - r, x1 + r, m),
+                    rng.uniform(y0 - r, y1 + r, m),
+                    rng.uniform(-np.pi, np.pi, m),
+                    rng.uniform(self.z_range_m[0], self.z_range_m[1], m),
+                ]
+            )
+            out = np.concatenate([out, v[self.contains(v)]])
+            if len(out) >= n:
+                return out[:n]
+        raise LayupError("the feasible set for robot bases is empty; widen the gap range")
+
+
+@dataclass(frozen=True)
+class Score:
+    """Layer-1 score of one placement (Sec. 7.7.1).
+
+    Attributes:
+        violations: waypoints none of whose cone orientations the map accepts.
+        reachability: share of all collision-free cone orientations the map accepts.
+        manipulability: mean manipulability of the voxels of the accepted orientations.
+    """
+
+    violations: int
+    reachability: float
+    manipulability: float
+
+    def key(self) -> tuple[float, float, float]:
+        """Sort key: fewest violations, then most reachability, then most manipulability."""
+        return (self.violations, -round(self.reachability, 3), -self.manipulability)
+
+
+class Layer1:
+    """Scores placements of one task with the capability map and refines them.
+
+    Args:
+        task: the robot's task.
+        cmap: capability map of the flange.
+        max_waypoints: waypoints used for scoring (an even stride over all of them; every
+            path's first and last waypoint is always kept).
+        max_options: cone orientations per waypoint used for scoring.
+    """
+
+    def __init__(
+        self,
+        task: Task,
+        cmap: CapabilityMap,
+        max_waypoints: int = 48,
+        max_options: int = 6,
+    ) -> None:
+        self.task = task
+        self.cmap = cmap
+        N = task.n_waypoints
+        stride = max(1, math.ceil(N / max(1, max_waypoints)))
+        self.waypoints = np.arange(0, N, stride)
+        opts = task.T_mold_flange_options[self.waypoints]
+        valid = task.options_valid[self.waypoints]
+        m = opts.shape[1]
+        pick = np.unique(np.linspace(0, m - 1, min(max_options, m)).round().astype(int))
+        self._options = opts[:, pick]  # (w, o, 4, 4)
+        self._valid = valid[:, pick]
+        # A waypoint with no collision-free cone orientation fails wherever the robot stands;
+        # it is the task's problem, not the placement's, and would only flatten the scores.
+        self._has_option = self._valid.any(axis=1)
+        self._speed = task.speed_mps or 0.0
+        self._force = task.force_n
+
+    def score_vectors(self, V: np.ndarray) -> list[Score]:
+        """Scores of placement vectors (n, 4), one batched map query."""
+        V = np.atleast_2d(V)
+        w, o = self._valid.shape
+        n = len(V)
+        T_rw = np.array([Placement.from_vector(v).T_robot_world for v in V])  # (n, 4, 4)
+        R = np.einsum("nij,wojk->nwoik", T_rw[:, :3, :3], self._options[..., :3, :3])
+        p = np.einsum("nij,woj->nwoi", T_rw[:, :3, :3], self._options[..., :3, 3])
+        p = p + T_rw[:, None, None, :3, 3]
+        valid = np.broadcast_to(self._valid, (n, w, o))
+        flat = valid.reshape(-1)
+        T = np.zeros((int(flat.sum()), 4, 4))
+        T[:, :3, :3] = R.reshape(-1, 3, 3)[flat]
+        T[:, :3, 3] = p.reshape(-1, 3)[flat]
+        T[:, 3, 3] = 1.0
+        ok = np.zeros(n * w * o, dtype=bool)
+        sigma = np.zeros(n * w * o)
+        if len(T):
+            acc = self.cmap.accepts(T)
+            speed, force = self.cmap.capacity(T[:, :3, 3])
+            # The map bounds what any configuration in a voxel can do: a process needing more
+            # cannot be served there (Sec. 7.7.1, last paragraph).
+            acc &= (speed >= self._speed) & (force >= self._force)
+            ok[flat] = acc
+            vv = self.cmap.grid.index(T[:, :3, 3])
+            sigma[flat] = np.where(vv >= 0, self.cmap.manipulability[np.maximum(vv, 0)], 0.0)
+        ok = ok.reshape(n, w, o)
+        sigma = sigma.reshape(n, w, o)
+        n_valid = max(int(self._valid.sum()), 1)
+        out = []
+        for k in range(n):
+            reached = ok[k].any(axis=1) | ~self._has_option
+            acc_k = ok[k]
+            manip = float(sigma[k][acc_k].mean()) if acc_k.any() else 0.0
+            # Violations count over the scoring subset, scaled to all waypoints.
+            viol = int(round((w - int(reached.sum())) * self.task.n_waypoints / w))
+            out.append(Score(viol, float(acc_k.sum()) / n_valid, manip))
+        return out
+
+    def local_search(
+        self,
+        v: np.ndarray,
+        feasible: FeasibleSet,
+        score: Score,
+        steps: tuple[float, float, float] = (0.04, 0.04, np.deg2rad(12.0)),
+        iterations: int = 6,
+    ) -> tuple[np.ndarray, Score]:
+        """Greedy descent over neighbouring placements (Sec. 7.7.1's state-space search).
+
+        Moves to the best better neighbour (+- each step in x, y, yaw, and z if the set has a
+        height range); halves the steps when none is better; stops at a local optimum.
+        """
+        step = np.array([steps[0], steps[1], steps[2], 0.04])
+        dims = [0, 1, 2] + ([3] if feasible.z_range_m[1] > feasible.z_range_m[0] else [])
+        for _ in range(iterations):
+            nb = []
+            for d in dims:
+                for s in (-1.0, 1.0):
+                    u = v.copy()
+                    u[d] += s * step[d]
+                    nb.append(u)
+            nb = np.array(nb)
+            nb = nb[feasible.contains(nb)]
+            if not len(nb):
+                break
+            scores = self.score_vectors(nb)
+            best = min(range(len(nb)), key=lambda i: scores[i].key())
+            if scores[best].key() < score.key():
+                v, score = nb[best], scores[best]
+            else:
+                step = step * 0.5
+        return v, score
+
+    def promising(
+        self,
+        feasible: FeasibleSet,
+        rng: np.random.Generator,
+        n_samples: int = 96,
+        n_keep: int = 4,
+        avoid: list[np.ndarray] | None = None,
+    ) -> list[tuple[Placement, Score]]:
+        """Draw samples, keep the best few, refine each by local search (best first).
+
+        Args:
+            feasible: the feasible set.
+            rng: random source.
+            n_samples: random samples drawn.
+            n_keep: how many of the best go through local search and are returned.
+            avoid: placement vectors already handed out; near duplicates are skipped.
+        """
+        V = feasible.sample(rng, n_samples)
+        scores = self.score_vectors(V)
+        order = sorted(range(len(V)), key=lambda i: scores[i].key())
+        out: list[tuple[Placement, Score]] = []
+        taken = list(avoid or [])
+        for i in order:
+            if len(out) >= n_keep:
+                break
+            v, s = self.local_search(V[i].copy(), feasible, scores[i])
+            if any(_near(v, u) for u in taken):
+                continue
+            taken.append(v)
+            out.append((Placement.from_vector(v), s))
+        out.sort(key=lambda ps: ps[1].key())
+        return out
+
+
+def _near(a: np.ndarray, b: np.ndarray) -> bool:
+    dyaw = abs((a[2] - b[2] + np.pi) % (2.0 * np.pi) - np.pi)
+    return bool(np.hypot(a[0] - b[0], a[1] - b[1]) < 0.02 and dyaw < np.deg2rad(5.0))

@@ -1,0 +1,344 @@
+"""What a robot must do, in the mold frame: drape strokes for the roller, grasp locations.
+
+Turns a drape result (and optionally a grasp plan file) into waypoint poses, TCPs and tolerance
+cones for placement. Placement-independent work (TCP assignment, tool-mold collision of the
+cone orientations) happens once here; nothing here knows where a robot stands.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from plans.errors import LayupError
+from plans.robot.se3 import rot_z
+from plans.robot.spheres import DistanceField
+from plans.robot.tcp_assignment import assign_tcps, flange_poses
+from plans.robot.tools import Gripper, Roller
+
+# The gripper's jaw runs along its flange x; the IK's 1-axis tolerance keeps a TCP y fixed, so
+# the grasp TCP is the gripper TCP turned about z to put its y along the jaw (the ply edge).
+_R_GRIPPER_TO_GRASP_TCP = rot_z(-np.pi / 2)
+
+ROBOT_NAMES = ("drape", "grasp1", "grasp2")
+
+
+def placement_roller() -> Roller:
+    """The roller as placement models it.
+
+    Its contact spheres sit 4 mm (not 2) inside the roller surface: the mold's 5 mm distance
+    field puts a few tenths of a millimetre of interpolation error on curved parts, which would
+    otherwise count a roller pressing a fillet as a collision.
+    """
+    return Roller(contact_allowance_m=0.004)
+
+
+@dataclass(frozen=True)
+class Task:
+    """Waypoint paths one robot must follow or reach, with what layer 1 screens them by.
+
+    Attributes:
+        name: ``drape``, ``grasp1`` or ``grasp2``.
+        T_mold_waypoints: waypoint frames per path, each (n_k, 4, 4), in the mold frame.
+        T_flange_tcp: the TCP of each waypoint per path, each (n_k, 4, 4) (TCP assignment).
+        cone_rad: the 1-axis tolerance (Eq. 8): TCP y fixed, TCP z within this of the
+            waypoint z.
+        T_mold_flange_options: per waypoint of all paths concatenated, the flange poses within
+            the tolerance cone over the TCP candidates that do not collide with the mold,
+            (N, m, 4, 4); ``options_valid`` (N, m) marks the usable ones.
+        options_valid: see above.
+        speed_mps: process speed along the paths (m/s), or None for point targets.
+        force_n: force the TCP presses with along its z axis (N).
+        path_stage: the drape stage of each path (grasp tasks: 0, one group of points).
+        waypoint_stage: the stage of every waypoint of all paths concatenated, (N,) (grasp:
+            the stage its location is held in; 0 when unknown).
+        continuous: whether each path is one continuous motion (drape strokes) or a set of
+            separate point targets (grasp locations).
+    """
+
+    name: str
+    T_mold_waypoints: tuple[np.ndarray, ...]
+    T_flange_tcp: tuple[np.ndarray, ...]
+    cone_rad: float
+    T_mold_flange_options: np.ndarray
+    options_valid: np.ndarray
+    speed_mps: float | None
+    force_n: float
+    path_stage: tuple[int, ...]
+    continuous: bool
+    waypoint_stage: np.ndarray
+
+    def __post_init__(self) -> None:
+        if len(self.T_mold_waypoints) != len(self.T_flange_tcp) or not self.T_mold_waypoints:
+            raise LayupError(f"task {self.name}: needs at least one path and a TCP per waypoint")
+        n = self.n_waypoints
+        if self.T_mold_flange_options.shape[0] != n or self.options_valid.shape[0] != n:
+            raise LayupError(f"task {self.name}: layer-1 options must cover every waypoint")
+        if not 0.0 <= self.cone_rad < np.pi / 2:
+            raise LayupError(f"task {self.name}: cone_rad must lie in [0, pi/2)")
+
+    @property
+    def n_waypoints(self) -> int:
+        """Waypoints over all paths."""
+        return int(sum(len(T) for T in self.T_mold_waypoints))
+
+    @property
+    def positions(self) -> np.ndarray:
+        """All waypoint positions (N, 3) in the mold frame."""
+        return np.concatenate([T[:, :3, 3] for T in self.T_mold_waypoints])
+
+    def path_offsets(self) -> np.ndarray:
+        """Start index of each path in the concatenated waypoints, plus the total, (k + 1,)."""
+        return np.concatenate([[0], np.cumsum([len(T) for T in self.T_mold_waypoints])])
+
+
+def cone_options(
+    T_mold_wp: np.ndarray,
+    T_flange_tcps: np.ndarray,
+    tilts_rad: np.ndarray,
+    field: DistanceField | None,
+    tool_spheres,
+    clearance_m: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Flange poses (n, k * t, 4, 4) over TCP candidates and cone tilts, and their validity.
+
+    A pose is invalid when a tool sphere comes closer than the clearance to the mold (contact
+    spheres: closer than 0), as layer 1 of Sec. 7.7.1 discards colliding cone orientations.
+    """
+    n, k, t = len(T_mold_wp), len(T_flange_tcps), len(tilts_rad)
+    T_f = flange_poses(T_mold_wp, T_flange_tcps, tilts_rad).reshape(n, k * t, 4, 4)
+    valid = np.ones((n, k * t), dtype=bool)
+    if field is not None:
+        c = np.einsum("nmij,sj->nmsi", T_f[..., :3, :3], tool_spheres.centers_flange)
+        c = c + T_f[..., None, :3, 3]
+        d = np.asarray(field.distance(c.reshape(-1, 3)), dtype=float).reshape(c.shape[:3])
+        need = np.where(tool_spheres.contact, 0.0, clearance_m)
+        valid = ~np.any(d - tool_spheres.radii < need, axis=2)
+    return T_f, valid
+
+
+def drape_task(
+    paths,
+    field: DistanceField,
+    roller: Roller | None = None,
+    speed_mps: float = 0.03,
+    force_n: float = 20.0,
+    cone_rad: float = np.deg2rad(10.0),
+    tcp_step_rad: float = np.deg2rad(10.0),
+    n_tilts: int = 3,
+    clearance_m: float = 0.005,
+) -> Task:
+    """The draping robot's task: every drape path, with a TCP per waypoint (Sec. 7.6).
+
+    Args:
+        paths: drape paths (``DrapePath``: positions (n, 3), rotations (n, 3, 3), stage).
+        field: the mold's distance field (mold frame).
+        roller: the roller (default :func:`placement_roller`).
+        speed_mps: roller speed along the paths (m/s).
+        force_n: drape force (N).
+        cone_rad: 1-axis tolerance of the roller (rad).
+        tcp_step_rad: spacing of the TCP candidates on the contact circle (rad).
+        n_tilts: tilts across the cone per candidate for layer 1 (odd keeps the centre).
+        clearance_m: clearance of the fork spheres to the mold (m).
+
+    Returns:
+        The task.
+    """
+    roller = roller or placement_roller()
+    if not paths:
+        raise LayupError("the drape result has no drape paths to place a robot for")
+    _, T_c = roller.tcp_candidates(tcp_step_rad)
+    spheres = roller.spheres()
+    tilts = np.linspace(-cone_rad, cone_rad, max(1, n_tilts)) if n_tilts > 1 else np.zeros(1)
+    wps, tcps, opts, valid, stages = [], [], [], [], []
+    for p in paths:
+        # Drape path frames are the roller's TCP targets: z into the mold (pressing).
+        T = np.tile(np.eye(4), (len(p.positions), 1, 1))
+        T[:, :3, :3] = p.rotations
+        T[:, :3, 3] = p.positions
+        a = assign_tcps(T, T_c, field=field, tool_spheres=spheres, clearance_m=clearance_m)
+        wps.append(T)
+        tcps.append(a.T_flange_tcp)
+        o, v = cone_options(T, T_c, tilts, field, spheres, clearance_m)
+        opts.append(o)
+        valid.append(v)
+        stages.append(int(p.stage))
+    _check_pressing_direction(wps, field)
+    return Task(
+        name="drape",
+        T_mold_waypoints=tuple(wps),
+        T_flange_tcp=tuple(tcps),
+        cone_rad=float(cone_rad),
+        T_mold_flange_options=np.concatenate(opts),
+        options_valid=np.concatenate(valid),
+        speed_mps=float(speed_mps),
+        force_n=float(force_n),
+        path_stage=tuple(stages),
+        continuous=True,
+        waypoint_stage=np.concatenate(
+            [np.full(len(T), s, dtype=int) for T, s in zip(wps, stages, strict=True)]
+        ),
+    )
+
+
+def _check_pressing_direction(T_wps: list[np.ndarray], field: DistanceField) -> None:
+    """Raise if waypoint z axes point out of the mold: a flipped frame makes every IK fail."""
+    T = np.concatenate(T_wps)
+    p, z = T[:, :3, 3], T[:, :3, 2]
+    d_in = np.asarray(field.distance(p + 0.01 * z))
+    d_out = np.asarray(field.distance(p - 0.01 * z))
+    if np.mean(d_in < d_out) < 0.5:
+        raise LayupError(
+            "drape path frames must have z pointing into the mold (the roller's pressing "
+            "direction); these point out of it"
+        )
+
+
+@dataclass(frozen=True)
+class GraspLocation:
+    """A place a gripper must reach: position, edge direction and outward direction.
+
+    Attributes:
+        position: the location in the mold frame (3,) (m).
+        edge_dir: unit direction of the ply edge at the grasp point (3,).
+        out_dir: unit horizontal direction out of the ply, perpendicular to the edge (3,).
+        stage: the stage during which it is held (0 when unknown).
+    """
+
+    position: np.ndarray
+    edge_dir: np.ndarray
+    out_dir: np.ndarray
+    stage: int = 0
+
+
+def _edge_frame(nodes: np.ndarray, gp) -> tuple[np.ndarray, np.ndarray]:
+    """Edge direction and horizontal outward direction of a grasp point on the draped net."""
+    (ra, ca), (rb, cb) = gp.nodes
+    ex = nodes[rb, cb] - nodes[ra, ca]
+    ex = ex / np.linalg.norm(ex)
+    inner = {
+        "y_min": (ra + 1, ca),
+        "y_max": (ra - 1, ca),
+        "x_min": (ra, ca + 1),
+        "x_max": (ra, ca - 1),
+    }[gp.edge]
+    out = nodes[ra, ca] - nodes[inner]
+    out = np.array([out[0], out[1], 0.0])
+    exh = np.array([ex[0], ex[1], 0.0])
+    if np.linalg.norm(exh) > 1e-9:
+        exh /= np.linalg.norm(exh)
+        out -= (out @ exh) * exh
+    if np.linalg.norm(out) < 1e-9:
+        out = np.cross([0.0, 0.0, 1.0], exh if np.linalg.norm(exh) > 1e-9 else [1.0, 0.0, 0.0])
+    return ex, out / np.linalg.norm(out)
+
+
+def grasp_locations(
+    result,
+    robot: int,
+    grasp_plan: str | Path | dict | None = None,
+    heights_m: tuple[float, ...] = (0.0, 0.05, 0.10, 0.15, 0.20),
+) -> list[GraspLocation]:
+    """The locations grasping robot ``robot`` (0: grasp1, 1: grasp2) must reach.
+
+    With a grasp plan (``grasp.json`` or its parsed dict) they are the plan's locations; without
+    one, every draped grasp point of the robot lifted over the height band the grasp planner
+    searches, so the robot reaches wherever the planner may choose.
+    """
+    nodes = result.drape.nodes
+    gps = result.expert.grasp_points
+    out: list[GraspLocation] = []
+    if grasp_plan is not None:
+        plan = grasp_plan
+        if not isinstance(plan, dict):
+            try:
+                plan = json.loads(Path(grasp_plan).read_text())
+            except (OSError, ValueError) as exc:
+                raise LayupError(f"cannot read grasp plan '{grasp_plan}': {exc}") from None
+        try:
+            stages = plan["robots_plan"][robot]["stages"]
+            for s in stages:
+                gp = gps[int(s["grasp_point"])]
+                ex, ey = _edge_frame(nodes, gp)
+                p = np.asarray(s["location_m"], dtype=float).reshape(3)
+                out.append(GraspLocation(p, ex, ey, int(s.get("stage", 0))))
+        except (KeyError, IndexError, TypeError, ValueError) as exc:
+            raise LayupError(
+                f"grasp plan has no usable robots_plan[{robot}].stages[k].location_m: {exc!r}"
+            ) from None
+    else:
+        for gp in gps:
+            if gp.robot != robot:
+                continue
+            ex, ey = _edge_frame(nodes, gp)
+            for h in heights_m:
+                p = np.asarray(gp.position, dtype=float) + np.array([0.0, 0.0, h])
+                out.append(GraspLocation(p, ex, ey, int(gp.last_stage)))
+    if not out:
+        raise LayupError(f"no grasp locations for {ROBOT_NAMES[robot + 1]}")
+    return out
+
+
+def grasp_task(
+    locations: list[GraspLocation],
+    name: str,
+    field: DistanceField,
+    gripper: Gripper | None = None,
+    approach_down_rad: float = np.deg2rad(45.0),
+    cone_rad: float = np.deg2rad(40.0),
+    n_tilts: int = 5,
+    clearance_m: float = 0.01,
+) -> Task:
+    """A grasping robot's task: every grasp location, each reached on its own (Sec. 7.8.2).
+
+    The approach cone of a location: the gripper's jaw along the ply edge, its approach axis
+    pointing into the ply, tilted down by ``approach_down_rad`` from horizontal, free to turn
+    about the edge by ``cone_rad`` (from level to steep). Layer 1 screens the cone's
+    orientations against the capability map; layer 2 solves IK with the cone as tolerance.
+    """
+    gripper = gripper or Gripper()
+    T_tcp = gripper.T_flange_tcp.copy()
+    T_tcp[:3, :3] = T_tcp[:3, :3] @ _R_GRIPPER_TO_GRASP_TCP
+    tilts = np.linspace(-cone_rad, cone_rad, n_tilts) if n_tilts > 1 else np.zeros(1)
+    T_wp = []
+    for loc in locations:
+        y = loc.edge_dir
+        # Approach into the ply (-out), tilted down; orthogonalised against the edge.
+        z = -np.cos(approach_down_rad) * loc.out_dir - np.sin(approach_down_rad) * np.array(
+            [0.0, 0.0, 1.0]
+        )
+        z = z - (z @ y) * y
+        z /= np.linalg.norm(z)
+        T = np.eye(4)
+        T[:3, :3] = np.column_stack([np.cross(y, z), y, z])
+        T[:3, 3] = loc.position
+        T_wp.append(T)
+    T_wp = np.array(T_wp)
+    opts, valid = cone_options(T_wp, T_tcp[None], tilts, field, gripper.spheres(), clearance_m)
+    return Task(
+        name=name,
+        T_mold_waypoints=(T_wp,),
+        T_flange_tcp=(np.repeat(T_tcp[None], len(T_wp), axis=0),),
+        cone_rad=float(cone_rad),
+        T_mold_flange_options=opts,
+        options_valid=valid,
+        speed_mps=None,
+        force_n=0.0,
+        path_stage=(0,),
+        continuous=False,
+        waypoint_stage=np.array([int(loc.stage) for loc in locations], dtype=int),
+    )
+
+
+__all__ = [
+    "ROBOT_NAMES",
+    "GraspLocation",
+    "Task",
+    "cone_options",
+    "drape_task",
+    "grasp_locations",
+    "grasp_task",
+]
