@@ -104,9 +104,23 @@ def bench(
 
 
 def run(args: argparse.Namespace) -> int:
-    """Handle ``layup bench sim``."""
-    res = bench(args.seconds, worker=not args.no_worker)
-    out = {k: round(v, 4) if isinstance(v, float) else v for k, v in res.items()}
+    """Handle ``layup bench sim``: rendering in the loop (the baseline) and in a worker."""
+    import os
+
+    if not (0 < args.seconds <= 600):
+        from plans.errors import LayupError
+
+        raise LayupError(f"--seconds must be in (0, 600], got {args.seconds}")
+    inloop = bench(args.seconds, worker=False)
+    worker = bench(args.seconds, worker=True)
+    out = {k: round(v, 4) if isinstance(v, float) else v for k, v in inloop.items()}
+    out.pop("render_worker")
+    out["realtime_factor_render_worker"] = round(worker["realtime_factor"], 4)
+    out["render_worker_speedup"] = round(worker["realtime_factor"] / inloop["realtime_factor"], 3)
+    out["target_realtime_factor"] = 20.0
+    # The machine's load says how far these figures are from an idle machine's.
+    out["load_average_1min"] = round(os.getloadavg()[0], 2)
+    out["cpus"] = os.cpu_count()
     if args.json:
         print(json.dumps(out, indent=2))
     else:
@@ -128,10 +142,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "sim",
         help="real-time factor of the emulated cell",
         description="Run the emulated cell (three arms at 1 kHz, impedance rolling, ply, camera "
-        "at 5 Hz) and report how much faster than real time it runs.",
+        "at 5 Hz) twice, rendering in the physics loop and in a worker process, and report how "
+        "much faster than real time it runs.",
     )
     p.add_argument("--seconds", type=float, default=4.0, help="emulated seconds (default 4)")
-    p.add_argument("--no-worker", action="store_true",
-                   help="render in the physics loop instead of a child process")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=run)
