@@ -40,3 +40,12 @@ def test_smoke_scenario_is_deterministic_for_a_seed():
         for k in ("realtime_factor", "wall_time_s"):
             r.pop(k)
     assert runs[0] == runs[1]
+
+
+@pytest.mark.slow
+def test_layup_bench_sim_reports_both_renderings(capsys):
+    assert main(["bench", "sim", "--seconds", "0.4", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["arms"] == 3 and out["physics_hz"] == 1000.0 and out["frames"] >= 2
+    assert out["realtime_factor"] > 0 and out["realtime_factor_render_worker"] > 0
+    assert 0 < out["ply_share"] + out["render_share"] < 1
