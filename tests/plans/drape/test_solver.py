@@ -189,3 +189,22 @@ def test_a_ply_held_only_by_grippers_hangs_down_like_a_curtain():
     drop = 0.4 - res.positions[..., 2].min()
     assert drop == pytest.approx((rows - 1) * 0.025, rel=0.03)
     assert (res.positions[0, :, 2] < res.positions[-1, :, 2]).all()
+
+
+def test_solver_assembly_and_banded_factor_match_the_model_hessian():
+    # The solver assembles the free-free Hessian through its own CSR and band layout; it must be
+    # the model's Hessian restricted to the free DOFs, and its factor must solve with it.
+    model, fixed, targets, _ = held_ply(rows=7, cols=8)
+    solver = DrapeSolver(model)
+    x = solver.initial_guess(fixed, targets)
+    plan = solver._plan(fixed.reshape(-1))
+    _, g, data, _ = solver._evaluate2(plan, x.reshape(-1, 3))
+    h_free = solver._csr(plan, data).toarray()
+    h_model = model.hessian(x).toarray()[np.ix_(plan.free_dofs, plan.free_dofs)]
+    assert np.allclose(h_free, h_model, rtol=1e-12, atol=1e-9 * np.abs(h_model).max())
+    assert np.allclose(g, model.gradient(x).reshape(-1)[plan.free_dofs], atol=1e-12)
+    shift = 1e-3 * np.abs(np.diag(h_model)).max() + abs(np.linalg.eigvalsh(h_model).min())
+    fac = plan.factor(data, shift)
+    assert fac is not None
+    b = np.random.default_rng(0).normal(size=g.size)
+    assert np.allclose((h_model + shift * np.eye(g.size)) @ fac.solve(b), b, atol=1e-8)
