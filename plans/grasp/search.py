@@ -103,10 +103,20 @@ class _Worker:
                 return state
         return None
 
-    def _eval(self, robot, stage: int, holds, warm) -> tuple[StageEval, SolveResult]:
-        state = self.p.solve(robot, stage, holds, warm=warm)
+    def _eval(self, robot, stage: int, holds) -> tuple[StageEval, SolveResult]:
+        """Solve and price, warm-started from the last state of the same grasp.
+
+        Chaining from the very last solution (not from, say, the centre of the search) lets
+        the solver predict the new state from that solution's factorised Hessian, which takes
+        a handful of Newton steps instead of a dozen or more.
+        """
+        gp = holds[0][0] if len(holds) == 1 else None
+        state = self.p.solve(robot, stage, holds, warm=self._warm(robot, stage, gp))
         self.solves += 1
         self.unconverged += not state.converged
+        if state.converged:
+            self.cache[(robot, stage, gp)] = state
+            self.cache[(robot, stage, None)] = state
         return self.p.price(robot, stage, state), state
 
     def probe(self, robot: int, stage: int, gps: list[int], heights: list[float]) -> list[Probe]:
@@ -115,9 +125,7 @@ class _Worker:
             best: Probe | None = None
             for z in heights:
                 yz = self.p.heuristic_start(robot, stage, gp, z)
-                ev, state = self._eval(robot, stage, [(gp, yz)], self._warm(robot, stage, gp))
-                self.cache[(robot, stage, gp)] = state
-                self.cache[(robot, stage, None)] = state
+                ev, _ = self._eval(robot, stage, [(gp, yz)])
                 if best is None or ev.cost < best.cost:
                     best = Probe(gp, yz, ev.cost)
             out.append(best)
@@ -126,37 +134,32 @@ class _Worker:
     def search(self, robot: int, stage: int, gp: int, start: YZ) -> NodeResult:
         """Location assignment: steepest descent over the Y/Z lattice from ``start``.
 
-        The descent runs on a coarse lattice first (4 steps), then halves the step down to
-        the lattice's own; every coarse point is a lattice point, so the result is a local
-        minimum of the lattice, reached with far fewer solves than unit steps.
+        Unit lattice steps: coarser first steps were tried and cost more solves, because a
+        long move is far from the warm start and the solve needs more Newton steps.
         """
         p = self.p
         s0, u0 = self.solves, self.unconverged
         cur = p.snap(start)
         evals: dict[YZ, tuple[StageEval, SolveResult]] = {}
-        evals[cur] = self._eval(robot, stage, [(gp, cur)], self._warm(robot, stage, gp))
+        evals[cur] = self._eval(robot, stage, [(gp, cur)])
         moves = 0
-        for mult in (4, 2, 1):
-            step = mult * p.settings.step_m
-            while moves < p.settings.max_local_steps:
-                warm = evals[cur][1]
-                nbs = []
-                for dy, dz in ((0.0, step), (0.0, -step), (step, 0.0), (-step, 0.0)):
-                    nb = p.snap((cur[0] + dy, cur[1] + dz))
-                    if nb == cur or not p.in_bounds(nb):
-                        continue
-                    if nb not in evals:
-                        evals[nb] = self._eval(robot, stage, [(gp, nb)], warm)
-                    nbs.append(nb)
-                best = min(nbs, key=lambda k: evals[k][0].cost, default=cur)
-                if evals[best][0].cost < evals[cur][0].cost - 1e-12:
-                    cur = best
-                    moves += 1
-                else:
-                    break
+        step = p.settings.step_m
+        while moves < p.settings.max_local_steps:
+            nbs = []
+            for dy, dz in ((0.0, step), (0.0, -step), (step, 0.0), (-step, 0.0)):
+                nb = p.snap((cur[0] + dy, cur[1] + dz))
+                if nb == cur or not p.in_bounds(nb):
+                    continue
+                if nb not in evals:
+                    evals[nb] = self._eval(robot, stage, [(gp, nb)])
+                nbs.append(nb)
+            best = min(nbs, key=lambda k: evals[k][0].cost, default=cur)
+            if evals[best][0].cost < evals[cur][0].cost - 1e-12:
+                cur = best
+                moves += 1
+            else:
+                break
         ev, state = evals[cur]
-        self.cache[(robot, stage, gp)] = state
-        self.cache[(robot, stage, None)] = state
         return NodeResult(
             stage=stage,
             gp=gp,
@@ -187,8 +190,7 @@ class _Worker:
         for holds in candidates:
             key = tuple((gp, p.snap(yz)) for gp, yz in holds)
             if key not in evals:
-                evals[key] = self._eval(None, stage, list(key), self._warm(None, stage, None))
-                self.cache[(None, stage, None)] = evals[key][1]
+                evals[key] = self._eval(None, stage, list(key))
         cur = list(min(evals, key=lambda k: evals[k][0].cost))
         # Refinement is for keeping the shared ply off the mold (Fig. 17): a pair that already
         # does is kept as the robots planned it.
@@ -207,15 +209,14 @@ class _Worker:
                         cand[k] = (gp, nb)
                         key = tuple(cand)
                         if key not in evals:
-                            evals[key] = self._eval(None, stage, cand, evals[tuple(cur)][1])
+                            evals[key] = self._eval(None, stage, cand)
                         if evals[key][0].cost < best[0].cost - 1e-12:
                             best_key, best = key, evals[key]
                 if best_key == tuple(cur):
                     break
                 cur = list(best_key)
                 moves += 1
-        ev, state = evals[tuple(cur)]
-        self.cache[(None, stage, None)] = state
+        ev, _ = evals[tuple(cur)]
         return cur, ev, self.solves - s0
 
     def combined_state(self, stage: int, holds: list[tuple[int, YZ]]) -> np.ndarray:
