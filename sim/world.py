@@ -6,7 +6,6 @@ looked up by the drivers. It imports ``plans`` (mold, ply, robot model), never `
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import logging
 import threading
@@ -546,10 +545,6 @@ class World:
         index, stamp = old[-1]
         depth = self._worker.result((cam.name, index))
         return depth, stamp, index
-
-    def with_options(self, **changes: object) -> WorldOptions:
-        """A copy of the options with ``changes`` (for building a similar world)."""
-        return dataclasses.replace(self.options, **changes)
 
 
 @functools.lru_cache(maxsize=8)
