@@ -121,9 +121,11 @@ class _Worker:
 
     def probe(self, robot: int, stage: int, gps: list[int], heights: list[float]) -> list[Probe]:
         out = []
-        for gp in gps:
+        for k, gp in enumerate(gps):
             best: Probe | None = None
-            for z in heights:
+            # Snake through the heights: the next grasp point starts at the height the last
+            # one ended at, where its nodes already nearly are, so its solve starts close.
+            for z in heights if k % 2 == 0 else heights[::-1]:
                 yz = self.p.heuristic_start(robot, stage, gp, z)
                 ev, _ = self._eval(robot, stage, [(gp, yz)])
                 if best is None or ev.cost < best.cost:
