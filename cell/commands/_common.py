@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
 import tempfile
 from collections.abc import Iterator
@@ -55,7 +54,3 @@ def staged_output(out: str | Path) -> Iterator[Path]:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
-
-def replace_atomic(src: Path, dest: Path) -> None:
-    """Move a finished file into place in one step."""
-    os.replace(src, dest)

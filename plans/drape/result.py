@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from plans import builtin_molds
-from plans.drape.kinematic import KinematicDrape, cell_shear, drape_net
+from plans.drape.kinematic import KinematicDrape, drape_net
 from plans.errors import InfeasibleError
 from plans.expert import ExpertInput, GraspPoint, expert_input
 from plans.job import Job
@@ -255,4 +255,4 @@ def drape_job(job: Job, mold: Mold | None = None) -> tuple[Mold, DrapeResult]:
     )
 
 
-__all__ = ["DrapeResult", "drape_job", "resolve_seed", "cell_shear"]
+__all__ = ["DrapeResult", "drape_job", "resolve_seed"]
