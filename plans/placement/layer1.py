@@ -30,6 +30,9 @@ class FeasibleSet:
         sector: optional ``(direction_rad, half_width_rad)``: only bases whose bearing from
             the mold centre lies within the sector.
         z_range_m: base height range (m); (0, 0) keeps the base on the table top.
+        keepout: bases already placed, ``(x, y)`` each (m); a new base keeps
+            ``keepout_m`` from each.
+        keepout_m: smallest distance between two base centres (m).
     """
 
     footprint: tuple[float, float, float, float]
@@ -37,6 +40,8 @@ class FeasibleSet:
     max_gap_m: float = 0.75
     sector: tuple[float, float] | None = None
     z_range_m: tuple[float, float] = (0.0, 0.0)
+    keepout: tuple[tuple[float, float], ...] = ()
+    keepout_m: float = 0.4
 
     def __post_init__(self) -> None:
         x0, x1, y0, y1 = self.footprint
@@ -65,6 +70,8 @@ class FeasibleSet:
             bearing = np.arctan2(v[:, 1] - c[1], v[:, 0] - c[0])
             d = (bearing - self.sector[0] + np.pi) % (2.0 * np.pi) - np.pi
             ok &= np.abs(d) <= self.sector[1]
+        for x, y in self.keepout:
+            ok &= np.hypot(v[:, 0] - x, v[:, 1] - y) >= self.keepout_m
         return ok
 
     @property

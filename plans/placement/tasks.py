@@ -53,8 +53,8 @@ class Task:
         speed_mps: process speed along the paths (m/s), or None for point targets.
         force_n: force the TCP presses with along its z axis (N).
         path_stage: the drape stage of each path (grasp tasks: 0, one group of points).
-        waypoint_stage: the stage of every waypoint of all paths concatenated, (N,) (grasp:
-            the stage its location is held in; 0 when unknown).
+        waypoint_stages: the first and last stage during which each waypoint of all paths
+            concatenated is used, (N, 2) (a drape waypoint: its path's stage twice).
         continuous: whether each path is one continuous motion (drape strokes) or a set of
             separate point targets (grasp locations).
     """
@@ -69,7 +69,7 @@ class Task:
     force_n: float
     path_stage: tuple[int, ...]
     continuous: bool
-    waypoint_stage: np.ndarray
+    waypoint_stages: np.ndarray
 
     def __post_init__(self) -> None:
         if len(self.T_mold_waypoints) != len(self.T_flange_tcp) or not self.T_mold_waypoints:
@@ -178,8 +178,8 @@ def drape_task(
         force_n=float(force_n),
         path_stage=tuple(stages),
         continuous=True,
-        waypoint_stage=np.concatenate(
-            [np.full(len(T), s, dtype=int) for T, s in zip(wps, stages, strict=True)]
+        waypoint_stages=np.concatenate(
+            [np.full((len(T), 2), s, dtype=int) for T, s in zip(wps, stages, strict=True)]
         ),
     )
 
@@ -205,13 +205,13 @@ class GraspLocation:
         position: the location in the mold frame (3,) (m).
         edge_dir: unit direction of the ply edge at the grasp point (3,).
         out_dir: unit horizontal direction out of the ply, perpendicular to the edge (3,).
-        stage: the stage during which it is held (0 when unknown).
+        stages: first and last stage during which it may be held beside the draping arm.
     """
 
     position: np.ndarray
     edge_dir: np.ndarray
     out_dir: np.ndarray
-    stage: int = 0
+    stages: tuple[int, int] = (1, 1)
 
 
 def _edge_frame(nodes: np.ndarray, gp) -> tuple[np.ndarray, np.ndarray]:
@@ -240,13 +240,16 @@ def grasp_locations(
     result,
     robot: int,
     grasp_plan: str | Path | dict | None = None,
-    heights_m: tuple[float, ...] = (0.0, 0.05, 0.10, 0.15, 0.20),
+    heights_m: tuple[float, ...] = (0.05, 0.12, 0.20),
+    outward_m: tuple[float, ...] = (0.0, 0.08),
 ) -> list[GraspLocation]:
     """The locations grasping robot ``robot`` (0: grasp1, 1: grasp2) must reach.
 
     With a grasp plan (``grasp.json`` or its parsed dict) they are the plan's locations; without
     one, every draped grasp point of the robot lifted over the height band the grasp planner
-    searches, so the robot reaches wherever the planner may choose.
+    searches (up to 200 mm; from 50 mm, as lower down the open jaw itself reaches into the
+    mold) and moved out from the ply edge as the planner may (``outward_m``), so the robot
+    reaches wherever the planner may choose.
     """
     nodes = result.drape.nodes
     gps = result.expert.grasp_points
@@ -264,7 +267,8 @@ def grasp_locations(
                 gp = gps[int(s["grasp_point"])]
                 ex, ey = _edge_frame(nodes, gp)
                 p = np.asarray(s["location_m"], dtype=float).reshape(3)
-                out.append(GraspLocation(p, ex, ey, int(s.get("stage", 0))))
+                st = int(s.get("stage", 1))
+                out.append(GraspLocation(p, ex, ey, (st, st)))
         except (KeyError, IndexError, TypeError, ValueError) as exc:
             raise LayupError(
                 f"grasp plan has no usable robots_plan[{robot}].stages[k].location_m: {exc!r}"
@@ -274,9 +278,13 @@ def grasp_locations(
             if gp.robot != robot:
                 continue
             ex, ey = _edge_frame(nodes, gp)
+            # The gripper lets go as the roller reaches the point in its last stage, so it
+            # holds the point beside the draping arm through the stage before.
+            last = max(1, int(gp.last_stage) - 1)
             for h in heights_m:
-                p = np.asarray(gp.position, dtype=float) + np.array([0.0, 0.0, h])
-                out.append(GraspLocation(p, ex, ey, int(gp.last_stage)))
+                for o in outward_m:
+                    p = np.asarray(gp.position, dtype=float) + np.array([0.0, 0.0, h]) + o * ey
+                    out.append(GraspLocation(p, ex, ey, (1, last)))
     if not out:
         raise LayupError(f"no grasp locations for {ROBOT_NAMES[robot + 1]}")
     return out
@@ -287,8 +295,8 @@ def grasp_task(
     name: str,
     field: DistanceField,
     gripper: Gripper | None = None,
-    approach_down_rad: float = np.deg2rad(45.0),
-    cone_rad: float = np.deg2rad(40.0),
+    approach_down_rad: float = np.deg2rad(15.0),
+    cone_rad: float = np.deg2rad(25.0),
     n_tilts: int = 5,
     clearance_m: float = 0.01,
 ) -> Task:
@@ -296,7 +304,8 @@ def grasp_task(
 
     The approach cone of a location: the gripper's jaw along the ply edge, its approach axis
     pointing into the ply, tilted down by ``approach_down_rad`` from horizontal, free to turn
-    about the edge by ``cone_rad`` (from level to steep). Layer 1 screens the cone's
+    about the edge by ``cone_rad``. Kept low (15 +- 25 deg) the grasping arm stays out beside the
+    mold, below the draping arm, rather than reaching over the part from above. Layer 1 screens the cone's
     orientations against the capability map; layer 2 solves IK with the cone as tolerance.
     """
     gripper = gripper or Gripper()
@@ -329,7 +338,7 @@ def grasp_task(
         force_n=0.0,
         path_stage=(0,),
         continuous=False,
-        waypoint_stage=np.array([int(loc.stage) for loc in locations], dtype=int),
+        waypoint_stages=np.array([loc.stages for loc in locations], dtype=int).reshape(-1, 2),
     )
 
 

@@ -1,0 +1,342 @@
+"""Placement of the whole cell: draping robot, then both grasping robots (Sec. 7.8 and beyond).
+
+Places the draping robot on one side, each grasping robot on the side of its partition, with
+base keep-outs and no arm-arm collision at any stage. It composes layers 1 and 2; it does no
+IK or map queries of its own beyond the collision check between arms.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from plans.errors import InfeasibleError, LayupError
+from plans.placement.anytime import SearchResult, anytime_search, layer1_sampler
+from plans.placement.exact import ExactEvaluator, placement_spheres
+from plans.placement.layer1 import FeasibleSet, Layer1
+from plans.placement.tasks import (
+    Task,
+    drape_task,
+    grasp_locations,
+    grasp_task,
+    placement_roller,
+)
+from plans.placement.types import Evaluation
+from plans.robot.capability import CapabilityMap
+from plans.robot.model import Iiwa14
+from plans.robot.tools import Gripper
+
+# Bearings (rad) from the mold centre of each robot's side: draping robot in front (-y),
+# grasp1 behind on the -x half it holds, grasp2 behind on the +x half. Behind, not level with
+# the mold's centre: the draping arm sweeps the front corners, where a grasping arm standing
+# level with it would reach across its path.
+SIDES = {"drape": -np.pi / 2, "grasp1": np.deg2rad(145.0), "grasp2": np.deg2rad(35.0)}
+SECTOR_HALF_WIDTH = np.deg2rad(30.0)
+
+
+@dataclass(frozen=True)
+class RobotPlacement:
+    """One robot's verified (or best) placement and how the search went.
+
+    Attributes:
+        name: ``drape``, ``grasp1`` or ``grasp2``.
+        task: its task.
+        evaluation: layer 2's evaluation of the chosen placement.
+        search: the anytime search's record.
+        tool: ``roller`` or ``gripper``.
+    """
+
+    name: str
+    task: Task
+    evaluation: Evaluation
+    search: SearchResult
+    tool: str
+
+    def summary(self) -> dict:
+        """JSON-friendly figures (m, degrees)."""
+        s = self.search
+        return self.evaluation.summary() | {
+            "tool": self.tool,
+            "time_to_first_s": None if s.time_to_first_s is None else round(s.time_to_first_s, 4),
+            "samples_tried": s.samples_tried,
+            "layer1_s": round(s.layer1_s, 4),
+            "search_s": round(s.elapsed_s, 4),
+        }
+
+
+@dataclass(frozen=True)
+class CellPlacement:
+    """Placements of all three robots.
+
+    Attributes:
+        robots: ``drape``, ``grasp1``, ``grasp2`` in that order.
+        min_arm_clearance_m: the arm-arm clearance that decided acceptance (m): with a grasp
+            plan the smallest over every stage; without one, per stage the best grasp option's,
+            minimised over stages.
+        min_base_distance_m: smallest distance between two base centres (m).
+        prep_s: time to build the tasks (TCP assignment, cone orientations) (s).
+    """
+
+    robots: tuple[RobotPlacement, ...]
+    min_arm_clearance_m: float
+    min_base_distance_m: float
+    prep_s: float
+
+    def robot(self, name: str) -> RobotPlacement:
+        """The placement of the robot called ``name``."""
+        for r in self.robots:
+            if r.name == name:
+                return r
+        raise LayupError(f"no robot '{name}'; robots: {[r.name for r in self.robots]}")
+
+    def summary(self) -> dict:
+        """The CLI's JSON: per robot figures, time to first and samples tried (draping robot)."""
+        d = self.robot("drape").search
+        return {
+            "robots": {r.name: r.summary() for r in self.robots},
+            "time_to_first_s": None if d.time_to_first_s is None else round(d.time_to_first_s, 4),
+            "samples_tried": d.samples_tried,
+            "samples_tried_all": sum(r.search.samples_tried for r in self.robots),
+            "min_arm_clearance_m": round(self.min_arm_clearance_m, 4),
+            "min_base_distance_m": round(self.min_base_distance_m, 4),
+            "prep_s": round(self.prep_s, 3),
+        }
+
+
+def infeasible_message(name: str, search: SearchResult, task: Task, limit_s: float) -> str:
+    """One line naming the waypoints and constraints that kept every sample from verifying."""
+    if not search.evaluations:
+        return f"{name}: no sample could be evaluated within {limit_s:g} s"
+    counts = Counter(f.constraint for e in search.evaluations for f in e.failures)
+    best = search.best
+    where = "; ".join(str(f) for f in best.failures[:3]) if best else ""
+    cons = ", ".join(f"{c} x{n}" for c, n in counts.most_common())
+    return (
+        f"{name}: no verified placement in {search.samples_tried} samples ({limit_s:g} s); "
+        f"failing constraints: {cons}; best sample solved {best.solved}/{task.n_waypoints} "
+        f"waypoints, failed at {where}"
+    )
+
+
+def check_capacity(task: Task, cmap: CapabilityMap) -> None:
+    """Raise when the process needs more speed or force than the arm has anywhere (Sec. 7.7.1)."""
+    reach = cmap.reachable
+    if not reach.any():
+        raise LayupError("the capability map has no reachable voxel")
+    f_max = float(cmap.force_n[reach].max())
+    v_max = float(cmap.speed_mps[reach].max())
+    if task.force_n > f_max:
+        raise InfeasibleError(
+            f"{task.name}: force constraint fails at every waypoint (all {task.n_waypoints}): "
+            f"the process needs {task.force_n:g} N, the arm applies at most {f_max:.0f} N in "
+            "every direction anywhere in its workspace"
+        )
+    if task.speed_mps is not None and task.speed_mps > v_max:
+        raise InfeasibleError(
+            f"{task.name}: velocity constraint fails at every waypoint (all "
+            f"{task.n_waypoints}): the process needs {task.speed_mps * 1e3:g} mm/s, the arm "
+            f"reaches at most {v_max * 1e3:.0f} mm/s in every direction anywhere"
+        )
+
+
+class ArmCollision:
+    """Sphere-sphere clearance between arms placed in the cell, stage by stage."""
+
+    def __init__(self, clearance_m: float = 0.02) -> None:
+        self.clearance_m = clearance_m
+        self._models: dict[str, object] = {}
+
+    def world_spheres(
+        self, tool, T_world_robot: np.ndarray, Q: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Sphere centres (n, m, 3) in the world and radii (m,) of an arm at every row of Q."""
+        key = type(tool).__name__
+        model = self._models.get(key)
+        if model is None:
+            model = placement_spheres(Iiwa14(payload=tool.payload), tool)
+            self._models[key] = model
+        c = model.centers_batch(Q)
+        c = c @ T_world_robot[:3, :3].T + T_world_robot[:3, 3]
+        return c, model.spheres.radii
+
+    def clearances(
+        self,
+        a: tuple[np.ndarray, np.ndarray, np.ndarray],
+        b: tuple[np.ndarray, np.ndarray, np.ndarray],
+        stage: int,
+    ) -> np.ndarray:
+        """Per configuration of ``a`` used in ``stage``: its smallest clearance (m) to ``b``.
+
+        Each argument is ``(centres (n, m, 3), radii (m,), stages (n, 2))``; the result has
+        one entry per row of ``a`` (inf where the row is not used in the stage or nothing of
+        ``b`` is near).
+        """
+        ca, ra, sa = a
+        cb, rb, sb = b
+        out = np.full(len(ca), math.inf)
+        ia = np.flatnonzero((sa[:, 0] <= stage) & (sa[:, 1] >= stage))
+        ib = np.flatnonzero((sb[:, 0] <= stage) & (sb[:, 1] >= stage))
+        if not len(ia) or not len(ib):
+            return out
+        reach = float(ra.max() + rb.max()) + self.clearance_m + 0.05
+        pb = cb[ib].reshape(-1, 3)
+        rad_b = np.tile(rb, len(ib))
+        tree = cKDTree(pb)
+        for i in ia:
+            best = math.inf
+            for j, nb in enumerate(tree.query_ball_point(ca[i], reach)):
+                if nb:
+                    d = np.linalg.norm(pb[nb] - ca[i, j], axis=1) - rad_b[nb] - ra[j]
+                    best = min(best, float(d.min()))
+            out[i] = best
+        return out
+
+    def usable(
+        self,
+        a: tuple[np.ndarray, np.ndarray, np.ndarray],
+        others: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+        exhaustive: bool,
+    ) -> tuple[bool, np.ndarray, float]:
+        """Whether arm ``a`` can work beside ``others`` at every stage.
+
+        ``exhaustive``: every configuration of ``a`` must keep the clearance (a grasp plan
+        fixes them). Otherwise ``a``'s configurations are alternatives (grasp locations the
+        planner may choose): each stage needs at least one clear of every other arm.
+
+        Returns:
+            ``(ok, clear (n,) bool per configuration, the clearance that decided (m))``.
+        """
+        ca, _, sa = a
+        lo, hi = int(sa.min()), int(sa.max())
+        stages = range(lo, hi + 1)
+        clear = np.ones(len(ca), dtype=bool)
+        worst = math.inf
+        ok = True
+        for st in stages:
+            used = (sa[:, 0] <= st) & (sa[:, 1] >= st)
+            if not used.any():
+                continue
+            c = np.full(len(ca), math.inf)
+            for o in others:
+                c = np.minimum(c, self.clearances(a, o, int(st)))
+            good = c >= self.clearance_m
+            clear &= good | ~used
+            if exhaustive:
+                worst = min(worst, float(c[used].min()))
+                ok &= bool(good[used].all())
+            else:
+                best = float(c[used].max())
+                worst = min(worst, best)
+                ok &= bool(good[used].any())
+        return ok, clear, worst
+
+
+def _configs(ev: Evaluation, task: Task) -> tuple[np.ndarray, np.ndarray]:
+    Q = np.concatenate(ev.q)
+    ok = ~np.isnan(Q).any(axis=1)
+    return Q[ok], task.waypoint_stages[ok]
+
+
+def place_cell(
+    mold,
+    result,
+    cmap: CapabilityMap,
+    time_limit_s: float = 30.0,
+    seed: int = 0,
+    speed_mps: float = 0.03,
+    force_n: float = 20.0,
+    grasp_plan=None,
+    workers: int | None = None,
+    keepout_m: float = 0.45,
+    arm_clearance_m: float = 0.02,
+) -> CellPlacement:
+    """Place the draping robot and both grasping robots around a draped mold.
+
+    Args:
+        mold: the mold (``footprint``, ``distance_field()``).
+        result: its drape result (paths, expert grasp points, draped net).
+        cmap: the capability map of the iiwa flange.
+        time_limit_s: time limit of each robot's anytime search (s).
+        seed: seed of every random choice.
+        speed_mps: roller speed (m/s).
+        force_n: drape force (N).
+        grasp_plan: optional grasp plan (``grasp.json`` path or dict) for the grasp locations.
+        workers: processes per search (default: one per core, at most two).
+        keepout_m: smallest distance between two base centres (m).
+        arm_clearance_m: smallest clearance between spheres of two arms at any stage (m).
+
+    Returns:
+        The cell placement; every robot verified.
+
+    Raises:
+        InfeasibleError: a robot has no verified placement; the message names the failing
+            waypoints and constraints.
+    """
+    t0 = time.perf_counter()
+    field = mold.distance_field()
+    fp = mold.footprint
+    box = (fp.u_min, fp.u_max, fp.v_min, fp.v_max)
+    roller, gripper = placement_roller(), Gripper()
+    tasks = {"drape": drape_task(result.paths, field, roller, speed_mps, force_n)}
+    for r, name in ((0, "grasp1"), (1, "grasp2")):
+        locs = grasp_locations(result, r, grasp_plan)
+        tasks[name] = grasp_task(locs, name, field, gripper)
+    for t in tasks.values():
+        check_capacity(t, cmap)
+    prep_s = time.perf_counter() - t0
+    collide = ArmCollision(arm_clearance_m)
+    placed: list[RobotPlacement] = []
+    clear = math.inf
+    arms: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    for k, name in enumerate(("drape", "grasp1", "grasp2")):
+        task = tasks[name]
+        tool = roller if name == "drape" else gripper
+        feasible = FeasibleSet(
+            box,
+            sector=(SIDES[name], SECTOR_HALF_WIDTH),
+            keepout=tuple((p.evaluation.placement.x_m, p.evaluation.placement.y_m) for p in placed),
+            keepout_m=keepout_m,
+        )
+        evaluator = ExactEvaluator(task, tool, field, seed=seed + k)
+
+        exhaustive = grasp_plan is not None
+
+        def accept(ev: Evaluation, task=task, tool=tool, exhaustive=exhaustive) -> bool:
+            if not arms:
+                return True
+            Q, st = _configs(ev, task)
+            c, r = collide.world_spheres(tool, ev.placement.T_world_robot, Q)
+            return collide.usable((c, r, st), arms, exhaustive)[0]
+
+        search = anytime_search(
+            evaluator,
+            layer1_sampler(Layer1(task, cmap), feasible),
+            time_limit_s,
+            seed=seed + 101 * k,
+            workers=workers,
+            accept=accept,
+        )
+        if not search.accepted:
+            raise InfeasibleError(infeasible_message(name, search, task, time_limit_s))
+        ev = search.best
+        Q, st = _configs(ev, task)
+        c, r = collide.world_spheres(tool, ev.placement.T_world_robot, Q)
+        if arms:
+            _, free, worst = collide.usable((c, r, st), arms, exhaustive)
+            clear = min(clear, worst)
+            # Later arms must keep clear of the configurations this one may actually use.
+            c, st = c[free], st[free]
+        arms.append((c, r, st))
+        placed.append(
+            RobotPlacement(name, task, ev, search, "roller" if name == "drape" else "gripper")
+        )
+    xy = [p.evaluation.placement.xy for p in placed]
+    base = min(
+        float(np.linalg.norm(xy[i] - xy[j])) for i in range(3) for j in range(i + 1, 3)
+    )
+    return CellPlacement(tuple(placed), clear, base, prep_s)
