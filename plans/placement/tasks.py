@@ -304,9 +304,10 @@ def grasp_task(
 
     The approach cone of a location: the gripper's jaw along the ply edge, its approach axis
     pointing into the ply, tilted down by ``approach_down_rad`` from horizontal, free to turn
-    about the edge by ``cone_rad``. Kept low (15 +- 25 deg) the grasping arm stays out beside the
-    mold, below the draping arm, rather than reaching over the part from above. Layer 1 screens the cone's
-    orientations against the capability map; layer 2 solves IK with the cone as tolerance.
+    about the edge by ``cone_rad``. Kept low (15 +- 25 deg), the grasping arm stays out beside
+    the mold, below the draping arm, rather than reaching over the part from above. Layer 1
+    screens the cone's orientations against the capability map; layer 2 solves IK with the cone
+    as tolerance.
     """
     gripper = gripper or Gripper()
     T_tcp = gripper.T_flange_tcp.copy()
