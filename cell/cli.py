@@ -21,6 +21,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "cell.commands.drape",
     "cell.commands.demo",
     "cell.commands.grasp",
+    "cell.commands.place",
     "cell.commands.capability",
     "cell.commands.bench",
     "cell.commands.cell_check",

@@ -238,17 +238,16 @@ def anytime_search(
                 slot += 1
             if not inflight:
                 break
-            finished = [s for s, d in inflight.items() if all(j.ready() for j in d["jobs"])]
-            if not finished:
+            # Results are taken in the order the samples were handed out, so which placement
+            # wins does not depend on which process happened to finish first.
+            s = min(inflight)
+            if not all(j.ready() for j in inflight[s]["jobs"]):
                 time.sleep(0.002)
                 continue
-            for s in sorted(finished):
-                d = inflight.pop(s)
-                ev = merge([j.get() for j in d["jobs"]], n_paths, chunks)
-                scores.append(d["score"])
-                if done(ev):
-                    stop = True
-                    break
+            d = inflight.pop(s)
+            ev = merge([j.get() for j in d["jobs"]], n_paths, chunks)
+            scores.append(d["score"])
+            stop = done(ev)
     finally:
         pool.terminate()
         pool.join()
