@@ -1,0 +1,97 @@
+import json
+
+import numpy as np
+import pytest
+
+from plans.errors import InfeasibleError
+from plans.placement.anytime import anytime_search, layer1_sampler
+from plans.placement.cell import ArmCollision, infeasible_message, place_cell
+from plans.placement.exact import ExactEvaluator
+from plans.placement.layer1 import FeasibleSet, Layer1
+from plans.placement.tasks import drape_task, placement_roller
+
+
+@pytest.fixture(scope="module")
+def cell(mold_d, cmap):
+    job, mold, result = mold_d
+    return place_cell(mold, result, cmap, time_limit_s=30.0, seed=0,
+                      speed_mps=job.process.roller_speed_mps, force_n=job.process.drape_force_n,
+                      keepout_m=0.45, arm_clearance_m=0.02)
+
+
+def test_all_three_robots_are_verified_on_their_sides_without_overlap(cell):
+    names = [r.name for r in cell.robots]
+    assert names == ["drape", "grasp1", "grasp2"]
+    for r in cell.robots:
+        assert r.evaluation.verified and r.evaluation.solved == r.task.n_waypoints
+    xy = {r.name: r.evaluation.placement.xy for r in cell.robots}
+    for a in names:
+        for b in names:
+            if a < b:
+                assert np.linalg.norm(xy[a] - xy[b]) >= 0.45
+    assert cell.min_base_distance_m >= 0.45
+    assert xy["drape"][1] < 0.0  # in front
+    assert xy["grasp1"][0] < 0.0 < xy["grasp2"][0]  # beside the half each one holds
+    assert cell.min_arm_clearance_m >= 0.02
+
+
+def test_the_arm_check_sees_two_arms_in_one_place():
+    from plans.robot.tools import Gripper
+
+    col = ArmCollision(0.02)
+    Q = np.zeros((1, 7))
+    T = np.eye(4)
+    a = (*col.world_spheres(Gripper(), T, Q), np.array([[1, 3]]))
+    T2 = np.eye(4)
+    T2[0, 3] = 0.05
+    b = (*col.world_spheres(Gripper(), T2, Q), np.array([[2, 2]]))
+    assert col.clearances(a, b, 2)[0] < 0.0
+    assert np.isinf(col.clearances(a, b, 3)[0])  # b is not there in stage 3
+    T2[0, 3] = 3.0
+    far = (*col.world_spheres(Gripper(), T2, Q), np.array([[2, 2]]))
+    assert np.isinf(col.clearances(a, far, 2)[0]) or col.clearances(a, far, 2)[0] > 2.0
+    assert not col.usable(a, [b], exhaustive=True)[0]
+    assert col.usable(a, [far], exhaustive=True)[0]
+
+
+def test_a_force_the_robot_cannot_apply_is_infeasible_naming_constraint_and_waypoints(
+    mold_d, cmap
+):
+    job, mold, result = mold_d
+    with pytest.raises(InfeasibleError, match=r"force constraint fails at every waypoint"):
+        place_cell(mold, result, cmap, time_limit_s=5.0, force_n=2000.0)
+
+
+def test_a_mold_beyond_reach_is_reported_with_its_waypoints_and_constraints(
+    mold_d, field_d, cmap
+):
+    job, mold, result = mold_d
+    import dataclasses
+
+    far_paths = [dataclasses.replace(p, positions=p.positions + [4.0, 0.0, 0.0])
+                 for p in result.paths[:3]]
+    task = drape_task(result.paths[:3] + tuple(far_paths), field_d, placement_roller())
+    ev = ExactEvaluator(task, placement_roller(), field_d)
+    sampler = layer1_sampler(Layer1(task, cmap), FeasibleSet((-0.15, 0.15, -0.15, 0.15)))
+    res = anytime_search(ev, sampler, time_limit_s=3.0, seed=0, workers=1)
+    assert not res.accepted and res.samples_tried >= 1
+    msg = infeasible_message("drape", res, task, 3.0)
+    assert "no verified placement" in msg and "position" in msg
+    assert "waypoint" in msg and "path 3" in msg
+
+
+def test_cell_files_are_written(cell, mold_d, tmp_path):
+    from plans.placement.output import plot_layout, save_joint_paths, save_placements
+
+    _, mold, result = mold_d
+    save_placements(cell, tmp_path / "p.json")
+    save_joint_paths(cell, tmp_path / "q.npz")
+    plot_layout(mold, result, cell, tmp_path / "l.png")
+    data = json.loads((tmp_path / "p.json").read_text())
+    T = np.array(data["T_world_robot"]["drape"])
+    assert np.allclose(T, cell.robot("drape").evaluation.placement.T_world_robot)
+    assert set(data["robots"]) == {"drape", "grasp1", "grasp2"}
+    with np.load(tmp_path / "q.npz") as z:
+        Q = z["drape_path_0"]
+        assert Q.shape == (len(cell.robot("drape").task.T_mold_waypoints[0]), 7)
+    assert (tmp_path / "l.png").stat().st_size > 10_000

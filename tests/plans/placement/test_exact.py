@@ -1,0 +1,66 @@
+import numpy as np
+
+from plans.placement.anytime import (
+    anytime_search,
+    layer1_sampler,
+    random_sampler,
+    split_paths,
+)
+from plans.placement.exact import ExactEvaluator
+from plans.placement.layer1 import FeasibleSet, Layer1
+from plans.placement.tasks import placement_roller
+from plans.robot.ik import ConstraintSequence, path_twists
+
+
+def _recheck(ev, evaluation):
+    """Every waypoint's configuration meets every constraint, checked afresh by the IK."""
+    pl = evaluation.placement
+    n = 0
+    for k, Q in enumerate(evaluation.q):
+        targets = ev.targets(pl, k)
+        ik = ev._ik(pl, k)
+        twists, dts = path_twists(targets, ev.task.speed_mps)
+        assert not np.isnan(Q).any()
+        for i, (t, q) in enumerate(zip(targets, Q, strict=True)):
+            q_prev = Q[i - 1] if i else None
+            dt = dts[i] if i else None
+            assert ik.check(q, t, q_prev=q_prev, twist=twists[i], transition_time_s=dt) == ()
+            assert ev.robot.limits.contains(q)
+            n += 1
+    return n
+
+
+def test_anytime_search_on_both_cores_finds_a_placement_the_ik_confirms(
+    cmap, small_task, field_d, box_d
+):
+    ev = ExactEvaluator(small_task, placement_roller(), field_d)
+    sampler = layer1_sampler(Layer1(small_task, cmap), FeasibleSet(box_d))
+    res = anytime_search(ev, sampler, time_limit_s=20.0, seed=1, workers=2)
+    assert res.accepted and res.best.verified
+    assert res.time_to_first_s is not None and res.time_to_first_s <= res.elapsed_s
+    assert _recheck(ev, res.best) == small_task.n_waypoints == res.best.solved
+    # The same seed gives the same placement, whatever the process timing.
+    again = anytime_search(ev, sampler, time_limit_s=20.0, seed=1, workers=2)
+    assert again.best.placement == res.best.placement
+
+
+def test_chunks_cover_every_path_once(small_task, field_d):
+    ev = ExactEvaluator(small_task, placement_roller(), field_d)
+    chunks = split_paths(ev, 2)
+    assert sorted(k for c in chunks for k in c) == list(range(len(small_task.T_mold_waypoints)))
+    assert len(chunks) == 2
+
+
+def test_a_sample_stops_after_two_failed_waypoints(small_task, field_d):
+    from plans.placement.types import Placement
+
+    ev = ExactEvaluator(small_task, placement_roller(), field_d, max_failures=2)
+    far = ev.evaluate(Placement(3.0, 3.0, 0.0))
+    assert len(far.failures) == 2 and far.solved == 0 and not far.verified
+    # Baseline 1 applies every constraint at once, on random samples.
+    b1 = ExactEvaluator(small_task, placement_roller(), field_d,
+                        sequence=ConstraintSequence.ALL_AT_ONCE)
+    res = anytime_search(b1, random_sampler(FeasibleSet((-0.15, 0.15, -0.15, 0.15))),
+                         time_limit_s=10.0, seed=0, workers=1, stop_at_first=False,
+                         max_samples=3)
+    assert res.samples_tried == 3 and all(s is None for s in res.scores)
