@@ -12,6 +12,7 @@ import importlib
 BENCH_MODULES: tuple[str, ...] = (
     "cell.bench.ik",
     "cell.bench.capability",
+    "cell.bench.placement",
     "cell.bench.drape",
     "cell.bench.grasp",
     "cell.bench.sim",
