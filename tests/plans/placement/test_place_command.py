@@ -1,0 +1,50 @@
+import json
+
+import pytest
+
+from cell.cli import main
+from plans.robot.capability import default_cache_path
+
+
+@pytest.fixture()
+def cached_small_map(cmap, tmp_path, monkeypatch):
+    """The placement command loads the map from the cache; point the cache at a small one."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    path = default_cache_path()
+    path.parent.mkdir(parents=True)
+    cmap.save(path)
+    return path
+
+
+def test_place_writes_three_verified_placements_and_a_picture(cached_small_map, tmp_path,
+                                                              capsys):
+    out = tmp_path / "out"
+    code = main(["place", "--mold", "D", "--json", "--out", str(out), "--seed", "3"])
+    assert code == 0
+    s = json.loads(capsys.readouterr().out)
+    for name in ("drape", "grasp1", "grasp2"):
+        r = s["robots"][name]
+        for key in ("x_m", "y_m", "yaw_deg", "z_m", "waypoints", "verified",
+                    "min_manipulability", "max_joint_speed_ratio", "max_torque_ratio"):
+            assert key in r
+        assert r["verified"] is True and r["waypoints"] > 0
+        assert 0.0 < r["max_torque_ratio"] < 1.0
+    assert s["robots"]["drape"]["max_joint_speed_ratio"] < 1.0
+    assert s["time_to_first_s"] > 0.0 and s["samples_tried"] >= 1
+    assert {p.name for p in out.iterdir()} == {"placements.json", "joint_paths.npz", "layout.png"}
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["place", "--mold", "D", "--time-limit", "-1"],
+        ["place", "--mold", "D", "--grasp-plan", "/nonexistent/grasp.json"],
+        ["place"],
+    ],
+)
+def test_bad_input_exits_2_with_one_line_and_writes_nothing(argv, tmp_path, capsys):
+    out = tmp_path / "never"
+    assert main([*argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("layup place: error:")
+    assert not out.exists()
