@@ -36,6 +36,10 @@ _SEED_TABLE = 6000
 _SALT_TABLE = 0x7AB1E
 
 
+def _solved(res) -> int:
+    return sum(r.success for r in res.results)
+
+
 def placement_spheres(robot: Iiwa14, tool) -> SphereModel:
     """Arm and tool spheres without the base link's.
 
@@ -97,23 +101,30 @@ class ExactEvaluator:
         self._table_y = T[:, :3, 1]
 
     def start_guess(
-        self, T_base_flange: np.ndarray, solved: list[tuple[np.ndarray, np.ndarray]] | None = None
+        self,
+        T_base_flange: np.ndarray,
+        solved: list[tuple[np.ndarray, np.ndarray]] | None = None,
+        other_than: np.ndarray | None = None,
     ) -> np.ndarray:
         """A start configuration for a cold waypoint (7,).
 
         The nearest flange pose among the configurations already solved for this placement
         (a neighbouring stroke: same branch, few iterations) or, failing a close one, from a
-        fixed random table.
+        fixed random table. ``other_than`` asks for a table entry on another branch (some
+        joint more than 1 rad away from it), for a retry.
         """
-        if solved:
+        if solved and other_than is None:
             P = np.array([T[:3, 3] for T, _ in solved[-64:]])
             d = np.linalg.norm(P - T_base_flange[:3, 3], axis=1)
             k = int(np.argmin(d))
-            if d[k] < 0.01:
+            if d[k] < 0.05:
                 return solved[-64:][k][1].copy()
         d = np.linalg.norm(self._table_p - T_base_flange[:3, 3], axis=1)
         d = d + 0.1 * (1.0 - self._table_z @ T_base_flange[:3, 2])
         d = d + 0.05 * (1.0 - self._table_y @ T_base_flange[:3, 1])
+        if other_than is not None:
+            far = np.abs(self._table_q - other_than).max(axis=1) > 1.0
+            d = np.where(far, d, np.inf)
         return self._table_q[int(np.argmin(d))].copy()
 
     def _ik(self, placement: Placement, k: int) -> ConstrainedIk:
@@ -127,11 +138,18 @@ class ExactEvaluator:
             seed=np.random.default_rng([self.seed, k]),
         )
 
-    def targets(self, placement: Placement, path: int) -> list[IkTarget]:
-        """The IK targets of one path in the base frame of ``placement``."""
+    def targets(self, placement: Placement, path: int, alternative: bool = False) -> list[IkTarget]:
+        """The IK targets of one path in the base frame of ``placement``.
+
+        ``alternative`` takes the task's alternative frames and TCPs of the path.
+        """
         T_rw = placement.T_robot_world
-        T_wp = self.task.T_mold_waypoints[path]
-        tcps = self.task.T_flange_tcp[path]
+        if alternative:
+            T_wp = self.task.alternatives[0][path]
+            tcps = self.task.alternatives[1][path]
+        else:
+            T_wp = self.task.T_mold_waypoints[path]
+            tcps = self.task.T_flange_tcp[path]
         return [
             IkTarget(T_rw @ T, tcp, self.task.cone_rad)
             for T, tcp in zip(T_wp, tcps, strict=True)
@@ -168,11 +186,13 @@ class ExactEvaluator:
         lim = self.robot.limits
         stopped = False
         solved_poses: list[tuple[np.ndarray, np.ndarray]] = []
+        variants: list[int] = []
         for k in idx:
             targets = self.targets(placement, k)
             total += len(targets)
             Q = np.full((len(targets), N_JOINTS), np.nan)
             q_paths.append(Q)
+            variants.append(0)
             if stopped:
                 continue
             if abort is not None and abort():
@@ -189,6 +209,22 @@ class ExactEvaluator:
                 t = targets[0]
                 q0 = self.start_guess(t.T_base_target @ invert(t.T_flange_tcp), solved_poses)
                 res = solve_path(ik, targets, q0, task.speed_mps, max_failures=budget)
+                # A failed stroke is retried before it counts, with the roller turned half a
+                # turn about the pressing direction (another branch of the arm). Retrying the
+                # same frames from another start was measured to rescue nothing.
+                retries = []
+                if task.alternatives is not None:
+                    retries.append((1, self.targets(placement, k, alternative=True), None))
+                for variant, tg, avoid in retries:
+                    if res.success:
+                        break
+                    t = tg[0]
+                    T_f = t.T_base_target @ invert(t.T_flange_tcp)
+                    q1 = self.start_guess(T_f, other_than=avoid)
+                    res2 = solve_path(self._ik(placement, k), tg, q1, task.speed_mps, budget)
+                    if res2.success or _solved(res2) > _solved(res):
+                        res, targets = res2, tg
+                        variants[-1] = variant
                 results = res.results
                 twists, dts = path_twists(targets, task.speed_mps)
             else:
@@ -245,4 +281,5 @@ class ExactEvaluator:
             max_joint_speed_ratio=speed_ratio,
             max_torque_ratio=torque_ratio,
             time_s=time.perf_counter() - t0,
+            variants=tuple(variants),
         )

@@ -158,6 +158,14 @@ class Layer1:
         self._has_option = self._valid.any(axis=1)
         self._speed = task.speed_mps or 0.0
         self._force = task.force_n
+        self._fine: Layer1 | None = None
+
+    @property
+    def fine(self) -> Layer1:
+        """The same scorer over every waypoint and more cone orientations (for final ranks)."""
+        if self._fine is None:
+            self._fine = Layer1(self.task, self.cmap, max_waypoints=10**9, max_options=12)
+        return self._fine
 
     def score_vectors(self, V: np.ndarray) -> list[Score]:
         """Scores of placement vectors (n, 4), one batched map query."""
@@ -240,7 +248,7 @@ class Layer1:
         n_keep: int = 4,
         avoid: list[np.ndarray] | None = None,
     ) -> list[tuple[Placement, Score]]:
-        """Draw samples, keep the best few, refine each by local search (best first).
+        """Draw samples, refine the best by local search, return the best few (best first).
 
         Args:
             feasible: the feasible set.
@@ -252,18 +260,23 @@ class Layer1:
         V = feasible.sample(rng, n_samples)
         scores = self.score_vectors(V)
         order = sorted(range(len(V)), key=lambda i: scores[i].key())
-        out: list[tuple[Placement, Score]] = []
+        found: list[np.ndarray] = []
         taken = list(avoid or [])
+        # Twice as many as asked go through the local search on the quick score; the full
+        # score over every waypoint then ranks them and keeps the best.
         for i in order:
-            if len(out) >= n_keep:
+            if len(found) >= 2 * n_keep:
                 break
-            v, s = self.local_search(V[i].copy(), feasible, scores[i])
+            v, _ = self.local_search(V[i].copy(), feasible, scores[i])
             if any(_near(v, u) for u in taken):
                 continue
             taken.append(v)
-            out.append((Placement.from_vector(v), s))
-        out.sort(key=lambda ps: ps[1].key())
-        return out
+            found.append(v)
+        if not found:
+            return []
+        fine = self.fine.score_vectors(np.array(found))
+        ranked = sorted(zip(found, fine, strict=True), key=lambda vs: vs[1].key())[:n_keep]
+        return [(Placement.from_vector(v), s) for v, s in ranked]
 
 
 def _near(a: np.ndarray, b: np.ndarray) -> bool:

@@ -38,13 +38,19 @@ def save_placements(cell: CellPlacement, path: str | Path) -> None:
 
 
 def save_joint_paths(cell: CellPlacement, path: str | Path) -> None:
-    """Write the verified joint paths: ``<robot>_path_<k>`` arrays (n_k, 7) in rad."""
+    """Write the verified joint paths: ``<robot>_path_<k>`` arrays (n_k, 7) in rad.
+
+    Also each robot's ``T_world_robot``, the stages of its waypoints and, per path, which of
+    the task's frame variants was solved.
+    """
     arrays = {}
     for r in cell.robots:
         for k, Q in enumerate(r.evaluation.q):
             arrays[f"{r.name}_path_{k}"] = np.asarray(Q)
         arrays[f"{r.name}_T_world_robot"] = r.evaluation.placement.T_world_robot
         arrays[f"{r.name}_waypoint_stages"] = r.task.waypoint_stages
+        # 1 where a stroke was solved with the roller turned half a turn (task alternatives).
+        arrays[f"{r.name}_variants"] = np.array(r.evaluation.variants, dtype=np.int8)
     with open(path, "wb") as f:
         np.savez_compressed(f, **arrays)
 

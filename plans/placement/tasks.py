@@ -24,6 +24,7 @@ from plans.robot.tools import Gripper, Roller
 _R_GRIPPER_TO_GRASP_TCP = rot_z(-np.pi / 2)
 
 ROBOT_NAMES = ("drape", "grasp1", "grasp2")
+_R_HALF_TURN_Z = rot_z(np.pi)
 
 
 def placement_roller() -> Roller:
@@ -55,6 +56,9 @@ class Task:
         path_stage: the drape stage of each path (grasp tasks: 0, one group of points).
         waypoint_stages: the first and last stage during which each waypoint of all paths
             concatenated is used, (N, 2) (a drape waypoint: its path's stage twice).
+        alternatives: optionally, other waypoint frames and TCPs per path that do the same
+            job (the roller turned half a turn about the pressing direction); layer 2 tries
+            them for a path that fails.
         continuous: whether each path is one continuous motion (drape strokes) or a set of
             separate point targets (grasp locations).
     """
@@ -70,6 +74,7 @@ class Task:
     path_stage: tuple[int, ...]
     continuous: bool
     waypoint_stages: np.ndarray
+    alternatives: tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]] | None = None
 
     def __post_init__(self) -> None:
         if len(self.T_mold_waypoints) != len(self.T_flange_tcp) or not self.T_mold_waypoints:
@@ -153,18 +158,27 @@ def drape_task(
     _, T_c = roller.tcp_candidates(tcp_step_rad)
     spheres = roller.spheres()
     tilts = np.linspace(-cone_rad, cone_rad, max(1, n_tilts)) if n_tilts > 1 else np.zeros(1)
-    wps, tcps, opts, valid, stages = [], [], [], [], []
+    wps, tcps, opts, valid, stages, wps_alt, tcps_alt = [], [], [], [], [], [], []
     for p in paths:
         # Drape path frames are the roller's TCP targets: z into the mold (pressing).
         T = np.tile(np.eye(4), (len(p.positions), 1, 1))
         T[:, :3, :3] = p.rotations
         T[:, :3, 3] = p.positions
-        a = assign_tcps(T, T_c, field=field, tool_spheres=spheres, clearance_m=clearance_m)
-        wps.append(T)
-        tcps.append(a.T_flange_tcp)
-        o, v = cone_options(T, T_c, tilts, field, spheres, clearance_m)
-        opts.append(o)
-        valid.append(v)
+        # The roller is symmetric about its mid-plane, so a stroke can also be rolled with the
+        # fork turned half a turn about the pressing direction (axle y reversed): another
+        # arm configuration for the same stroke.
+        T_alt = T.copy()
+        T_alt[:, :3, :3] = T[:, :3, :3] @ _R_HALF_TURN_Z
+        o, v = [], []
+        for Tw, wl, tl in ((T, wps, tcps), (T_alt, wps_alt, tcps_alt)):
+            a = assign_tcps(Tw, T_c, field=field, tool_spheres=spheres, clearance_m=clearance_m)
+            wl.append(Tw)
+            tl.append(a.T_flange_tcp)
+            oo, vv = cone_options(Tw, T_c, tilts, field, spheres, clearance_m)
+            o.append(oo)
+            v.append(vv)
+        opts.append(np.concatenate(o, axis=1))
+        valid.append(np.concatenate(v, axis=1))
         stages.append(int(p.stage))
     _check_pressing_direction(wps, field)
     return Task(
@@ -178,6 +192,7 @@ def drape_task(
         force_n=float(force_n),
         path_stage=tuple(stages),
         continuous=True,
+        alternatives=(tuple(wps_alt), tuple(tcps_alt)),
         waypoint_stages=np.concatenate(
             [np.full((len(T), 2), s, dtype=int) for T, s in zip(wps, stages, strict=True)]
         ),

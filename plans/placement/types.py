@@ -120,6 +120,7 @@ class Evaluation:
             velocity J^+ v of the process speed, and the transition from the previous one).
         max_torque_ratio: largest |tau| / tau_max over solved waypoints (gravity and force).
         time_s: wall time of the evaluation (s).
+        variants: per path, 0 if solved with the task's frames, 1 with its alternatives.
     """
 
     placement: Placement
@@ -132,6 +133,7 @@ class Evaluation:
     max_joint_speed_ratio: float
     max_torque_ratio: float
     time_s: float
+    variants: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if self.verified and (self.failures or self.solved != self.waypoints):

@@ -17,7 +17,7 @@ def _recheck(ev, evaluation):
     pl = evaluation.placement
     n = 0
     for k, Q in enumerate(evaluation.q):
-        targets = ev.targets(pl, k)
+        targets = ev.targets(pl, k, alternative=bool(evaluation.variants[k]))
         ik = ev._ik(pl, k)
         twists, dts = path_twists(targets, ev.task.speed_mps)
         assert not np.isnan(Q).any()
