@@ -81,8 +81,17 @@ class Material:
         _check_range("material.fit_link_length_mm", self.fit_link_length_m * 1e3, 1.0, 500.0, "mm")
         _check_range("material.shear_energy_scale_j", self.shear_energy_scale_j, 0.0, 1e3, "J")
         _check_range("material.bend_energy_scale_j", self.bend_energy_scale_j, 0.0, 1e3, "J")
-        _check_range("material.bend_smoothing_rad", self.bend_smoothing_rad, 1e-3, 0.5, "rad")
-        _check_range("material.bend_linear_above_rad", self.bend_linear_above_rad, 0.5, 3.0, "rad")
+        # Angles are checked in degrees, the unit the job file writes them in.
+        _check_range(
+            "material.bend_smoothing_deg", math.degrees(self.bend_smoothing_rad), 0.05, 28.0, "deg"
+        )
+        _check_range(
+            "material.bend_linear_above_deg",
+            math.degrees(self.bend_linear_above_rad),
+            28.0,
+            172.0,
+            "deg",
+        )
         _check_range("material.bending_length_mm", self.bending_length_m * 1e3, 1.0, 1e3, "mm")
 
 

@@ -194,3 +194,14 @@ def test_the_documented_full_job_drapes_on_a_builtin():
     assert res.expert.automatic == ("stages",)  # a count: the bands are still generated
     assert {p.stage for p in res.paths} == set(range(1, 7))
     assert {g.edge for g in res.expert.grasp_points_of(1)} <= {"x_max", "y_min", "y_max"}
+
+
+def test_material_angles_are_written_in_degrees():
+    text = (
+        "mold: {builtin: D}\nply: {width_mm: 240, length_mm: 240, link_mm: 15}\n"
+        "material: {bend_smoothing_deg: 3.0}\n"
+    )
+    job = parse_job(text, "job.yaml")
+    assert job.material.bend_smoothing_rad == pytest.approx(math.radians(3.0))
+    with pytest.raises(JobError, match=r"bend_smoothing_deg = 60 deg is out of range"):
+        parse_job(text.replace("3.0", "60"), "job.yaml")
