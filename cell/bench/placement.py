@@ -106,7 +106,9 @@ def measure_mold(
     out: dict = {"mold": name, "waypoints": task.n_waypoints, "paths": len(result.paths)}
     out["prep_s"] = prep_s
 
-    # Ours, layer 1: promising samples, generation and local search timed apart.
+    # Ours, layer 1: promising samples as Layer1.promising(n_keep=1) makes them, with the
+    # random generation and the maximisation of reachability (local search, full-score
+    # ranking) timed apart.
     gen_s = ls_s = 0.0
     promising: list = []
     avoid: list = []
@@ -114,13 +116,15 @@ def measure_mold(
         t = time.perf_counter()
         V = feasible.sample(rng, 96)
         scores = layer1.score_vectors(V)
-        k = min(range(len(V)), key=lambda i: scores[i].key())
+        order = sorted(range(len(V)), key=lambda i: scores[i].key())[:2]
         gen_s += time.perf_counter() - t
         t = time.perf_counter()
-        v, s = layer1.local_search(V[k].copy(), feasible, scores[k])
+        found = [layer1.local_search(V[k].copy(), feasible, scores[k])[0] for k in order]
+        fine = layer1.fine.score_vectors(np.array(found))
+        k = min(range(len(found)), key=lambda i: fine[i].key())
         ls_s += time.perf_counter() - t
-        avoid.append(v)
-        promising.append((Placement.from_vector(v), s))
+        avoid.append(found[k])
+        promising.append((Placement.from_vector(found[k]), fine[k]))
     gen_s /= samples
     ls_s /= samples
 
