@@ -371,7 +371,7 @@ def plan_robot(
     robot: int,
     evaluator: Evaluator,
     time_limit_s: float = 60.0,
-    patience: int = 2,
+    patience: int = 3,
 ) -> RobotSearch:
     """Our approach for one robot: PrioritizeNodes, GenInitialPath, then Algorithm 1.
 
@@ -393,7 +393,9 @@ def plan_robot(
     def search_calls(picks: dict[int, Probe]):
         return [(s, "search", (robot, s, pr.gp, pr.yz)) for s, pr in picks.items()]
 
-    first = {s: queue[s].pop(0) for s in stages}  # GenInitialPath
+    first = _initial_picks(problem, probes)  # GenInitialPath
+    for st, pr in first.items():
+        queue[st].remove(pr)
     results = evaluator.map(search_calls(first))
     evaluated = {s: {r.gp: r} for s, r in zip(stages, results, strict=True)}
     path = best_path(problem, evaluated)
@@ -451,6 +453,35 @@ def plan_robot(
         probes=probes,
         evaluated=evaluated,
     )
+
+
+def _initial_picks(problem: GraspProblem, probes: dict[int, list[Probe]]) -> dict[int, Probe]:
+    """GenInitialPath: the shortest path through the probed nodes.
+
+    The probes' costs and locations stand in for the searched ones, so the first path
+    already weighs the regrasp distances between stages, which the per-stage ranking alone
+    ignores (it would jump between grasp points from stage to stage).
+    """
+    stages = sorted(probes)
+    best: list[tuple[float, tuple[Probe, ...]]] = []
+    for s in stages:
+        layer = []
+        for pr in probes[s]:
+            loc = problem.location(pr.gp, pr.yz)
+            if best:
+                c, seq = min(
+                    (
+                        (c + problem.transition_cost(problem.location(q[-1].gp, q[-1].yz), loc), q)
+                        for c, q in best
+                    ),
+                    key=lambda t: t[0],
+                )
+            else:
+                c, seq = 0.0, ()
+            layer.append((c + pr.cost, seq + (pr,)))
+        best = layer
+    _, seq = min(best, key=lambda t: t[0])
+    return dict(zip(stages, seq, strict=True))
 
 
 def _update_order(problem, queue, heuristic, evaluated, path: Path, s: int) -> None:
