@@ -314,6 +314,7 @@ def grasp_task(
     cone_rad: float = np.deg2rad(25.0),
     n_tilts: int = 5,
     clearance_m: float = 0.01,
+    neighbourhood_m: float = 0.05,
 ) -> Task:
     """A grasping robot's task: every grasp location, each reached on its own (Sec. 7.8.2).
 
@@ -321,8 +322,10 @@ def grasp_task(
     pointing into the ply, tilted down by ``approach_down_rad`` from horizontal, free to turn
     about the edge by ``cone_rad``. Kept low (15 +- 25 deg), the grasping arm stays out beside
     the mold, below the draping arm, rather than reaching over the part from above. Layer 1
-    screens the cone's orientations against the capability map; layer 2 solves IK with the cone
-    as tolerance.
+    screens the cone's orientations against the capability map over the neighbourhood N of each
+    location (the location and the 26 points ``neighbourhood_m`` around it, one map voxel, where
+    impedance control may move the gripper); layer 2 solves IK at the locations themselves, with
+    the cone as tolerance.
     """
     gripper = gripper or Gripper()
     T_tcp = gripper.T_flange_tcp.copy()
@@ -343,6 +346,19 @@ def grasp_task(
         T_wp.append(T)
     T_wp = np.array(T_wp)
     opts, valid = cone_options(T_wp, T_tcp[None], tilts, field, gripper.spheres(), clearance_m)
+    if neighbourhood_m > 0.0:
+        g = neighbourhood_m * np.array([-1.0, 0.0, 1.0])
+        shifts = np.array(np.meshgrid(g, g, g, indexing="ij")).reshape(3, -1).T  # (27, 3)
+        # Centre first, so that the options layer 1 samples include the location itself.
+        shifts = shifts[np.argsort(np.linalg.norm(shifts, axis=1), kind="stable")]
+        T_n = np.repeat(T_wp[:, None], len(shifts), axis=1).copy()
+        T_n[:, :, :3, 3] += shifts[None]
+        o, v = cone_options(
+            T_n.reshape(-1, 4, 4), T_tcp[None], tilts, field, gripper.spheres(), clearance_m
+        )
+        m = len(shifts) * len(tilts)
+        opts = o.reshape(len(T_wp), len(shifts), len(tilts), 4, 4).reshape(len(T_wp), m, 4, 4)
+        valid = v.reshape(len(T_wp), m)
     return Task(
         name=name,
         T_mold_waypoints=(T_wp,),
