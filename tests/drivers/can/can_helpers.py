@@ -9,7 +9,7 @@ import can
 
 #: Supervision period used in these tests, s: short to keep the suite fast, long enough that
 #: a loaded CI machine's thread jitter does not look like a lost device.
-HB_S = 0.2
+HB_S = 0.4
 
 
 class BusMonitor:

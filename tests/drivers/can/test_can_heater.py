@@ -189,8 +189,13 @@ def test_every_write_is_acknowledged_on_the_bus(heater, monitor):
     def frames(base):
         return [m for m in list(monitor.frames) if m.arbitration_id == base + NODE]
 
-    # The recorder runs in its own thread: let it catch up with the last answer.
-    wait_for(lambda: len(frames(p.RESPONSE_BASE)) >= len(frames(p.REQUEST_BASE)), 0.5)
+    # The recorder runs in its own thread: let it catch up with both writes and their answers
+    # (on a loaded machine it can lag the driver by more than a heartbeat period).
+    wait_for(
+        lambda: len(frames(p.REQUEST_BASE)) >= 2
+        and len(frames(p.RESPONSE_BASE)) >= len(frames(p.REQUEST_BASE)),
+        5.0,
+    )
     reqs, resps = frames(p.REQUEST_BASE), frames(p.RESPONSE_BASE)
     acked = {(r.data[0], r.data[1]) for r in resps if r.data[2] == p.Status.ACK}
     assert reqs and all((r.data[0], r.data[1]) in acked for r in reqs)
