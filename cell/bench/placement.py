@@ -223,6 +223,8 @@ def run(args: argparse.Namespace) -> int:
             measure_mold(m, args.samples, args.runs, args.b2_samples, args.b2_budget, args.seed,
                          cmap)
         )
+        # One line per mold as it completes: a long run interrupted still leaves its figures.
+        print(f"mold {m} done: {json.dumps(results[-1])}", file=sys.stderr)
     out = {
         "samples": args.samples,
         "molds": results,
