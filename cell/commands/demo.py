@@ -1,7 +1,7 @@
 """``layup demo``: the main job end to end on a built-in mold, with a report to look at.
 
-Today the pipeline is the drape (mold, kinematic drape, automatic expert input, drape paths)
-and the grasp plan; each later planning stage adds its step and pictures here.
+Today the pipeline is the drape (mold, kinematic drape, automatic expert input, drape paths),
+the grasp plan and the placement of the three robots; each later stage adds its step here.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 from cell.commands._common import staged_output
-from plans.errors import LayupError
+from plans.errors import InfeasibleError, LayupError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -38,7 +38,11 @@ def run(args: argparse.Namespace) -> int:
     from plans.grasp.plan import plan_grasps
     from plans.grasp.problem import GraspProblem
     from plans.job import builtin_job
+    from plans.placement.cell import place_cell
+    from plans.placement.output import plot_layout, save_joint_paths, save_placements
     from plans.plots import plot_drape, plot_grasp_energy, plot_grasp_strip
+    from plans.robot.capability import default_cache_path, load_or_build
+    from plans.robot.model import Iiwa14
 
     if not args.grasp_time_limit > 0:
         raise LayupError(f"--grasp-time-limit must be positive, not {args.grasp_time_limit:g}")
@@ -48,11 +52,6 @@ def run(args: argparse.Namespace) -> int:
     print("demo: planning the grasps", file=sys.stderr)
     problem = GraspProblem(result, mold.distance_field(), job.material)
     plan = plan_grasps(problem, args.grasp_time_limit)
-    summary = {
-        "mold": mold.summary(),
-        "drape": result.metrics(),
-        "grasp": plan.summary(problem.partition),
-    }
     out = Path(args.out)
     with staged_output(out) as tmp:
         result.save(tmp / "drape.npz")
@@ -60,6 +59,37 @@ def run(args: argparse.Namespace) -> int:
         plan.save(tmp / "grasp.json", problem)
         plot_grasp_strip(mold, problem, plan, tmp / "grasp.png")
         plot_grasp_energy(problem, plan, tmp / "energy.png")
+        print(
+            "demo: placing the robots (capability map: built on first use, then cached)",
+            file=sys.stderr,
+        )
+        cmap = load_or_build(default_cache_path(), Iiwa14())
+        place_args = dict(
+            time_limit_s=60.0,
+            seed=0,
+            speed_mps=job.process.roller_speed_mps,
+            force_n=job.process.drape_force_n,
+        )
+        placement_note = "grasping robots verified at the planned grasp locations"
+        try:
+            cell = place_cell(mold, result, cmap, grasp_plan=tmp / "grasp.json", **place_args)
+        except InfeasibleError as exc:
+            # Say so, and still show a cell that reaches the grasp points' whole height band.
+            placement_note = f"planned grasp locations not reachable: {exc}"
+            print(
+                f"demo: {placement_note}; placing for the grasp points' height band",
+                file=sys.stderr,
+            )
+            cell = place_cell(mold, result, cmap, **place_args)
+        save_placements(cell, tmp / "placements.json")
+        save_joint_paths(cell, tmp / "joint_paths.npz")
+        plot_layout(mold, result, cell, tmp / "layout.png")
+        summary = {
+            "mold": mold.summary(),
+            "drape": result.metrics(),
+            "grasp": plan.summary(problem.partition),
+            "placement": cell.summary() | {"note": placement_note},
+        }
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2))
         (tmp / "report.html").write_text(_report(summary))
     if args.json:
@@ -71,7 +101,9 @@ def run(args: argparse.Namespace) -> int:
             f"{m['max_shear_deg']:.2f} deg), {m['stages']} stages, {m['grasp_points']} grasp "
             f"points, {m['drape_paths']} drape paths; grasp plan with "
             f"{sum(r['regrasps'] for r in g['robots'])} regrasps, "
-            f"{g['colliding_particles']} particle contacts\nreport: {out / 'report.html'}"
+            f"{g['colliding_particles']} particle contacts; robots placed "
+            f"({', '.join(k for k, v in summary['placement']['robots'].items() if v['verified'])}"
+            f" verified)\nreport: {out / 'report.html'}"
         )
     return 0
 
@@ -96,6 +128,10 @@ def _report(summary: dict) -> str:
     g = summary["grasp"]
     robots = "".join(f"<h3>{html.escape(r['name'])}</h3>{_table(r)}" for r in g["robots"])
     problems = "".join(f"<li>{html.escape(p)}</li>" for p in g["problems"]) or "<li>none</li>"
+    placements = "".join(
+        f"<h3>{html.escape(name)}</h3>{_table(r)}"
+        for name, r in summary["placement"]["robots"].items()
+    )
     return (
         "<!doctype html><html><head><meta charset='utf-8'>"
         f"<title>layup demo: mold {name}</title>"
@@ -106,5 +142,7 @@ def _report(summary: dict) -> str:
         f"<h2>Drape</h2>{_img('drape.png')}{_table(summary['drape'])}"
         f"<h2>Grasp plan</h2>{_img('grasp.png')}{_img('energy.png')}"
         f"<p>Stages where the ply still touches the mold:</p><ul>{problems}</ul>{robots}"
+        f"<h2>Cell layout</h2>{_img('layout.png')}"
+        f"<p>{html.escape(summary['placement']['note'])}</p>{placements}"
         "</body></html>"
     )
