@@ -112,11 +112,19 @@ def geodesic_distance(nodes: np.ndarray, source: tuple[int, int] | np.ndarray) -
 
 
 def band_stages(geodesic: np.ndarray, n_stages: int) -> np.ndarray:
-    """Stage of each node: equal-width bands of geodesic distance, the seed in stage 1."""
+    """Stage of each node: bands of geodesic distance holding equal shares of the ply.
+
+    The band edges are quantiles of the nodes' distances, so every stage conforms about the
+    same area of ply. Equal-width bands would give the first stages a handful of nodes and
+    leave the last one only the ply's corners, where no pair of edge nodes (no grasp point)
+    is left to hold. Nodes at the same distance always share a stage (a symmetric ply stays
+    symmetric); the seed is in stage 1.
+    """
     top = float(geodesic.max())
     if top <= 0.0:
         raise InfeasibleError("the ply has a single node; it cannot be staged")
-    stage = np.ceil(geodesic / top * n_stages - 1e-9).astype(int)
+    edges = np.quantile(geodesic.ravel(), np.arange(1, n_stages) / n_stages)
+    stage = 1 + np.searchsorted(edges + 1e-9, geodesic, side="left")
     stage = np.clip(stage, 1, n_stages)
     counts = np.bincount(stage.ravel(), minlength=n_stages + 1)[1:]
     if (counts == 0).any():
@@ -296,6 +304,17 @@ def expert_input(
     if spec.grasp_edges is None:
         auto.append("grasp_edges")
     gps = grasp_points(drape, stage, part, edges)
+    if spec.grasp_edges is None and edges is not None:
+        # The far edge alone can be conformed before the last stage (a ply wider than long
+        # along the partition): then the robot may use every edge of its half.
+        short = [
+            ROBOTS[r]
+            for r in (GRASP1, GRASP2)
+            if not any(g.robot == r and g.available(n) for g in gps)
+        ]
+        if short:
+            edges = {r: (EDGES if r in short else edges[r]) for r in ROBOTS}
+            gps = grasp_points(drape, stage, part, edges)
     return ExpertInput(n, stage, part, geo, gps, tuple(auto))
 
 

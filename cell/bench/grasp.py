@@ -63,7 +63,11 @@ def run(args: argparse.Namespace) -> int:
     for name in molds:
         job = builtin_job(name)
         mold, result = drape_job(job)
-        problem = GraspProblem(result, mold.distance_field(), job.material)
+        try:
+            problem = GraspProblem(result, mold.distance_field(), job.material)
+        except LayupError as exc:  # report the mold and go on with the others
+            rows.append({"mold": name, "robot": "-", "error": str(exc)})
+            continue
         for robot in (0, 1):
             with Evaluator(problem, args.workers) as ev:
                 ours = plan_robot(problem, robot, ev, args.time_limit)
@@ -121,6 +125,9 @@ def run(args: argparse.Namespace) -> int:
     ):
         t.add_column(col, justify="right")
     for r in rows:
+        if "error" in r:
+            t.add_row(r["mold"], "-", f"error: {r['error']}")
+            continue
         t.add_row(
             r["mold"],
             r["robot"],
