@@ -111,20 +111,25 @@ def geodesic_distance(nodes: np.ndarray, source: tuple[int, int] | np.ndarray) -
     return dist.reshape(rows, cols)
 
 
-def band_stages(geodesic: np.ndarray, n_stages: int) -> np.ndarray:
-    """Stage of each node: bands of geodesic distance holding equal shares of the ply.
+def band_stages(geodesic: np.ndarray, n_stages: int, equal_share: bool = False) -> np.ndarray:
+    """Stage of each node: bands of increasing geodesic distance, the seed in stage 1.
 
-    The band edges are quantiles of the nodes' distances, so every stage conforms about the
-    same area of ply. Equal-width bands would give the first stages a handful of nodes and
-    leave the last one only the ply's corners, where no pair of edge nodes (no grasp point)
-    is left to hold. Nodes at the same distance always share a stage (a symmetric ply stays
-    symmetric); the seed is in stage 1.
+    Args:
+        geodesic: Distance of every node from the seed (or the partition line), m.
+        n_stages: Number of bands.
+        equal_share: Put the band edges at quantiles of the distances, so every stage
+            conforms about the same share of the ply, instead of at equal widths. Equal widths
+            can leave the last band only the ply's corners, with no grasp point left to hold.
+            Nodes at one distance always share a stage (a symmetric ply stays symmetric).
     """
     top = float(geodesic.max())
     if top <= 0.0:
         raise InfeasibleError("the ply has a single node; it cannot be staged")
-    edges = np.quantile(geodesic.ravel(), np.arange(1, n_stages) / n_stages)
-    stage = 1 + np.searchsorted(edges + 1e-9, geodesic, side="left")
+    if equal_share:
+        edges = np.quantile(geodesic.ravel(), np.arange(1, n_stages) / n_stages)
+        stage = 1 + np.searchsorted(edges + 1e-9, geodesic, side="left")
+    else:
+        stage = np.ceil(geodesic / top * n_stages - 1e-9).astype(int)
     stage = np.clip(stage, 1, n_stages)
     counts = np.bincount(stage.ravel(), minlength=n_stages + 1)[1:]
     if (counts == 0).any():
@@ -303,18 +308,25 @@ def expert_input(
         auto.insert(0, "stages")
     if spec.grasp_edges is None:
         auto.append("grasp_edges")
-    gps = grasp_points(drape, stage, part, edges)
-    if spec.grasp_edges is None and edges is not None:
-        # The far edge alone can be conformed before the last stage (a ply wider than long
-        # along the partition): then the robot may use every edge of its half.
-        short = [
+
+    def short_of_grasps(gps) -> list[str]:
+        return [
             ROBOTS[r]
             for r in (GRASP1, GRASP2)
             if not any(g.robot == r and g.available(n) for g in gps)
         ]
-        if short:
-            edges = {r: (EDGES if r in short else edges[r]) for r in ROBOTS}
-            gps = grasp_points(drape, stage, part, edges)
+
+    gps = grasp_points(drape, stage, part, edges)
+    if spec.grasp_edges is None and edges is not None and short_of_grasps(gps):
+        # The far edge alone can be conformed before the last stage (a ply wider than long
+        # along the partition): then the robot may use every edge of its half.
+        short = short_of_grasps(gps)
+        edges = {r: (EDGES if r in short else edges[r]) for r in ROBOTS}
+        gps = grasp_points(drape, stage, part, edges)
+    if spec.stage_polygons is None and short_of_grasps(gps):
+        # Equal-width bands left the last stage only corners: give each band an equal share.
+        stage = band_stages(geo, n, equal_share=True)
+        gps = grasp_points(drape, stage, part, edges)
     return ExpertInput(n, stage, part, geo, gps, tuple(auto))
 
 

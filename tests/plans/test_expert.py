@@ -119,14 +119,20 @@ def test_bands_from_the_partition_line(drape_d):
     assert ex.stage[8, 0] == ex.stage[8, 16] == 6
 
 
-def test_bands_hold_equal_shares_and_every_builtin_keeps_grasp_points():
+def test_every_builtin_keeps_grasp_points_in_every_stage():
     from plans.drape.result import drape_job
     from plans.job import builtin_job
 
     for name in "ABCDE":
         _, res = drape_job(builtin_job(name))
-        counts = np.bincount(res.expert.stage.ravel())[1:]
-        assert counts.min() >= 0.4 * counts.mean()  # no near-empty stage at either end
         for robot in (0, 1):
             for s in range(1, res.expert.n_stages + 1):
                 assert any(g.available(s) for g in res.expert.grasp_points_of(robot)), (name, s)
+
+
+def test_equal_share_bands():
+    g = np.linspace(0.0, 1.0, 101) ** 2  # distances crowding near the seed
+    st = band_stages(g.reshape(1, -1), 4, equal_share=True)
+    counts = np.bincount(st.ravel())[1:]
+    assert counts.max() - counts.min() <= 1
+    assert (np.diff(st.ravel()) >= 0).all()
