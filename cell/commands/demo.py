@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from cell.commands._common import staged_output
+from cell.commands.grasp import plan_job, write_outputs
 from plans.errors import InfeasibleError, LayupError
 
 
@@ -34,31 +35,20 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Plan the built-in job and write its pictures and an HTML report."""
-    from plans.drape.result import drape_job
-    from plans.grasp.plan import plan_grasps
-    from plans.grasp.problem import GraspProblem
     from plans.job import builtin_job
     from plans.placement.cell import place_cell
     from plans.placement.output import plot_layout, save_joint_paths, save_placements
-    from plans.plots import plot_drape, plot_grasp_energy, plot_grasp_strip
     from plans.robot.capability import default_cache_path, load_or_build
     from plans.robot.model import Iiwa14
 
     if not args.grasp_time_limit > 0:
         raise LayupError(f"--grasp-time-limit must be positive, not {args.grasp_time_limit:g}")
     job = builtin_job(args.mold)
-    print(f"demo: draping mold {args.mold}", file=sys.stderr)
-    mold, result = drape_job(job)
-    print("demo: planning the grasps", file=sys.stderr)
-    problem = GraspProblem(result, mold.distance_field(), job.material)
-    plan = plan_grasps(problem, args.grasp_time_limit)
+    print(f"demo: draping mold {args.mold} and planning the grasps", file=sys.stderr)
+    mold, result, problem, plan = plan_job(job, args.grasp_time_limit)
     out = Path(args.out)
     with staged_output(out) as tmp:
-        result.save(tmp / "drape.npz")
-        plot_drape(mold, result, tmp / "drape.png")
-        plan.save(tmp / "grasp.json", problem)
-        plot_grasp_strip(mold, problem, plan, tmp / "grasp.png")
-        plot_grasp_energy(problem, plan, tmp / "energy.png")
+        write_outputs(tmp, mold, result, problem, plan)
         print(
             "demo: placing the robots (capability map: built on first use, then cached)",
             file=sys.stderr,

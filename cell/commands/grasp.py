@@ -45,28 +45,39 @@ def run(args: argparse.Namespace) -> int:
         raise LayupError(f"--time-limit must be positive, not {args.time_limit:g}")
     if args.workers is not None and args.workers < 1:
         raise LayupError(f"--workers must be at least 1, not {args.workers}")
-    from plans.drape.result import drape_job
-    from plans.grasp.plan import plan_grasps
-    from plans.grasp.problem import GraspProblem
-    from plans.plots import plot_drape, plot_grasp_energy, plot_grasp_strip
-
     job = job_from_args(args)
-    mold, result = drape_job(job)
-    problem = GraspProblem(result, mold.distance_field(), job.material)
-    plan = plan_grasps(problem, args.time_limit, args.workers)
+    mold, result, problem, plan = plan_job(job, args.time_limit, args.workers)
     out = Path(args.out) if args.out else Path("out") / job.name
     with staged_output(out) as tmp:
-        result.save(tmp / "drape.npz")
-        plot_drape(mold, result, tmp / "drape.png")
-        plan.save(tmp / "grasp.json", problem)
-        plot_grasp_strip(mold, problem, plan, tmp / "grasp.png")
-        plot_grasp_energy(problem, plan, tmp / "energy.png")
+        write_outputs(tmp, mold, result, problem, plan)
     summary = plan.summary(problem.partition) | {"out": str(out)}
     if args.json:
         print(json.dumps(summary))
     else:
         _print(summary)
     return 0
+
+
+def plan_job(job, time_limit_s: float, workers: int | None = None):
+    """Drape a job and plan its grasps: ``(mold, drape result, problem, plan)``."""
+    from plans.drape.result import drape_job
+    from plans.grasp.plan import plan_grasps
+    from plans.grasp.problem import GraspProblem
+
+    mold, result = drape_job(job)
+    problem = GraspProblem(result, mold.distance_field(), job.material)
+    return mold, result, problem, plan_grasps(problem, time_limit_s, workers)
+
+
+def write_outputs(folder, mold, result, problem, plan) -> None:
+    """Write drape.npz, drape.png, grasp.json, grasp.png and energy.png into ``folder``."""
+    from plans.plots import plot_drape, plot_grasp_energy, plot_grasp_strip
+
+    result.save(folder / "drape.npz")
+    plot_drape(mold, result, folder / "drape.png")
+    plan.save(folder / "grasp.json", problem)
+    plot_grasp_strip(mold, problem, plan, folder / "grasp.png")
+    plot_grasp_energy(problem, plan, folder / "energy.png")
 
 
 def _print(s: dict) -> None:
