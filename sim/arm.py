@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pybullet as pb
+from scipy.linalg.lapack import dposv as _dposv
 
 from plans.robot.model import Iiwa14
 from sim.urdf import FINGER_LINKS, ROLLER_LINK, TCP_LINK, ToolSpec, arm_urdf
@@ -29,6 +30,8 @@ ROT_DAMPING_NMS_RAD = 6.0
 #: Nullspace damping (and weak posture spring) keeping the redundant elbow from drifting.
 NULL_DAMPING_NMS_RAD = 2.0
 NULL_STIFFNESS_NM_RAD = 5.0
+#: Summed squared joint speed below which a resting arm may be put to sleep, (rad/s)^2.
+SLEEP_THRESHOLD_RAD2_S2 = 1e-6
 #: The roller's elastomer cover: contact stiffness and damping, N/m and N s/m. A rigid contact
 #: chatters at the physics rate under torque control (impulses alternate 0 / 2F every step);
 #: a compliant cover, as real drape rollers have, makes the contact force continuous.
@@ -61,6 +64,8 @@ class Arm:
         max_torque_nm: Motor torque bounds, N m, (7,).
         q0_rad: Initial joint positions, rad, (7,).
         max_speed_rad_s: Joint speed bounds of the emulated motors, rad/s, (7,).
+        sleep_at_rest: Let the physics engine put the arm to sleep (Bullet's deactivation)
+            after it has held a position perfectly still for 2 s; see :meth:`_sleep_allowed`.
     """
 
     def __init__(
@@ -72,10 +77,13 @@ class Arm:
         max_torque_nm: np.ndarray,
         q0_rad: np.ndarray,
         max_speed_rad_s: np.ndarray | None = None,
+        sleep_at_rest: bool = False,
     ) -> None:
         self.client, self.name, self.tool = client, name, tool
+        self.sleep_at_rest = bool(sleep_at_rest)
         self.T_world_robot = np.array(T_world_robot, dtype=float)
         self.max_torque_nm = np.asarray(max_torque_nm, dtype=float)
+        self._min_torque_nm = -self.max_torque_nm
         quat = _quat(self.T_world_robot[:3, :3])
         self.body = pb.loadURDF(
             arm_urdf(tool),
@@ -115,6 +123,18 @@ class Arm:
             pb.changeDynamics(self.body, self.contact_links[0], lateralFriction=0.02,
                               contactStiffness=ROLLER_CONTACT_STIFFNESS_N_M,
                               contactDamping=ROLLER_CONTACT_DAMPING_NS_M,
+                              physicsClientId=client)  # fmt: skip
+            # Only touching points enter the solver. Bullet keeps up to 4 points per sphere in
+            # the manifold, most of them on neighbouring triangles a fraction of a millimetre
+            # away, which carry no force under the compliant cover yet cost three solver rows
+            # each (measured: forces unchanged to 1e-5 N, solver setup 36 -> 11 rows a step).
+            # It must be set before the first contact: a manifold keeps the value it was made with.
+            pb.changeDynamics(self.body, self.contact_links[0], contactProcessingThreshold=0.0,
+                              physicsClientId=client)  # fmt: skip
+        if self.sleep_at_rest:
+            # Sleep only when every joint is at rest to (1 mrad/s)^2 summed, not Bullet's
+            # default of 0.05 (rad/s)^2, under which a slow arm would freeze mid-motion.
+            pb.changeDynamics(self.body, -1, sleepThreshold=SLEEP_THRESHOLD_RAD2_S2,
                               physicsClientId=client)  # fmt: skip
         self.reset(q0_rad)
         self._torque_cmd = np.zeros(N_JOINTS)
@@ -176,10 +196,11 @@ class Arm:
     def follow(self, q_ref: np.ndarray, qd_ref: np.ndarray) -> None:
         """Track per-step joint references (m, 7) from the next physics step on."""
         self._ref_q, self._ref_qd, self._ref_i = q_ref, qd_ref, 0
+        self._sleep_allowed(False)
         if self.impedance is not None:
-            # In impedance mode the trajectory moves the spring's equilibrium pose.
-            T = self.model.fk_batch(q_ref, self.T_flange_tcp)
-            self._ref_T = self.T_world_robot @ T
+            # In impedance mode the trajectory moves the spring's equilibrium pose (kept in the
+            # robot's base frame, where the control law works).
+            self._ref_T = self.model.fk_batch(q_ref, self.T_flange_tcp)
         else:
             self._ref_T = None
 
@@ -188,7 +209,7 @@ class Arm:
         q, _ = self.joint_state()
         self._ref_q = None
         if self.impedance is not None:
-            self._hold_T = self.tcp_kinematics(q)[0]
+            self._hold_T = self.model.kinematics(q, self.T_flange_tcp)[0]
             self._hold_q = q
         else:
             self._position_hold(q)
@@ -201,6 +222,7 @@ class Arm:
             self.impedance = None
             self._position_hold(q)
             return
+        self._sleep_allowed(False)
         if self.impedance is None:
             # Torque control needs the default velocity motors switched off first, or they
             # would fight the commanded torques.
@@ -209,15 +231,42 @@ class Arm:
                 physicsClientId=self.client,
             )  # fmt: skip
         self.impedance = imp
+        self._stiffness_n_m = np.asarray(imp.stiffness_n_m, dtype=float).copy()
         self._damping_n_s_m = 2.0 * imp.damping_ratio * np.sqrt(
-            np.asarray(imp.stiffness_n_m) * APPARENT_MASS_KG
+            self._stiffness_n_m * APPARENT_MASS_KG
         )
-        self._hold_T = self.tcp_kinematics(q)[0]
+        self._force_ff_n = np.array([0.0, 0.0, float(imp.contact_force_n)])
+        self._hold_T = self.model.kinematics(q, self.T_flange_tcp)[0]
         self._hold_q = q
 
     def _position_hold(self, q: np.ndarray) -> None:
         self._hold_q = np.asarray(q, dtype=float).copy()
         self._send_position(self._hold_q, np.zeros(N_JOINTS))
+        self._sleep_allowed(True)
+
+    def _sleep_allowed(self, allowed: bool) -> None:
+        """Wake the arm up, and say whether the engine may put it to sleep once it is still.
+
+        A sleeping body is skipped by the dynamics and the solver until something wakes it:
+        a contact with an awake body (Bullet wakes the whole island) or one of our commands.
+        Bullet does not wake a body for new motor targets or external forces, so every command
+        that changes what the motors do comes through here. Only an arm holding a position
+        may sleep; one following a trajectory or under impedance control never does (its
+        torques change every step).
+        """
+        if not self.sleep_at_rest:
+            return
+        state = pb.ACTIVATION_STATE_ENABLE_SLEEPING if allowed else (
+            pb.ACTIVATION_STATE_DISABLE_SLEEPING
+        )
+        pb.changeDynamics(self.body, -1, activationState=state | pb.ACTIVATION_STATE_WAKE_UP,
+                          physicsClientId=self.client)  # fmt: skip
+
+    def wake(self) -> None:
+        """Wake the arm if it sleeps (before an external force acts on it)."""
+        if self.sleep_at_rest:
+            pb.changeDynamics(self.body, -1, activationState=pb.ACTIVATION_STATE_WAKE_UP,
+                              physicsClientId=self.client)  # fmt: skip
 
     def _send_position(self, q: np.ndarray, qd: np.ndarray) -> None:
         pb.setJointMotorControlArray(
@@ -262,32 +311,45 @@ class Arm:
                 self._position_hold(last)
 
     def _impedance_torques(self, T_d: np.ndarray, q_null: np.ndarray) -> None:
-        imp = self.impedance
-        q, qd = self.joint_state()
-        T, J = self.tcp_kinematics(q)
-        twist = J @ qd
+        """One step of the impedance law; ``T_d`` is the desired TCP pose in the base frame.
+
+        The law is frame-invariant, so it is evaluated in the robot's base frame, where the
+        planner's model gives pose and Jacobian in one call (no world-frame rotations per step).
+        This runs at the physics rate: it is written as few numpy calls as possible.
+        """
+        s = pb.getJointStates(self.body, self.joints, physicsClientId=self.client)
+        q = np.array([x[0] for x in s])
+        qd = np.array([x[1] for x in s])
+        T, J = self.model.kinematics(q, self.T_flange_tcp)
         R_d = T_d[:3, :3]
+        twist = J @ qd
         # The spring and damper act along the commanded tool axes; work in that frame.
-        e_tool = R_d.T @ (T_d[:3, 3] - T[:3, 3])
-        v_tool = R_d.T @ twist[:3]
-        f_tool = imp.stiffness_n_m * e_tool - self._damping_n_s_m * v_tool
-        f_tool[2] += imp.contact_force_n
-        force = R_d @ f_tool
+        e_tool = (T_d[:3, 3] - T[:3, 3]) @ R_d
+        v_tool = twist[:3] @ R_d
+        f_tool = self._stiffness_n_m * e_tool - self._damping_n_s_m * v_tool + self._force_ff_n
         # Orientation error as the skew part of R_d R^T (sin of the angle about its axis):
         # exact enough for a restoring moment, and free of a log's branch cuts.
         E = R_d @ T[:3, :3].T
-        rot_err = 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
-        moment = ROT_STIFFNESS_NM_RAD * rot_err - ROT_DAMPING_NMS_RAD * twist[3:]
-        tau = J.T @ np.concatenate([force, moment])
-        # Nullspace of the task: I - J^T (J J^T)^-1 J, damping the elbow's self-motion.
-        JJt = J @ J.T + _JJT_REG
-        null = _EYE7 - J.T @ np.linalg.solve(JJt, J)
-        tau += null @ (NULL_STIFFNESS_NM_RAD * (q_null - q) - NULL_DAMPING_NMS_RAD * qd)
+        wrench = np.empty(6)
+        wrench[:3] = R_d @ f_tool
+        wrench[3] = E[2, 1] - E[1, 2]
+        wrench[4] = E[0, 2] - E[2, 0]
+        wrench[5] = E[1, 0] - E[0, 1]
+        wrench[3:] *= 0.5 * ROT_STIFFNESS_NM_RAD
+        wrench[3:] -= ROT_DAMPING_NMS_RAD * twist[3:]
+        # Nullspace of the task, I - J^T (J J^T)^-1 J, applied to the elbow's posture spring
+        # and damper without forming the 7x7 projector.
+        v = NULL_STIFFNESS_NM_RAD * (q_null - q) - NULL_DAMPING_NMS_RAD * qd
+        y = _dposv(J @ J.T + _JJT_REG, J @ v)[1]
         # Gravity and Coriolis of the arm and its tool, from the simulator's own model.
-        tau += pb.calculateInverseDynamics(
+        g = pb.calculateInverseDynamics(
             self.body, q.tolist(), qd.tolist(), _ZEROS7, physicsClientId=self.client
         )
-        tau = np.clip(tau, -self.max_torque_nm, self.max_torque_nm)
+        tau = J.T @ (wrench - y)
+        tau += v
+        tau += g
+        np.minimum(tau, self.max_torque_nm, out=tau)
+        np.maximum(tau, self._min_torque_nm, out=tau)
         self._torque_cmd = tau
         pb.setJointMotorControlArray(
             self.body, self.joints, pb.TORQUE_CONTROL, forces=tau.tolist(),
@@ -304,20 +366,34 @@ class Arm:
             body exerts on the tool (normal plus friction), its moment, and the summed normal
             force magnitudes, N.
         """
-        force, torque, normal = np.zeros(3), np.zeros(3), 0.0
-        p_tcp = None
-        for link in self.contact_links:
-            pts = pb.getContactPoints(
+        rows = [
+            (c[9], *c[7], c[10], *c[11], c[12], *c[13], *c[5])
+            for link in self.contact_links
+            for c in pb.getContactPoints(
                 bodyA=self.body, bodyB=other_body, linkIndexA=link, physicsClientId=self.client
             )
-            for c in pts:
-                f = c[9] * np.asarray(c[7]) + c[10] * np.asarray(c[11]) + c[12] * np.asarray(c[13])
-                normal += c[9]
-                force += f
-                if p_tcp is None:
-                    p_tcp = self.T_world_tcp()[:3, 3]
-                torque += np.cross(np.asarray(c[5]) - p_tcp, f)
-        return force, torque, float(normal)
+        ]
+        if not rows:
+            return np.zeros(3), np.zeros(3), 0.0
+        a = np.array(rows)
+        f = a[:, 0:1] * a[:, 1:4] + a[:, 4:5] * a[:, 5:8] + a[:, 8:9] * a[:, 9:12]
+        r = a[:, 12:15] - self.T_world_tcp()[:3, 3]
+        torque = np.cross(r, f).sum(axis=0)
+        return f.sum(axis=0), torque, float(a[:, 0].sum())
+
+    def tool_normal_force_n(self, other_body: int) -> float:
+        """Summed normal force between the tool and ``other_body`` in the last step, N.
+
+        The third value of :meth:`tool_contacts` without the forces and moments (the force
+        probes and the ply's tack test call this often).
+        """
+        return float(sum(
+            c[9]
+            for link in self.contact_links
+            for c in pb.getContactPoints(
+                bodyA=self.body, bodyB=other_body, linkIndexA=link, physicsClientId=self.client
+            )
+        ))  # fmt: skip
 
 
 def _quat(R: np.ndarray) -> list[float]:

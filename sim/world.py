@@ -59,6 +59,11 @@ class WorldOptions:
             camera's one-frame latency; the frame's stamp says when it was taken).
         camera_hz: Frame rate of the streaming cameras, Hz.
         seed: Seed of every random draw in the world (camera noise, random faults).
+        sleep_at_rest: Let Bullet put an arm that holds a position perfectly still for 2 s to
+            sleep (skipped by dynamics and solver until a command, a force-spike fault or a
+            contact with an awake body wakes it). A resting arm's state is then exactly what
+            it would be awake, at a fraction of the cost; arms that move or press under
+            impedance never sleep. False simulates every arm every step.
     """
 
     mold: str = "D"
@@ -74,6 +79,7 @@ class WorldOptions:
     render_worker: bool = False
     camera_hz: float = 5.0
     seed: int = 0
+    sleep_at_rest: bool = True
 
 
 @dataclass
@@ -231,6 +237,7 @@ class World:
                 IIWA14_MAX_TORQUE_NM if max_torque_nm is None else max_torque_nm,
                 Q_PARK if q0_rad is None else q0_rad,
                 np.radians(IIWA14_MAX_SPEED_DEG_S) if max_speed_rad_s is None else max_speed_rad_s,
+                sleep_at_rest=self.options.sleep_at_rest,
             )
             # The base stands on the table: that contact carries no information.
             pb.setCollisionFilterPair(arm.body, self.table, -1, -1, 0, physicsClientId=self.client)
@@ -373,6 +380,7 @@ class World:
         for f in self.faults.active(t, flt.ForceSpike):
             arm = self.arms.get(f.arm)
             if arm is not None:
+                arm.wake()
                 pos = arm.T_world_tcp()[:3, 3]
                 pb.applyExternalForce(
                     arm.body, arm.tcp_link, list(f.force_n), pos.tolist(), pb.WORLD_FRAME,
@@ -401,6 +409,8 @@ class World:
             pb.resetBasePositionAndOrientation(self.mold_body, *_pose(self.T_world_mold),
                                                physicsClientId=self.client)  # fmt: skip
             self.renderer.move_static("mold", self.T_world_mold)
+            for arm in self.arms.values():
+                arm.wake()  # a mold moved into a resting tool must push it
 
     # -- tools and the ply -----------------------------------------------------------------
 
@@ -411,14 +421,14 @@ class World:
         T = np.eye(4)
         T[:3, :3] = np.array(pb.getMatrixFromQuaternion(ls[5])).reshape(3, 3)
         T[:3, 3] = ls[4]
-        _, _, normal = arm.tool_contacts(self.mold_body)
+        normal = arm.tool_normal_force_n(self.mold_body)
         r = arm.tool.roller
         return RollerState(T, r.radius_m, r.width_m, normal)
 
     def roller_force_n(self, arm_name: str) -> float:
         """Summed normal force between an arm's tool and the mold in the last step, N."""
         with self.lock:
-            return self.arms[arm_name].tool_contacts(self.mold_body)[2]
+            return self.arms[arm_name].tool_normal_force_n(self.mold_body)
 
     def _tcp_poses(self) -> dict[str, np.ndarray]:
         poses = {}
