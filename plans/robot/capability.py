@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -19,7 +20,7 @@ import numpy as np
 from plans.errors import LayupError
 from plans.robot.model import N_JOINTS, Iiwa14
 
-FORMAT_VERSION = 3
+FORMAT_VERSION = 4
 _SALT_SAMPLES = 0x5EED
 _SALT_IK = 0x1C
 _TABLE_U, _TABLE_PHI = 256, 512
@@ -144,6 +145,123 @@ class OrientationBins:
 
 
 @dataclass(frozen=True)
+class ArmBounds:
+    """Exact necessary conditions of reach of an arm with a spherical shoulder and wrist.
+
+    The iiwa's joint 1-3 axes meet at the shoulder ``s`` and its joint 5-7 axes at the wrist
+    centre ``w``, which lies ``wrist_offset_m`` behind the flange along the flange z axis. So
+    for any flange pose, with ``d = |w - s|`` and ``u = (w - s) / d``:
+
+    * joint 4 sets ``d`` alone: ``d_min <= d <= upper + fore`` (the reachable shell);
+    * joint 6 is the angle between the forearm and the flange z axis, and the forearm makes
+      the angle ``alpha(d)`` with ``u`` whatever the elbow's swivel, so the flange z axis lies
+      within ``q6_max + alpha`` of ``u``;
+    * joint 2 is the angle between the upper arm and the base z axis, and the upper arm
+      makes ``beta(d)`` with ``u``, so ``u`` lies within ``q2_max + beta`` of the base z axis.
+
+    A configuration's own flange pose always passes (tested), so these tests cost the map
+    no recall; they remove most of what a voxel summary overpredicts at the workspace's
+    inner and outer boundaries, which is where placement searches. Necessary, not
+    sufficient: the voxel summaries still decide inside.
+
+    Attributes:
+        shoulder: the shoulder point in the base frame (3,) (m).
+        upper_m: shoulder to elbow (m).
+        fore_m: elbow to wrist centre (m).
+        wrist_offset_m: wrist centre to flange along the flange z axis (m).
+        q2_max_rad, q4_max_rad, q6_max_rad: the symmetric limits of joints 2, 4 and 6.
+        tol: slack of every test (m and rad), for float rounding.
+    """
+
+    shoulder: np.ndarray
+    upper_m: float
+    fore_m: float
+    wrist_offset_m: float
+    q2_max_rad: float
+    q4_max_rad: float
+    q6_max_rad: float
+    tol: float = 1e-6
+
+    def __post_init__(self) -> None:
+        s = np.asarray(self.shoulder, dtype=float).reshape(3)
+        s.setflags(write=False)
+        object.__setattr__(self, "shoulder", s)
+        if min(self.upper_m, self.fore_m, self.wrist_offset_m) <= 0.0:
+            raise LayupError("arm bounds need positive link lengths")
+
+    @classmethod
+    def of(cls, robot: Iiwa14) -> ArmBounds:
+        """Read the bounds off the robot model (zero configuration: the arm straight up)."""
+        T = robot.fk_links(np.zeros(N_JOINTS))
+        s, e, w = T[2, :3, 3], T[4, :3, 3], T[6, :3, 3]
+        f = robot.fk(np.zeros(N_JOINTS))
+        up = np.array([0.0, 0.0, 1.0])
+        for a, b in ((s, e), (e, w), (w, f[:3, 3])):
+            d = b - a
+            if np.linalg.norm(np.cross(d, up)) > 1e-9 or d[2] <= 0.0:
+                raise LayupError("arm bounds assume the zero configuration points straight up")
+        lim = robot.limits
+        qm = np.minimum(-lim.q_min, lim.q_max)
+        return cls(
+            s,
+            float(np.linalg.norm(e - s)),
+            float(np.linalg.norm(w - e)),
+            float(np.linalg.norm(f[:3, 3] - w)),
+            float(qm[1]),
+            float(qm[3]),
+            float(qm[5]),
+        )
+
+    def to_json(self) -> dict:
+        """Plain numbers, for the map file's metadata."""
+        return {
+            "shoulder": self.shoulder.tolist(),
+            "upper_m": self.upper_m,
+            "fore_m": self.fore_m,
+            "wrist_offset_m": self.wrist_offset_m,
+            "q2_max_rad": self.q2_max_rad,
+            "q4_max_rad": self.q4_max_rad,
+            "q6_max_rad": self.q6_max_rad,
+            "tol": self.tol,
+        }
+
+    @classmethod
+    def from_json(cls, d: dict) -> ArmBounds:
+        """Inverse of :meth:`to_json`."""
+        return cls(np.asarray(d["shoulder"], dtype=float), *(float(d[k]) for k in (
+            "upper_m", "fore_m", "wrist_offset_m", "q2_max_rad", "q4_max_rad", "q6_max_rad",
+            "tol")))
+
+    @property
+    def shell_m(self) -> tuple[float, float]:
+        """Smallest and largest shoulder-to-wrist distance (m)."""
+        a, b = self.upper_m, self.fore_m
+        return math.sqrt(a * a + b * b + 2.0 * a * b * math.cos(self.q4_max_rad)), a + b
+
+    def accepts(self, p_flange: np.ndarray, z_flange: np.ndarray) -> np.ndarray:
+        """Whether flange positions (n, 3) with z axes (n, 3) pass all three tests."""
+        a, b, t = self.upper_m, self.fore_m, self.tol
+        v = p_flange - self.wrist_offset_m * z_flange - self.shoulder
+        d = np.sqrt(np.einsum("ni,ni->n", v, v))
+        d_min, d_max = self.shell_m
+        ok = (d >= d_min - t) & (d <= d_max + t)
+        dc = np.clip(d, 1e-9, d_max)
+        u = v / dc[:, None]
+        # angle(z, u) <= q6_max + alpha and angle(u, up) <= q2_max + beta, as cosines:
+        # cos(q + x) = cos q cos x - sin q sin x while q + x <= pi, else any angle passes.
+        ca = np.clip((b * b + dc * dc - a * a) / (2.0 * b * dc), -1.0, 1.0)
+        cb = np.clip((a * a + dc * dc - b * b) / (2.0 * a * dc), -1.0, 1.0)
+        for q, cx, lhs in (
+            (self.q6_max_rad, ca, np.einsum("ni,ni->n", z_flange, u)),
+            (self.q2_max_rad, cb, u[:, 2]),
+        ):
+            cq, sq = math.cos(q), math.sin(q)
+            lim = np.where(cx >= -cq, cq * cx - sq * np.sqrt(1.0 - cx * cx), -1.0)
+            ok &= lhs >= lim - t
+        return ok
+
+
+@dataclass(frozen=True)
 class CapabilityMap:
     """Reachable flange orientations per voxel, with manipulability and capacity bounds.
 
@@ -174,6 +292,8 @@ class CapabilityMap:
         min_manipulability: voxels whose mean manipulability is below this are unreachable
             (the singularity filter of Sec. 7.3).
         meta: build parameters and robot description.
+        bounds: the arm's exact reach conditions (:class:`ArmBounds`), applied by every
+            query before the voxel summaries; None applies none.
     """
 
     grid: VoxelGrid
@@ -188,6 +308,7 @@ class CapabilityMap:
     margin_rad: float = np.deg2rad(2.0)
     min_manipulability: float = 0.0
     meta: dict | None = None
+    bounds: ArmBounds | None = None
 
     def __post_init__(self) -> None:
         V = self.grid.size
@@ -208,10 +329,15 @@ class CapabilityMap:
 
     @property
     def reachable(self) -> np.ndarray:
-        """(V,) bool: voxels with samples and enough mean manipulability."""
+        """(V,) bool: voxels in the map with enough mean manipulability.
+
+        A voxel is in the map when it or (dilated maps) a neighbour was sampled; its mean
+        manipulability is then positive.
+        """
         cached = self.__dict__.get("_reachable")
         if cached is None:
-            cached = (self.count > 0) & (self.manipulability >= self.min_manipulability)
+            m = self.manipulability
+            cached = (m > 0.0) & (m >= self.min_manipulability)
             object.__setattr__(self, "_reachable", cached)  # derived data, not state
         return cached
 
@@ -227,24 +353,30 @@ class CapabilityMap:
             ),
         )
 
-    def _voxels(self, p_base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _voxels(
+        self, p_base: np.ndarray, z_base: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         v = self.grid.index(p_base)
         vv = np.where(v >= 0, v, 0)
-        return vv, (v >= 0) & self.reachable[vv]
+        ok = (v >= 0) & self.reachable[vv]
+        if z_base is not None and self.bounds is not None:
+            ok &= self.bounds.accepts(np.asarray(p_base, dtype=float), z_base)
+        return vv, ok
 
     def accepts(self, T_base_flange: np.ndarray) -> np.ndarray:
         """Return whether each flange pose (n, 4, 4) (or one (4, 4)) lies in the map.
 
-        Both summaries must accept it: its orientation cell was reached in or next to its
-        voxel, and each flange axis lies within the voxel's cones.
+        It must pass the arm's exact reach conditions (:class:`ArmBounds`) and both
+        summaries: its orientation cell was reached in or next to its voxel, and each flange
+        axis lies within the voxel's cones.
         """
         T = np.asarray(T_base_flange, dtype=float)
         single = T.ndim == 2
         T = T.reshape(-1, 4, 4)
-        vv, ok = self._voxels(T[:, :3, 3])
+        vv, ok = self._voxels(T[:, :3, 3], T[:, :3, 2])
         c = self.bins.cells(T[:, :3, :3])
         ok &= ((self.cells[vv, c >> 3] >> (7 - (c & 7))) & 1).astype(bool)
-        ok &= self.accepts_axes(T[:, :3, 3], T[:, :3, :3], (0, 1, 2))
+        ok &= self._in_cones(vv, T[:, :3, :3], (0, 1, 2))
         return bool(ok[0]) if single else ok
 
     def accepts_direction(self, p_base: np.ndarray, z_base: np.ndarray) -> np.ndarray:
@@ -252,7 +384,7 @@ class CapabilityMap:
 
         Any roll about the axis will do: the query of an approach cone (Sec. 7.8.2).
         """
-        vv, ok = self._voxels(p_base)
+        vv, ok = self._voxels(p_base, np.asarray(z_base, dtype=float))
         k = self.bins.direction_bins(z_base)
         bits = np.unpackbits(self.cells[vv], axis=1)[:, : self.bins.n_cells]
         rolls = bits.reshape(len(vv), self.bins.n_directions, self.bins.n_roll)
@@ -275,13 +407,17 @@ class CapabilityMap:
         The paper's test: each listed flange axis (0: x, 1: y, 2: z) must lie within its
         voxel's band [beta_1 - margin, beta_2 + margin] about the principal axis.
         """
-        vv, ok = self._voxels(p_base)
-        cos_lo, cos_hi = self._cone_cosines()
-        for k in axes:
-            # Angles in [0, pi] order opposite to their cosines: no arccos per query.
-            c = np.einsum("ni,ni->n", self.axis[vv, k], R_base[:, :, k])
-            ok &= (c <= cos_lo[vv, k]) & (c >= cos_hi[vv, k])
-        return ok
+        R_base = np.asarray(R_base, dtype=float)
+        vv, ok = self._voxels(p_base, R_base[:, :, 2])
+        return ok & self._in_cones(vv, R_base, axes)
+
+    def _in_cones(self, vv: np.ndarray, R_base: np.ndarray, axes: tuple[int, ...]) -> np.ndarray:
+        cos_lo, cos_hi, axis = self._cone_cosines()
+        ax = list(axes)
+        # c[n, k]: cosine between flange axis k and the voxel's principal axis k. Angles in
+        # [0, pi] order opposite to their cosines: no arccos per query.
+        c = np.einsum("nkc,nck->nk", axis[vv][:, ax], R_base[:, :, ax])
+        return np.all((c <= cos_lo[vv][:, ax]) & (c >= cos_hi[vv][:, ax]), axis=1)
 
     def _cone_cosines(self) -> tuple[np.ndarray, np.ndarray]:
         cached = self.__dict__.get("_cos")
@@ -290,7 +426,7 @@ class CapabilityMap:
             lo = np.cos(np.clip(self.beta[..., 0].astype(float) - m, 0.0, np.pi))
             hi = np.cos(np.clip(self.beta[..., 1].astype(float) + m, 0.0, np.pi))
             # Widen by float32 rounding of the stored axes so no sample falls off an edge.
-            cached = (lo + 1e-6, hi - 1e-6)
+            cached = (lo + 1e-6, hi - 1e-6, self.axis.astype(float))
             object.__setattr__(self, "_cos", cached)
         return cached
 
@@ -308,8 +444,9 @@ class CapabilityMap:
             n_roll=self.bins.n_roll,
             margin_rad=self.margin_rad,
             min_manipulability=self.min_manipulability,
+            bounds=None if self.bounds is None else self.bounds.to_json(),
         )
-        keep = self.count > 0  # only occupied voxels carry data
+        keep = self.manipulability > 0.0  # only voxels in the map carry data
         with open(path, "wb") as f:
             np.savez_compressed(
                 f,
@@ -362,6 +499,7 @@ class CapabilityMap:
                     float(meta["margin_rad"]),
                     float(meta["min_manipulability"]),
                     meta,
+                    None if meta.get("bounds") is None else ArmBounds.from_json(meta["bounds"]),
                 )
         except (OSError, KeyError, ValueError) as exc:
             raise LayupError(f"cannot read capability map {path}: {exc}") from None
@@ -478,18 +616,106 @@ def _shifted(a: np.ndarray, d: tuple[int, int, int], fill: float) -> np.ndarray:
     return out
 
 
-def _pool_cells(
-    grid: VoxelGrid, occupied: np.ndarray, cells: np.ndarray, all_neighbours: bool
-) -> np.ndarray:
-    """OR each occupied voxel's orientation cells with its occupied neighbours' cells."""
+def _pool(
+    grid: VoxelGrid,
+    count: np.ndarray,
+    axis: np.ndarray,
+    beta: np.ndarray,
+    cells: np.ndarray,
+    manipulability: np.ndarray,
+    speed: np.ndarray,
+    force: np.ndarray,
+    pool: str,
+    dilate: bool,
+) -> tuple[np.ndarray, ...]:
+    """Widen each voxel's summaries by its neighbours' (and give empty edge voxels theirs).
+
+    A voxel's finite sample misses orientations that a fresh configuration ending in it may
+    have; its neighbours' samples hold most of them, as reachable orientations change little
+    over a voxel. Cells are OR-ed; cones are widened to hold every neighbour's band, moved to
+    this voxel's principal axis by the triangle inequality (a direction within [b1, b2] of
+    axis a' lies within [b1 - t, b2 + t] of axis a, t = angle(a, a')). With ``dilate``, an
+    empty voxel next to sampled ones takes their pooled summaries too (the workspace's edge
+    voxels that sampling happened to miss); the arm's exact bounds then trim what that adds.
+
+    Returns:
+        ``(axis, beta, cells, manipulability, speed, force)`` pooled; a voxel is in the map
+        when its manipulability is positive.
+    """
     shape = grid.shape
-    occ = occupied.reshape(shape)
-    c = cells.reshape(*shape, -1)
+    occ = (count > 0).reshape(shape)
+    pooled = set(_OFFSETS if pool == "all" else [d for d in _OFFSETS if sum(map(abs, d)) == 1])
+    if pool == "none":
+        pooled = set()
+    new = np.zeros(shape, dtype=bool)
+    A = axis.reshape(*shape, 3, 3).astype(float)
+    target = occ.copy()
+    if dilate:
+        near = np.zeros(shape, dtype=bool)
+        a_sum = np.zeros_like(A)
+        m_sum = np.zeros(shape)
+        n_nb = np.zeros(shape)
+        sp = np.zeros(shape)
+        fo = np.zeros(shape)
+        M, S, F = (x.reshape(shape).astype(float) for x in (manipulability, speed, force))
+        for d in _OFFSETS:
+            on = _shifted(occ, d, False)
+            near |= on
+            a_sum += np.where(on[..., None, None], _shifted(A, d, 0.0), 0.0)
+            m_sum += np.where(on, _shifted(M, d, 0.0), 0.0)
+            n_nb += on
+            sp = np.maximum(sp, np.where(on, _shifted(S, d, 0.0), 0.0))
+            fo = np.maximum(fo, np.where(on, _shifted(F, d, 0.0), 0.0))
+        new = near & ~occ
+        norm = np.linalg.norm(a_sum, axis=-1, keepdims=True)
+        a_new = np.where(norm > 1e-9, a_sum / np.maximum(norm, 1e-300), np.eye(3))
+        A = np.where(new[..., None, None], a_new, A)
+        M = np.where(new, m_sum / np.maximum(n_nb, 1), M)
+        S = np.where(new, sp, S)
+        F = np.where(new, fo, F)
+        manipulability, speed, force = (x.ravel() for x in (M, S, F))
+        target |= new
+    B = beta.reshape(*shape, 3, 2).astype(float)
+    lo = np.where(occ[..., None], B[..., 0], np.inf)
+    hi = np.where(occ[..., None], B[..., 1], -np.inf)
+    lo0, hi0 = lo.copy(), hi.copy()
+    C = cells.reshape(*shape, -1)
+    out = C.copy()
+    for d in _OFFSETS:
+        # Sampled voxels pool from the ``pool`` neighbours, dilated ones from all 26.
+        on = ((target if d in pooled else new) & _shifted(occ, d, False))[..., None]
+        An = _shifted(axis.reshape(*shape, 3, 3).astype(float), d, 0.0)
+        t = np.arccos(np.clip(np.einsum("...kc,...kc->...k", A, An), -1.0, 1.0))
+        lo = np.where(on, np.minimum(lo, _shifted(lo0, d, np.inf) - t), lo)
+        hi = np.where(on, np.maximum(hi, _shifted(hi0, d, -np.inf) + t), hi)
+        out |= on & _shifted(C, d, False)
+    keep = target[..., None]
+    beta = np.stack(
+        [np.where(keep, np.clip(lo, 0.0, np.pi), 0.0), np.where(keep, np.clip(hi, 0.0, np.pi), 0.0)],
+        axis=-1,
+    ).reshape(-1, 3, 2)
+    return A.reshape(-1, 3, 3), beta, out.reshape(cells.shape), manipulability, speed, force
+
+
+def _dilate_directions(cells: np.ndarray, bins: OrientationBins, factor: float) -> np.ndarray:
+    """OR each direction bin's cells (every roll) with those of its neighbouring directions.
+
+    Neighbours are the directions within ``factor`` times the median spacing of the bins. A
+    voxel's few hundred samples leave direction bins next to reached ones unmarked although
+    the arm reaches them; the arm's exact bounds and the cones keep what this adds small.
+    """
+    if factor <= 0.0:
+        return cells
+    d, _, _ = bins._frames()
+    ang = np.arccos(np.clip(d @ d.T, -1.0, 1.0))
+    np.fill_diagonal(ang, np.inf)
+    near = ang < factor * float(np.median(ang.min(axis=1)))
+    c = cells.reshape(len(cells), bins.n_directions, bins.n_roll)
     out = c.copy()
-    offsets = _OFFSETS if all_neighbours else [d for d in _OFFSETS if sum(map(abs, d)) == 1]
-    for d in offsets:
-        take = (occ & _shifted(occ, d, False))[..., None]
-        out |= take & _shifted(c, d, False)
+    for k in range(bins.n_directions):
+        nb = np.flatnonzero(near[k])
+        if len(nb):
+            out[:, k] |= c[:, nb].any(axis=1)
     return out.reshape(cells.shape)
 
 
@@ -568,7 +794,9 @@ def build_capability_map(
     fill_voxels: int = 300,
     boundary_voxels: int = 300,
     ik_per_voxel: int = 3,
-    pool: str = "faces",
+    pool: str = "all",
+    dilate: bool = True,
+    dilate_directions: float = 1.3,
     densify: int = 2_000_000,
     densify_below: int = 300,
     margin_rad: float = np.deg2rad(2.0),
@@ -592,9 +820,13 @@ def build_capability_map(
         boundary_voxels: at most this many empty voxels next to reached ones are probed by
             IK, so the workspace boundary is confirmed rather than left to chance.
         ik_per_voxel: orientations tried per filled or probed voxel.
-        pool: orientation cells pooled from "none", the 6 "faces" or "all" 26 neighbours
-            (reachable orientations change smoothly with position; a finite sample of one
-            voxel misses some that its neighbours' samples hold).
+        pool: orientation cells and cones pooled from "none", the 6 "faces" or "all" 26
+            neighbours (reachable orientations change smoothly with position; a finite
+            sample of one voxel misses some that its neighbours' samples hold).
+        dilate: give empty voxels next to sampled ones their neighbours' pooled summaries
+            (edge voxels that sampling missed); the arm's exact bounds trim the excess.
+        dilate_directions: mark the direction bins within this many bin spacings of a
+            reached one as reached too (0 turns this off).
         densify: extra samples drawn by perturbing, by 0.05 rad per joint, samples of voxels
             with fewer than ``densify_below`` samples (0 turns this off).
         densify_below: what counts as a thinly sampled voxel.
@@ -697,9 +929,12 @@ def build_capability_map(
             report("edge densification", min(start + m, densify) / densify)
     occupied = acc.count > 0
     beta = np.where(occupied[:, None, None], acc.beta, 0.0)
-    if pool != "none":
-        occupied_cells = _pool_cells(grid, occupied, occupied_cells, pool == "all")
     stats_n = np.maximum(acc.stats_count, 1)
+    manip = np.where(acc.stats_count > 0, acc.sigma_sum / stats_n, 0.0)
+    axis, beta, occupied_cells, manip, speed, force = _pool(
+        grid, acc.count, axis, beta, occupied_cells, manip, acc.speed, acc.force, pool, dilate
+    )
+    occupied_cells = _dilate_directions(occupied_cells, bins, dilate_directions)
     meta = {
         "robot": "kuka_lbr_iiwa_14_r820",
         "T_link7_flange": robot.T_link7_flange.tolist(),
@@ -709,6 +944,8 @@ def build_capability_map(
         "n_ik_samples": int(len(Q_extra)),
         "seed": seed,
         "pool": pool,
+        "dilate": dilate,
+        "dilate_directions": dilate_directions,
         "densify": densify,
         "sparse_voxels_filled": int(len(sparse)),
         "boundary_voxels_probed": int(len(boundary)),
@@ -717,15 +954,16 @@ def build_capability_map(
         grid,
         bins,
         acc.count.astype(np.int32),
-        np.where(acc.stats_count > 0, acc.sigma_sum / stats_n, 0.0).astype(np.float32),
+        manip.astype(np.float32),
         axis.astype(np.float32),
         beta.astype(np.float32),
         np.packbits(occupied_cells, axis=1),
-        acc.speed.astype(np.float32),
-        acc.force.astype(np.float32),
+        speed.astype(np.float32),
+        force.astype(np.float32),
         margin_rad,
         min_manipulability,
         meta,
+        ArmBounds.of(robot),
     )
 
 

@@ -1,8 +1,11 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
 from plans.errors import LayupError
 from plans.robot.capability import (
+    ArmBounds,
     CapabilityMap,
     OrientationBins,
     VoxelGrid,
@@ -46,9 +49,10 @@ def test_the_summaries_lose_no_build_sample(robot, cmap):
 def test_recall_on_fresh_configurations(robot, cmap):
     Q = robot.random_configurations(np.random.default_rng(123), 50_000)
     T = robot.fk_batch(Q)
-    # A small, coarse build: the cells alone generalise best, the paper's cones less so.
-    assert cmap.accepts(T).mean() > 0.9
-    assert cmap.accepts_direction(T[:, :3, 3], T[:, :3, 2]).mean() > 0.99
+    # Even a small, coarse build misses almost nothing once its summaries are pooled over
+    # neighbouring voxels and directions (the full map misses none of 1e6: layup bench).
+    assert cmap.accepts(T).mean() > 0.999
+    assert cmap.accepts_direction(T[:, :3, 3], T[:, :3, 2]).mean() > 0.999
 
 
 def test_far_and_unreached_poses_are_rejected(robot, cmap):
@@ -135,3 +139,46 @@ def test_capacity_query_and_cache_location(robot, cmap, monkeypatch, tmp_path):
     assert speed[-1] == 0.0 and force[-1] == 0.0  # outside the map nothing is available
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     assert default_cache_path().parent == tmp_path / "layup"
+
+
+def test_arm_bounds_accept_every_configuration_and_reject_the_impossible(robot):
+    b = ArmBounds.of(robot)
+    d_min, d_max = b.shell_m
+    assert np.isclose(b.upper_m, 0.42) and np.isclose(b.fore_m, 0.40)
+    assert np.isclose(b.wrist_offset_m, 0.126) and np.isclose(d_max, 0.82)
+    T = robot.fk_batch(robot.random_configurations(np.random.default_rng(11), 200_000))
+    assert b.accepts(T[:, :3, 3], T[:, :3, 2]).all()  # necessary conditions: no recall lost
+    w = T[:, :3, 3] - b.wrist_offset_m * T[:, :3, 2] - b.shoulder
+    d = np.linalg.norm(w, axis=1)
+    assert d.min() >= d_min - 1e-9 and d.max() <= d_max + 1e-9
+    down = np.array([[0.0, 0.0, -1.0]])
+    # Wrist centre 0.3 m from the shoulder: inside the hole joint 4 cannot fold into.
+    assert not b.accepts(b.shoulder[None] + [[0.3, 0.0, 0.126]] + 0.126 * down, down)[0]
+    assert b.accepts(b.shoulder[None] + [[0.6, 0.0, 0.126]] + 0.126 * down, down)[0]
+    # Stretched out along x, the flange cannot point straight back at the shoulder (joint 6).
+    back = np.array([[-1.0, 0.0, 0.0]])
+    assert not b.accepts(b.shoulder[None] + [[0.8 - 0.126, 0.0, 0.0]], back)[0]
+    # Straight below the shoulder, stretched: joint 2 bends at most 120 degrees from up.
+    assert not b.accepts(b.shoulder[None] + [[0.0, 0.0, -0.8 - 0.126]], down)[0]
+    back = ArmBounds.from_json(b.to_json())
+    assert np.array_equal(back.shoulder, b.shoulder) and back.shell_m == b.shell_m
+
+
+def test_map_queries_apply_the_arm_bounds(robot, cmap):
+    assert cmap.bounds is not None
+    rng = np.random.default_rng(12)
+    T = np.tile(np.eye(4), (20_000, 1, 1))
+    T[:, :3, :3] = _random_rotations(rng, len(T))
+    T[:, :3, 3] = rng.uniform(-0.9, 0.9, (len(T), 3)) + [0.0, 0.0, 0.36]
+    inside = cmap.bounds.accepts(T[:, :3, 3], T[:, :3, 2])
+    acc = cmap.accepts(T)
+    assert not acc[~inside].any() and acc[inside].any()
+    assert not cmap.accepts_direction(T[~inside, :3, 3], T[~inside, :3, 2]).any()
+    loose = dataclasses.replace(cmap, bounds=None)
+    assert loose.accepts(T)[~inside].any()  # what the voxel summaries alone overpredict
+
+
+def test_dilated_edge_voxels_join_the_map(robot, cmap):
+    # Voxels no sample reached but next to reached ones carry their neighbours' summaries.
+    assert np.any(cmap.reachable & (cmap.count == 0))
+    assert np.all(cmap.manipulability[cmap.reachable] > 0.0)
