@@ -11,11 +11,13 @@ from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from scipy.linalg.lapack import dpbtrf as _dpbtrf
+from scipy.linalg.lapack import dpbtrs as _dpbtrs
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 
+from plans.drape import _kernel
 from plans.drape._blas import single_threaded_blas
 from plans.drape.particles import DistanceQuery, EnergyBreakdown, PlyModel, _Terms
 from plans.errors import JobError
@@ -131,6 +133,10 @@ class SolveResult:
             raise ValueError(f"start is {self.start!r}; use 'cold' or 'warm'")
 
 
+_EMPTY = np.zeros(1)
+_EMPTY_POS = np.zeros(1, dtype=np.int32)
+
+
 class FreeObjective:
     """Energy and analytic gradient over the free DOFs of one boundary condition.
 
@@ -172,7 +178,11 @@ class _BandedFactor:
     def solve(self, b: np.ndarray) -> np.ndarray:
         """Return ``A^-1 b`` for ``b`` of shape ``(3 nf,)``."""
         out = np.empty_like(b)
-        out[self.perm] = sla.cho_solve_banded((self.chol, False), b[self.perm], check_finite=False)
+        # LAPACK directly: scipy's cho_solve_banded adds ~20 us of checks to a ~10 us solve.
+        x, info = _dpbtrs(self.chol, b[self.perm], lower=0)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"banded triangular solve failed (info {info})")
+        out[self.perm] = x
         return out
 
 
@@ -272,9 +282,8 @@ class _MaskPlan:
         ab = ab.reshape(self.bw + 1, ndof)
         if shift:
             ab[self.bw] += shift
-        try:
-            chol = sla.cholesky_banded(ab, lower=False, check_finite=False)
-        except np.linalg.LinAlgError:
+        chol, info = _dpbtrf(ab, lower=0, overwrite_ab=1)
+        if info != 0:  # info > 0: not positive definite
             return None
         return _BandedFactor(chol, self.perm)
 
@@ -306,6 +315,17 @@ class DrapeSolver:
         self.options = options if options is not None else SolveOptions()
         self._plans: OrderedDict[bytes, _MaskPlan] = OrderedDict()
         self._k_scale = 1.0
+        mat = model.material
+        self._shear_c = _kernel.shear_constants(model._shear_scale, mat.shear_a, mat.shear_b)
+        self._bend_c = _kernel.bend_constants(
+            model.rho,
+            mat.bend_smoothing_rad,
+            mat.bend_a1,
+            mat.bend_b1,
+            mat.bend_a2,
+            mat.bend_b2,
+            mat.bend_linear_above_rad,
+        )
 
     def _plan(self, fixed: np.ndarray) -> _MaskPlan:
         key = np.packbits(fixed).tobytes()
@@ -426,7 +446,7 @@ class DrapeSolver:
             eps = 1e-6 / max(float(np.abs(delta).max()), 1e-12)
             probe = x_sol.copy()
             probe[plan.fixed_idx] += eps * delta
-            _, g_probe, _ = self.model._evaluate(probe, plan.terms, order=1)
+            g_probe = self._kern(plan, probe, 1, spring_scale=1.0)[1]
             coupling = (g_probe[plan.free_dofs] - g_sol) / eps
             x[plan.free_idx] += lu.solve(-coupling).reshape(-1, 3)
         else:
@@ -464,16 +484,82 @@ class DrapeSolver:
         hb = pen.stiffness_n_m * (act[:, None, None] * grad_d[:, :, None] * grad_d[:, None, :])
         return e, g.ravel(), hb
 
+    def _kern(self, plan: _MaskPlan, x: np.ndarray, order: int, spring_scale: float | None = None):
+        """The compiled Eq. 2 over the plan's terms: ``(energy parts, grad, data, clamp)``.
+
+        ``grad`` is over all DOFs ``(3 n,)`` (order >= 1); ``data`` and ``clamp`` are the CSR
+        data of the free Hessian and of the compressed-spring clamp, ``(nnz,)`` (order 2).
+        """
+        m = self.model
+        mat = m.material
+        t = plan.terms
+        k = mat.spring_k_n_m * (self._k_scale if spring_scale is None else spring_scale)
+        grad = np.empty(3 * m.n) if order >= 1 else _EMPTY
+        data = np.empty(plan.nnz + 1) if order >= 2 else _EMPTY
+        clamp = np.empty(plan.nnz + 1) if order >= 2 else _EMPTY
+        parts = _kernel.evaluate(
+            np.ascontiguousarray(x, dtype=float),
+            t.links,
+            t.hinges,
+            t.hinge_scale,
+            t.corners,
+            m.link_m,
+            k,
+            m.particle_weight_n,
+            self._shear_c,
+            self._bend_c,
+            order,
+            plan.pos,
+            grad,
+            data,
+            clamp,
+        )
+        return parts, grad, data[: plan.nnz], clamp[: plan.nnz]
+
+    def _whole(self, x: np.ndarray, order: int):
+        """The compiled Eq. 2 over the whole ply (fixed-only terms included)."""
+        m = self.model
+        t = m._all
+        grad = np.empty(3 * m.n) if order >= 1 else _EMPTY
+        parts = _kernel.evaluate(
+            np.ascontiguousarray(x, dtype=float).reshape(-1, 3),
+            t.links,
+            t.hinges,
+            t.hinge_scale,
+            t.corners,
+            m.link_m,
+            m.material.spring_k_n_m,
+            m.particle_weight_n,
+            self._shear_c,
+            self._bend_c,
+            min(order, 1),
+            _EMPTY_POS,
+            grad,
+            _EMPTY,
+            _EMPTY,
+        )
+        return parts, grad
+
+    def _breakdown(self, plan: _MaskPlan, x: np.ndarray) -> EnergyBreakdown:
+        return EnergyBreakdown(*self._whole(x, 0)[0])
+
+    def gradient(self, x: np.ndarray) -> np.ndarray:
+        """Gradient of Eq. 2 (N) at positions ``(rows, cols, 3)``, as :meth:`PlyModel.gradient`.
+
+        Compiled: about ten times faster than the model's vectorised reference.
+        """
+        x = self.model._flat(x)
+        return self._whole(x, 1)[1].reshape(*self.model.shape, 3)
+
     def _energy0(self, plan: _MaskPlan, x: np.ndarray) -> float:
-        parts, _, _ = self.model._evaluate(x, plan.terms, order=0, spring_scale=self._k_scale)
-        e = sum(parts)
+        e = sum(self._kern(plan, x, 0)[0])
         if self.options.contact is not None:
             e += self._contact(plan, x, 0)[0]
         return e
 
     def _evaluate1(self, plan: _MaskPlan, x: np.ndarray) -> tuple[float, np.ndarray]:
         """Energy and free gradient ``(3 nf,)`` only (for a convergence check)."""
-        parts, g, _ = self.model._evaluate(x, plan.terms, order=1, spring_scale=self._k_scale)
+        parts, g, _, _ = self._kern(plan, x, 1)
         e = sum(parts)
         gf = g[plan.free_dofs]
         if self.options.contact is not None:
@@ -482,26 +568,20 @@ class DrapeSolver:
         return e, gf
 
     def _evaluate2(self, plan: _MaskPlan, x: np.ndarray):
-        """Energy, free gradient ``(3 nf,)``, exact Hessian CSR data, spring-clamp blocks."""
-        parts, g, blocks = self.model._evaluate(
-            x, plan.terms, order=3, spring_scale=self._k_scale
-        )
+        """Energy, free gradient ``(3 nf,)``, exact Hessian CSR data, spring-clamp CSR data."""
+        parts, g, data, clamp = self._kern(plan, x, 2)
         e = sum(parts)
         gf = g[plan.free_dofs]
-        vals = np.concatenate([b.ravel() for b in blocks[:3]])
-        data = np.bincount(plan.pos, weights=vals, minlength=plan.nnz + 1)[: plan.nnz]
         if self.options.contact is not None:
             ec, gc, hc = self._contact(plan, x, 2)
             e += ec
             gf = gf + gc
             np.add.at(data, plan.diag_block_pos, hc.ravel())
-        return e, gf, data, blocks[3]
+        return e, gf, data, clamp
 
-    def _clamped(self, plan: _MaskPlan, data: np.ndarray, fix: np.ndarray) -> np.ndarray:
+    def _clamped(self, plan: _MaskPlan, data: np.ndarray, clamp: np.ndarray) -> np.ndarray:
         """Hessian data with the compressed springs' negative transverse stiffness removed."""
-        fix = fix.ravel()
-        extra = np.bincount(plan.pos[: fix.size], weights=fix, minlength=plan.nnz + 1)
-        return data + extra[: plan.nnz]
+        return data + clamp
 
     def _csr(self, plan: _MaskPlan, data: np.ndarray) -> sp.csc_matrix:
         ndof = 3 * plan.nf
@@ -586,7 +666,7 @@ class DrapeSolver:
         size would take (a guess squeezed onto its fixed particles; not one hung from a line).
         """
         m = self.model
-        spring = m._evaluate(x, plan.terms, order=0)[0][0]
+        spring = self._kern(plan, x, 0, spring_scale=1.0)[0][0]
         weight = m.particle_weight_n * m.n
         return spring > weight * max(m.rows, m.cols) * m.link_m
 
@@ -689,7 +769,7 @@ class DrapeSolver:
                 message = f"not converged after {it} Newton steps (max force {gnorm:.3g} N)"
             plan.last = (x.copy(), g.copy(), lu) if converged and lu is not None else None
         pos = x.reshape(*self.model.shape, 3)
-        bd = self.model.energy_breakdown(pos)
+        bd = self._breakdown(plan, x)
         if opts.contact is not None and plan.nf:
             bd = EnergyBreakdown(
                 bd.spring_j, bd.shear_j, bd.bending_j, bd.gravity_j, self._contact(plan, x, 0)[0]

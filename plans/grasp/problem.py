@@ -20,7 +20,6 @@ from plans.errors import InfeasibleError, JobError
 from plans.expert import GRASP1, GRASP2, ON_LINE
 from plans.material import Material
 
-GRAVITY_MPS2 = 9.80665
 ROBOT_NAMES = ("grasp1", "grasp2")
 
 
@@ -126,10 +125,9 @@ class GraspProblem:
         self.solver = DrapeSolver(self.model, solve_options)
         self.grasp_points = result.expert.grasp_points
         m = self.model
-        self.particle_weight_n = m.particle_mass_kg * GRAVITY_MPS2
-        self.energy_ref_j = (
-            m.particle_mass_kg * m.n * GRAVITY_MPS2 * self.settings.energy_ref_height_m
-        )
+        # The model's own gravity, so that U and its gradient are those of the solved energy.
+        self.particle_weight_n = m.particle_weight_n
+        self.energy_ref_j = m.particle_weight_n * m.n * self.settings.energy_ref_height_m
         self._frames = np.array([self._frame(g) for g in self.grasp_points]).reshape(-1, 3, 3)
         for robot in (GRASP1, GRASP2):
             for s in range(1, self.n_stages + 1):
@@ -278,6 +276,30 @@ class GraspProblem:
         if not state.converged:
             cost = math.inf  # an unconverged state is not a state of the ply; never choose it
         return StageEval(cost, energy, n_c, n_f, state.converged, colliding)
+
+    def energy_gradient(self, state: SolveResult, holds: list[tuple[int, tuple]]) -> np.ndarray:
+        """Gradient of the stage's energy cost term over each hold's (Y, Z), shape ``(k, 2)``.
+
+        At an equilibrium the free particles' own derivatives vanish (the envelope theorem), so
+        the derivative of the energy ``U`` of :meth:`price` with respect to where a gripper holds
+        is the derivative of the deformation energy with respect to the held particles alone,
+        the reaction the gripper feels, projected on the lattice axes. It costs one gradient
+        evaluation instead of two or four extra solves per lattice step.
+        """
+        s = self.settings
+        b = state.breakdown
+        x = state.positions
+        free = ~state.fixed
+        lift = float(((x[..., 2] - self.nodes[..., 2]) * free).sum()) * self.particle_weight_n
+        sign = 1.0 if b.spring_j + b.shear_j + b.bending_j + lift >= 0.0 else -1.0
+        g = self.solver.gradient(x)
+        g[..., 2] -= self.particle_weight_n  # a held particle's own weight is not in U
+        out = np.zeros((len(holds), 2))
+        for k, (gp, _) in enumerate(holds):
+            a, bn = self.grasp_points[gp].nodes
+            f = self._frames[gp]
+            out[k] = (g[a] + g[bn]) @ f[:, 1:]
+        return sign * s.w_energy / self.energy_ref_j / self.n_stages * out
 
     def transition_cost(self, loc_a: np.ndarray, loc_b: np.ndarray) -> float:
         """``w3 * ||l_a - l_b|| / d_ref``: the regrasp term of Eq. 3 between two stages."""

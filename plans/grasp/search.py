@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from plans.drape import _kernel
 from plans.drape.solver import SolveResult
 from plans.errors import JobError
 from plans.grasp.problem import GraspProblem, StageEval
@@ -134,10 +135,16 @@ class _Worker:
         return out
 
     def search(self, robot: int, stage: int, gp: int, start: YZ) -> NodeResult:
-        """Location assignment: steepest descent over the Y/Z lattice from ``start``.
+        """Location assignment: gradient-guided descent over the Y/Z lattice from ``start``.
 
-        Unit lattice steps: coarser first steps were tried and cost more solves, because a
-        long move is far from the warm start and the solve needs more Newton steps.
+        At each location the analytic gradient of the energy term (the gripper's reaction,
+        :meth:`GraspProblem.energy_gradient`) ranks the four lattice moves; the last successful
+        move goes first (the collision term has no gradient, but its slope persists), and the
+        first move that lowers the stage cost is taken. A location is final when none of its
+        four neighbours is cheaper, as in steepest descent, but a move usually costs one solve
+        instead of three or four. Unit lattice steps: coarser steps were tried and cost more
+        solves, because a long move is far from the warm start and the solve needs more Newton
+        steps.
         """
         p = self.p
         s0, u0 = self.solves, self.unconverged
@@ -146,20 +153,33 @@ class _Worker:
         evals[cur] = self._eval(robot, stage, [(gp, cur)])
         moves = 0
         step = p.settings.step_m
+        last: YZ | None = None
         while moves < p.settings.max_local_steps:
-            nbs = []
-            for dy, dz in ((0.0, step), (0.0, -step), (step, 0.0), (-step, 0.0)):
-                nb = p.snap((cur[0] + dy, cur[1] + dz))
+            here_ev, here_state = evals[cur]
+            dirs = [(0.0, step), (0.0, -step), (step, 0.0), (-step, 0.0)]
+            grad = None
+            if here_state.converged:
+                grad = p.energy_gradient(here_state, [(gp, cur)])[0]
+                dirs.sort(key=lambda d: grad[0] * d[0] + grad[1] * d[1])
+            if last is not None:
+                dirs.remove(last)
+                dirs.insert(0, last)
+            moved = False
+            for d in dirs:
+                if grad is not None and here_ev.n_colliding == 0 and grad @ d >= 0.0:
+                    # Nothing touches here, so no move can lower the collision term, and the
+                    # energy does not fall along d (to first order): d cannot be better.
+                    continue
+                nb = p.snap((cur[0] + d[0], cur[1] + d[1]))
                 if nb == cur or not p.in_bounds(nb):
                     continue
                 if nb not in evals:
                     evals[nb] = self._eval(robot, stage, [(gp, nb)])
-                nbs.append(nb)
-            best = min(nbs, key=lambda k: evals[k][0].cost, default=cur)
-            if evals[best][0].cost < evals[cur][0].cost - 1e-12:
-                cur = best
-                moves += 1
-            else:
+                if evals[nb][0].cost < here_ev.cost - 1e-12:
+                    cur, last, moved = nb, d, True
+                    moves += 1
+                    break
+            if not moved:
                 break
         ev, state = evals[cur]
         return NodeResult(
@@ -260,6 +280,7 @@ class Evaluator:
         else:
             global _PROBLEM
             _PROBLEM = problem  # inherited by the forked workers, never pickled
+            _kernel.warm_up()  # and so is the solver's machine code
             ctx = mp.get_context("fork")
             self._pools = [
                 ProcessPoolExecutor(1, mp_context=ctx, initializer=_init_worker)

@@ -144,3 +144,26 @@ def test_stages_that_leave_no_grasp_point_are_an_error():
 def test_weights_must_sum_to_one():
     with pytest.raises(JobError, match="sum to 1"):
         GraspSettings(w_energy=0.5, w_collision=0.5, w_regrasp=0.5)
+
+
+def test_energy_gradient_matches_finite_differences_of_solves(small):
+    # The envelope theorem: the held particles' reaction is the derivative of the solved
+    # energy with respect to where the gripper holds, though every free particle moves too.
+    p = small
+    stage = 2
+    gp = p.nodes_of(0, stage)[0]
+    yz = (0.01, 0.03)
+    state = p.solve(0, stage, [(gp, yz)])
+    assert state.converged
+    grad = p.energy_gradient(state, [(gp, yz)])[0]
+    s = p.settings
+    unit = s.w_energy / p.energy_ref_j / p.n_stages
+    h = 1e-3
+    fd = []
+    for axis in range(2):
+        step = np.eye(2)[axis] * h
+        up = p.price(0, stage, p.solve(0, stage, [(gp, tuple(np.add(yz, step)))], warm=state))
+        dn = p.price(0, stage, p.solve(0, stage, [(gp, tuple(np.subtract(yz, step)))], warm=state))
+        fd.append(unit * (up.energy_j - dn.energy_j) / (2 * h))
+    assert np.abs(grad).max() > 0
+    assert np.allclose(grad, fd, rtol=2e-3, atol=1e-4 * np.abs(grad).max())
