@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import pinocchio as pin
 import pybullet as pb
 from scipy.linalg.lapack import dposv as _dposv
 
@@ -66,6 +67,7 @@ class Arm:
         max_speed_rad_s: Joint speed bounds of the emulated motors, rad/s, (7,).
         sleep_at_rest: Let the physics engine put the arm to sleep (Bullet's deactivation)
             after it has held a position perfectly still for 2 s; see :meth:`_sleep_allowed`.
+        dt_s: The physics time step, s (the impedance law's damping is implicit over it).
     """
 
     def __init__(
@@ -78,9 +80,11 @@ class Arm:
         q0_rad: np.ndarray,
         max_speed_rad_s: np.ndarray | None = None,
         sleep_at_rest: bool = False,
+        dt_s: float = 1e-3,
     ) -> None:
         self.client, self.name, self.tool = client, name, tool
         self.sleep_at_rest = bool(sleep_at_rest)
+        self.dt_s = float(dt_s)
         self.T_world_robot = np.array(T_world_robot, dtype=float)
         self.max_torque_nm = np.asarray(max_torque_nm, dtype=float)
         self._min_torque_nm = -self.max_torque_nm
@@ -110,6 +114,8 @@ class Arm:
         else:
             self.contact_links, payload_tool, self.T_flange_tcp = (), None, np.eye(4)
         self.model = Iiwa14(payload=payload_tool.payload if payload_tool else None)
+        self._pin_model = self.model.pinocchio_model
+        self._pin_data = self._pin_model.createData()
         self.joints = list(range(N_JOINTS))
         # Datasheet speeds bound the motors, not the URDF's 10 rad/s placeholder.
         speeds = np.radians(IIWA14_MAX_SPEED_DEG_S) if max_speed_rad_s is None else max_speed_rad_s
@@ -236,6 +242,7 @@ class Arm:
             self._stiffness_n_m * APPARENT_MASS_KG
         )
         self._force_ff_n = np.array([0.0, 0.0, float(imp.contact_force_n)])
+        self._damping6 = np.concatenate([self._damping_n_s_m, [ROT_DAMPING_NMS_RAD] * 3])
         self._hold_T = self.model.kinematics(q, self.T_flange_tcp)[0]
         self._hold_q = q
 
@@ -315,38 +322,50 @@ class Arm:
 
         The law is frame-invariant, so it is evaluated in the robot's base frame, where the
         planner's model gives pose and Jacobian in one call (no world-frame rotations per step).
-        This runs at the physics rate: it is written as few numpy calls as possible.
+
+        Damping is implicit (backward Euler): the damping torque acts on the joint speed the
+        next step will have under it, ``-D (M + dt D)^-1 M qd``, not on today's speed. An
+        explicit ``-D qd`` is unstable once ``dt D / M`` exceeds 2 on some mode, and the
+        wrist's roll (the roller spinning about its TCP's z, 0.0014 kg m^2) reaches 4.7 with
+        the rotational and nullspace damping: it rang at 500 Hz and the contact force
+        alternated by +-1.7 N from one step to the next. ``M`` is the planner model's mass
+        matrix (its tool a point mass: close enough for a damping that cannot overshoot).
         """
         s = pb.getJointStates(self.body, self.joints, physicsClientId=self.client)
         q = np.array([x[0] for x in s])
         qd = np.array([x[1] for x in s])
         T, J = self.model.kinematics(q, self.T_flange_tcp)
         R_d = T_d[:3, :3]
-        twist = J @ qd
-        # The spring and damper act along the commanded tool axes; work in that frame.
+        # Springs: translation along the commanded tool axes, plus the commanded force along
+        # tool z; orientation error as the skew part of R_d R^T (sin of the angle about its
+        # axis), exact enough for a restoring moment and free of a log's branch cuts.
         e_tool = (T_d[:3, 3] - T[:3, 3]) @ R_d
-        v_tool = twist[:3] @ R_d
-        f_tool = self._stiffness_n_m * e_tool - self._damping_n_s_m * v_tool + self._force_ff_n
-        # Orientation error as the skew part of R_d R^T (sin of the angle about its axis):
-        # exact enough for a restoring moment, and free of a log's branch cuts.
         E = R_d @ T[:3, :3].T
         wrench = np.empty(6)
-        wrench[:3] = R_d @ f_tool
+        wrench[:3] = R_d @ (self._stiffness_n_m * e_tool + self._force_ff_n)
         wrench[3] = E[2, 1] - E[1, 2]
         wrench[4] = E[0, 2] - E[2, 0]
         wrench[5] = E[1, 0] - E[0, 1]
         wrench[3:] *= 0.5 * ROT_STIFFNESS_NM_RAD
-        wrench[3:] -= ROT_DAMPING_NMS_RAD * twist[3:]
-        # Nullspace of the task, I - J^T (J J^T)^-1 J, applied to the elbow's posture spring
-        # and damper without forming the 7x7 projector.
-        v = NULL_STIFFNESS_NM_RAD * (q_null - q) - NULL_DAMPING_NMS_RAD * qd
-        y = _dposv(J @ J.T + _JJT_REG, J @ v)[1]
+        # Nullspace projector of the task, I - J^T (J J^T)^-1 J, for the elbow's posture.
+        null = _EYE7 - J.T @ _dposv(J @ J.T + _JJT_REG, J)[1]
+        # Joint-space damping: the tool-axis and rotational dampers through J, and the
+        # nullspace damper.
+        Jt = np.empty((6, N_JOINTS))
+        Jt[:3] = R_d.T @ J[:3]
+        Jt[3:] = J[3:]
+        D = Jt.T @ (self._damping6[:, None] * Jt)
+        D += NULL_DAMPING_NMS_RAD * null
+        M = pin.crba(self._pin_model, self._pin_data, q)
+        M = np.triu(M) + np.triu(M, 1).T
+        qd_next = _dposv(M + self.dt_s * D, M @ qd)[1]
         # Gravity and Coriolis of the arm and its tool, from the simulator's own model.
         g = pb.calculateInverseDynamics(
             self.body, q.tolist(), qd.tolist(), _ZEROS7, physicsClientId=self.client
         )
-        tau = J.T @ (wrench - y)
-        tau += v
+        tau = J.T @ wrench
+        tau += null @ (NULL_STIFFNESS_NM_RAD * (q_null - q))
+        tau -= D @ qd_next
         tau += g
         np.minimum(tau, self.max_torque_nm, out=tau)
         np.maximum(tau, self._min_torque_nm, out=tau)

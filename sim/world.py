@@ -238,6 +238,7 @@ class World:
                 Q_PARK if q0_rad is None else q0_rad,
                 np.radians(IIWA14_MAX_SPEED_DEG_S) if max_speed_rad_s is None else max_speed_rad_s,
                 sleep_at_rest=self.options.sleep_at_rest,
+                dt_s=self.dt_s,
             )
             # The base stands on the table: that contact carries no information.
             pb.setCollisionFilterPair(arm.body, self.table, -1, -1, 0, physicsClientId=self.client)
