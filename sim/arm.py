@@ -11,9 +11,9 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 import pybullet as pb
-from scipy.linalg.lapack import dposv as _dposv
 
 from plans.robot.model import Iiwa14
+from sim._impedance import impedance_torques as _compiled_law
 from sim.urdf import FINGER_LINKS, ROLLER_LINK, TCP_LINK, ToolSpec, arm_urdf
 
 N_JOINTS = 7
@@ -40,8 +40,8 @@ ROLLER_CONTACT_STIFFNESS_N_M = 4.0e4
 ROLLER_CONTACT_DAMPING_NS_M = 400.0
 
 
-_EYE7 = np.eye(N_JOINTS)
-_JJT_REG = 1e-6 * np.eye(6)
+#: Regularisation of J J^T in the nullspace projector.
+_JJT_REG_VALUE = 1e-6
 _ZEROS7 = [0.0] * N_JOINTS
 
 
@@ -318,57 +318,22 @@ class Arm:
                 self._position_hold(last)
 
     def _impedance_torques(self, T_d: np.ndarray, q_null: np.ndarray) -> None:
-        """One step of the impedance law; ``T_d`` is the desired TCP pose in the base frame.
-
-        The law is frame-invariant, so it is evaluated in the robot's base frame, where the
-        planner's model gives pose and Jacobian in one call (no world-frame rotations per step).
-
-        Damping is implicit (backward Euler): the damping torque acts on the joint speed the
-        next step will have under it, ``-D (M + dt D)^-1 M qd``, not on today's speed. An
-        explicit ``-D qd`` is unstable once ``dt D / M`` exceeds 2 on some mode, and the
-        wrist's roll (the roller spinning about its TCP's z, 0.0014 kg m^2) reaches 4.7 with
-        the rotational and nullspace damping: it rang at 500 Hz and the contact force
-        alternated by +-1.7 N from one step to the next. ``M`` is the planner model's mass
-        matrix (its tool a point mass: close enough for a damping that cannot overshoot).
-        """
+        """One step of the impedance law (:func:`impedance_law`, compiled); ``T_d`` in the
+        robot's base frame, where the planner's model gives pose and Jacobian in one call."""
         s = pb.getJointStates(self.body, self.joints, physicsClientId=self.client)
         q = np.array([x[0] for x in s])
         qd = np.array([x[1] for x in s])
         T, J = self.model.kinematics(q, self.T_flange_tcp)
-        R_d = T_d[:3, :3]
-        # Springs: translation along the commanded tool axes, plus the commanded force along
-        # tool z; orientation error as the skew part of R_d R^T (sin of the angle about its
-        # axis), exact enough for a restoring moment and free of a log's branch cuts.
-        e_tool = (T_d[:3, 3] - T[:3, 3]) @ R_d
-        E = R_d @ T[:3, :3].T
-        wrench = np.empty(6)
-        wrench[:3] = R_d @ (self._stiffness_n_m * e_tool + self._force_ff_n)
-        wrench[3] = E[2, 1] - E[1, 2]
-        wrench[4] = E[0, 2] - E[2, 0]
-        wrench[5] = E[1, 0] - E[0, 1]
-        wrench[3:] *= 0.5 * ROT_STIFFNESS_NM_RAD
-        # Nullspace projector of the task, I - J^T (J J^T)^-1 J, for the elbow's posture.
-        null = _EYE7 - J.T @ _dposv(J @ J.T + _JJT_REG, J)[1]
-        # Joint-space damping: the tool-axis and rotational dampers through J, and the
-        # nullspace damper.
-        Jt = np.empty((6, N_JOINTS))
-        Jt[:3] = R_d.T @ J[:3]
-        Jt[3:] = J[3:]
-        D = Jt.T @ (self._damping6[:, None] * Jt)
-        D += NULL_DAMPING_NMS_RAD * null
         M = pin.crba(self._pin_model, self._pin_data, q)
-        M = np.triu(M) + np.triu(M, 1).T
-        qd_next = _dposv(M + self.dt_s * D, M @ qd)[1]
         # Gravity and Coriolis of the arm and its tool, from the simulator's own model.
-        g = pb.calculateInverseDynamics(
+        bias = np.array(pb.calculateInverseDynamics(
             self.body, q.tolist(), qd.tolist(), _ZEROS7, physicsClientId=self.client
-        )
-        tau = J.T @ wrench
-        tau += null @ (NULL_STIFFNESS_NM_RAD * (q_null - q))
-        tau -= D @ qd_next
-        tau += g
-        np.minimum(tau, self.max_torque_nm, out=tau)
-        np.maximum(tau, self._min_torque_nm, out=tau)
+        ))  # fmt: skip
+        tau = _compiled_law(
+            q, qd, T, J, M, T_d, q_null, self._stiffness_n_m, self._damping6, self._force_ff_n,
+            bias, self.max_torque_nm, self.dt_s, ROT_STIFFNESS_NM_RAD, NULL_STIFFNESS_NM_RAD,
+            NULL_DAMPING_NMS_RAD, _JJT_REG_VALUE,
+        )  # fmt: skip
         self._torque_cmd = tau
         pb.setJointMotorControlArray(
             self.body, self.joints, pb.TORQUE_CONTROL, forces=tau.tolist(),
@@ -414,6 +379,58 @@ class Arm:
             )
         ))  # fmt: skip
 
+
+
+def impedance_law(
+    q: np.ndarray,
+    qd: np.ndarray,
+    T: np.ndarray,
+    J: np.ndarray,
+    M_upper: np.ndarray,
+    T_d: np.ndarray,
+    q_null: np.ndarray,
+    stiffness: np.ndarray,
+    damping6: np.ndarray,
+    force_ff: np.ndarray,
+    bias: np.ndarray,
+    tau_max: np.ndarray,
+    dt: float,
+    rot_stiffness: float = ROT_STIFFNESS_NM_RAD,
+    null_stiffness: float = NULL_STIFFNESS_NM_RAD,
+    null_damping: float = NULL_DAMPING_NMS_RAD,
+    jjt_reg: float = 1e-6,
+) -> np.ndarray:
+    """The torque-level Cartesian impedance law, N m, (7,) (the readable reference).
+
+    Everything in the robot's base frame (the law is frame-invariant): TCP pose ``T`` and
+    Jacobian ``J`` (rows v, omega) at ``q``, desired pose ``T_d``. A spring along the desired
+    tool axes plus the commanded force ``force_ff`` (along tool z when pressing), a rotational
+    spring on the skew part of ``R_d R^T`` (the sine of the angle about its axis: exact enough
+    for a restoring moment, free of a log's branch cuts), a posture spring in the task's
+    nullspace, gravity and Coriolis ``bias``, clipped to ``tau_max``.
+
+    Damping is implicit (backward Euler): the damping torque acts on the joint speed the next
+    step will have under it, ``-D (M + dt D)^-1 M qd``, not on today's speed. An explicit
+    ``-D qd`` is unstable once ``dt D / M`` exceeds 2 on some mode, and the wrist's roll (the
+    roller spinning about its TCP's z, 0.0014 kg m^2) reaches 4.7 with the rotational and
+    nullspace damping: it rang at 500 Hz and the contact force alternated by +-1.7 N from one
+    step to the next. ``M_upper`` (upper triangle read) is the planner model's mass matrix,
+    its tool a point mass: close enough for a damping that cannot overshoot.
+    """
+    M = np.triu(M_upper) + np.triu(M_upper, 1).T
+    R_d = T_d[:3, :3]
+    e_tool = (T_d[:3, 3] - T[:3, 3]) @ R_d
+    E = R_d @ T[:3, :3].T
+    wrench = np.concatenate([
+        R_d @ (stiffness * e_tool + force_ff),
+        0.5 * rot_stiffness * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]]),
+    ])  # fmt: skip
+    null = np.eye(N_JOINTS) - J.T @ np.linalg.solve(J @ J.T + jjt_reg * np.eye(6), J)
+    Jt = np.vstack([R_d.T @ J[:3], J[3:]])
+    D = Jt.T @ np.diag(damping6) @ Jt + null_damping * null
+    qd_next = np.linalg.solve(M + dt * D, M @ qd)
+    tau = J.T @ wrench + null @ (null_stiffness * (q_null - q)) - D @ qd_next + bias
+    return np.clip(tau, -tau_max, tau_max)
 
 def _quat(R: np.ndarray) -> list[float]:
     """Quaternion (x, y, z, w) of a rotation matrix."""

@@ -1,0 +1,63 @@
+"""The compiled impedance law against its numpy reference, and the implicit damping's point."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+
+from plans.robot.model import Iiwa14
+from plans.robot.tools import Roller
+from sim import arm as sa
+from sim._impedance import impedance_torques
+
+
+def _state(rng: np.random.Generator, model: Iiwa14, T_flange_tcp: np.ndarray):
+    q = rng.uniform(-1.5, 1.5, 7)
+    qd = rng.normal(0.0, 0.3, 7)
+    T, J = model.kinematics(q, T_flange_tcp)
+    M = pin.crba(model.pinocchio_model, model.pinocchio_model.createData(), q).copy()
+    T_d = T.copy()
+    T_d[:3, 3] += rng.normal(0.0, 0.005, 3)
+    a = rng.normal(0.0, 0.05, 3)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    T_d[:3, :3] = T[:3, :3] @ (np.eye(3) + K + 0.5 * K @ K)  # near a rotation; any R_d will do
+    return q, qd, T, J, M, T_d
+
+
+def test_compiled_law_matches_the_numpy_reference():
+    rng = np.random.default_rng(3)
+    roller = Roller()
+    model = Iiwa14(payload=roller.payload)
+    stiffness = np.array([3000.0, 3000.0, 2000.0])
+    damping6 = np.concatenate([2 * 0.8 * np.sqrt(stiffness * sa.APPARENT_MASS_KG),
+                               [sa.ROT_DAMPING_NMS_RAD] * 3])  # fmt: skip
+    force = np.array([0.0, 0.0, 20.0])
+    tau_max = sa.IIWA14_MAX_TORQUE_NM
+    for _ in range(20):
+        q, qd, T, J, M, T_d = _state(rng, model, roller.T_flange_tcp)
+        q_null = q + rng.normal(0.0, 0.1, 7)
+        bias = rng.normal(0.0, 5.0, 7)
+        args = (q, qd, T, J, M, T_d, q_null, stiffness, damping6, force, bias, tau_max, 1e-3)
+        ref = sa.impedance_law(*args)
+        got = impedance_torques(*args, sa.ROT_STIFFNESS_NM_RAD, sa.NULL_STIFFNESS_NM_RAD,
+                                sa.NULL_DAMPING_NMS_RAD, 1e-6)  # fmt: skip
+        np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9)
+
+
+def test_implicit_damping_cannot_overshoot_the_light_wrist():
+    # One joint of inertia m under damping d: explicit Euler multiplies its speed by
+    # (1 - dt d / m) per step (|.| > 1 past dt d / m = 2: ringing); the implicit law by
+    # m / (m + dt d), in (0, 1) for any damping.
+    m, d, dt = 0.0014, 6.6, 1e-3
+    assert abs(1 - dt * d / m) > 1
+    M = np.diag([2.5, 2.8, 1.0, 0.9, 0.02, 0.05, m])
+    J = np.zeros((6, 7))
+    J[5, 6] = 1.0  # the tool's roll is joint 7
+    qd = np.zeros(7)
+    qd[6] = 1.0
+    T = np.eye(4)
+    tau = sa.impedance_law(np.zeros(7), qd, T, J, M, T, np.zeros(7), np.zeros(3),
+                           np.array([0, 0, 0, 0, 0, d]), np.zeros(3), np.zeros(7),
+                           np.full(7, 1e3), dt, null_damping=0.0)  # fmt: skip
+    qd_after = qd[6] + dt * tau[6] / m
+    assert 0 < qd_after < 1
