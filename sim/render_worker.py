@@ -1,7 +1,9 @@
 """A depth renderer in a child process, so that frames render while the physics steps on.
 
 Holds a ``SceneRenderer`` in the child and forwards scene set-up and frame requests over a
-pipe; results come back in request order. No noise, no clock: the world decides what to render.
+pipe; results come back in request order. The child also applies the sensor noise the world
+asks for (seeded per frame, so the picture is the same as rendered in the loop); no clock:
+the world decides what to render and when.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from sim.camera import Pinhole
+from sim.camera import DepthNoise, Pinhole, apply_noise
 from sim.urdf import SCRATCH_ENV, scratch_dir
 
 
@@ -33,12 +35,16 @@ def _serve(conn: Any, near_m: float, far_m: float, arm_triangles: int | None) ->
             if msg[0] == "call":
                 getattr(renderer, msg[1])(*msg[2])
                 continue
-            _, key, k, T, arm_q, ply = msg
+            _, key, k, T, arm_q, ply, noise, seed = msg
+            t0 = time.perf_counter()
             for name, q in arm_q.items():
                 renderer.sync_arm(name, q)
             if ply is not None:
                 renderer.sync_ply(*ply)
-            conn.send((key, renderer.depth(k, T).astype(np.float32)))
+            depth = renderer.depth(k, T)
+            if noise is not None:
+                depth = apply_noise(depth, noise, np.random.default_rng(seed))
+            conn.send((key, depth.astype(np.float32), time.perf_counter() - t0))
     except (EOFError, KeyboardInterrupt):
         pass
     finally:
@@ -65,6 +71,10 @@ class RenderWorker:
         child.close()
         self._pending: deque[Any] = deque()
         self._done: dict[Any, np.ndarray] = {}
+        #: Time the child spent on the frames collected so far (render and noise), s.
+        self.render_time_s = 0.0
+        #: Frames collected so far.
+        self.frames = 0
 
     def call(self, method: str, *args: Any) -> None:
         """Run ``SceneRenderer.method(*args)`` in the child (scene set-up; no reply)."""
@@ -77,26 +87,36 @@ class RenderWorker:
         T_world_camera: np.ndarray,
         arm_q: dict[str, np.ndarray],
         ply: tuple[np.ndarray, np.ndarray] | None,
+        noise: DepthNoise | None = None,
+        seed: Any = None,
     ) -> None:
-        """Ask for the true depth of the scene in the given state; collect it with ``result``."""
-        self._conn.send(("frame", key, k, np.asarray(T_world_camera), arm_q, ply))
+        """Ask for the depth of the scene in the given state; collect it with ``result``.
+
+        With ``noise`` the frame comes back measured (``sim.camera.apply_noise`` with a
+        generator seeded by ``seed``), else it is the true depth.
+        """
+        self._conn.send(("frame", key, k, np.asarray(T_world_camera), arm_q, ply, noise, seed))
         self._pending.append(key)
+
+    def _collect(self) -> Any:
+        key, depth, seconds = self._conn.recv()
+        self._pending.popleft()
+        self._done[key] = depth
+        self.render_time_s += seconds
+        self.frames += 1
+        return key
 
     def poll(self) -> None:
         """Collect every finished frame without waiting."""
         while self._pending and self._conn.poll():
-            key, depth = self._conn.recv()
-            self._pending.popleft()
-            self._done[key] = depth
+            self._collect()
 
     def result(self, key: Any) -> np.ndarray:
         """The depth of frame ``key``, waiting for it if needed (older results are kept)."""
         while key not in self._done:
             if key not in self._pending:
                 raise KeyError(f"frame {key!r} was never requested")
-            got, depth = self._conn.recv()
-            self._pending.popleft()
-            self._done[got] = depth
+            self._collect()
         return self._done.pop(key)
 
     def discard(self, keep: set[Any]) -> None:

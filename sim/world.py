@@ -84,10 +84,13 @@ class WorldOptions:
 
 @dataclass
 class GripperModel:
-    """The logical state of a gripper's fingers and air jet."""
+    """The logical state of a gripper's fingers and air jet.
+
+    ``mounted_on`` names the arm carrying the fingers (the cell configuration's key).
+    """
 
     name: str
-    arm: str | None
+    mounted_on: str | None
     closed: bool = False
     holding: bool = False
     air_pulses: int = 0
@@ -189,8 +192,12 @@ class World:
         self._controllers: list[Callable[[], None]] = []
         self._clock: threading.Thread | None = None
         self._clock_stop = threading.Event()
+        #: Wall time spent so far in the ply, the cameras (in this process), the arms'
+        #: controllers and the physics engine's steps, s.
         self.ply_time_s = 0.0
         self.render_time_s = 0.0
+        self.control_time_s = 0.0
+        self.physics_time_s = 0.0
 
     def _make_ply(self) -> EmulatedPly:
         d = self.drape
@@ -247,10 +254,10 @@ class World:
             self.renderer.add_arm(name, spec, arm.T_world_robot)
             return arm
 
-    def add_gripper(self, name: str, arm: str | None) -> GripperModel:
-        """Add a gripper's state; ``arm`` names the arm carrying its fingers (or None)."""
+    def add_gripper(self, name: str, mounted_on: str | None) -> GripperModel:
+        """Add a gripper's state; ``mounted_on`` names the arm carrying its fingers (or None)."""
         with self.lock:
-            g = GripperModel(name, arm)
+            g = GripperModel(name, mounted_on)
             self.grippers[name] = g
             return g
 
@@ -298,15 +305,20 @@ class World:
         with self.lock:
             c = self.client
             arms = list(self.arms.values())
+            perf = time.perf_counter
             for _ in range(int(n)):
                 t = self.time_s
                 if self.faults.entries:
                     self._apply_faults(t)
+                t0 = perf()
                 for arm in arms:
                     arm.control()
                 for fn in self._controllers:
                     fn()
+                t1 = perf()
                 pb.stepSimulation(physicsClientId=c)
+                self.control_time_s += t1 - t0
+                self.physics_time_s += perf() - t1
                 self.steps += 1
                 if self.ply is not None and self.steps % self._ply_every == 0:
                     self._update_ply()
@@ -434,8 +446,8 @@ class World:
     def _tcp_poses(self) -> dict[str, np.ndarray]:
         poses = {}
         for g in self.grippers.values():
-            if g.arm in self.arms:
-                poses[g.name] = self.arms[g.arm].T_world_tcp()
+            if g.mounted_on in self.arms:
+                poses[g.name] = self.arms[g.mounted_on].T_world_tcp()
         return poses
 
     def _update_ply(self) -> None:
@@ -461,8 +473,9 @@ class World:
             g = self.grippers[gripper]
             g.closed = True
             n = 0
-            if self.ply is not None and g.arm in self.arms:
-                n = self.ply.grasp(gripper, self.arms[g.arm].T_world_tcp(), self.T_world_mold)
+            if self.ply is not None and g.mounted_on in self.arms:
+                T_world_tcp = self.arms[g.mounted_on].T_world_tcp()
+                n = self.ply.grasp(gripper, T_world_tcp, self.T_world_mold)
             g.holding = n > 0
             return n
 
@@ -503,7 +516,8 @@ class World:
                 return np.zeros((k.height, k.width), np.float32), t
             t0 = time.perf_counter()
             if self._worker is not None:
-                depth, t, index = self._streamed_depth(cam)
+                # The worker applied the same seeded noise.
+                out, t, _ = self._streamed_depth(cam)
             else:
                 index = cam.frames
                 for name, arm in self.arms.items():
@@ -512,10 +526,19 @@ class World:
                     verts = self.ply.positions_world(self.T_world_mold)
                     self.renderer.sync_ply(verts, self.ply.faces())
                 depth = self.renderer.depth(k, cam.T_world_camera)
-            rng = np.random.default_rng([self.options.seed, cam.index, index])
-            out = apply_noise(depth, self.options.noise, rng)
+                out = apply_noise(depth, self.options.noise, self._frame_rng(cam, index))
             self.render_time_s += time.perf_counter() - t0
             return out, t
+
+    def worker_render_time(self) -> tuple[float, int] | None:
+        """``(seconds, frames)`` the render worker spent on the frames collected so far, or
+        None without a worker."""
+        if self._worker is None:
+            return None
+        return self._worker.render_time_s, self._worker.frames
+
+    def _frame_rng(self, cam: CameraModel, index: int) -> np.random.Generator:
+        return np.random.default_rng([self.options.seed, cam.index, index])
 
     def _snapshot(self) -> tuple[dict[str, np.ndarray], tuple | None]:
         arm_q = {name: arm.joint_state()[0] for name, arm in self.arms.items()}
@@ -538,7 +561,9 @@ class World:
         arm_q, ply = self._snapshot()
         for cam in self.cameras.values():
             key = (cam.name, self._frame_index)
-            self._worker.request(key, cam.intrinsics, cam.T_world_camera, arm_q, ply)
+            self._worker.request(key, cam.intrinsics, cam.T_world_camera, arm_q, ply,
+                                 self.options.noise,
+                                 [self.options.seed, cam.index, self._frame_index])  # fmt: skip
             ply = None
             cam.stream.append((self._frame_index, self.time_s))
             del cam.stream[:-3]

@@ -18,7 +18,8 @@ class PyBulletGripper(SimDevice, Gripper):
         name: Device name (the gripper's name in the world).
         limits: Air-pulse and motion-time bounds.
         world: The shared emulated world (the process default if None).
-        arm: Arm carrying it, for a gripper this driver adds to the world itself.
+        mounted_on: The robot (arm) carrying it, as the cell configuration's ``mounted_on``
+            names it; the cell passes it in.
         finger_time_s: Time the fingers take to open or close, s of emulator time.
     """
 
@@ -28,20 +29,23 @@ class PyBulletGripper(SimDevice, Gripper):
         *,
         limits: GripperLimits | None = None,
         world: World | None = None,
-        arm: str | None = None,
+        mounted_on: str | None = None,
         finger_time_s: float = 0.25,
     ) -> None:
         super().__init__(name, limits=limits)
         self._world_arg = world
         self.world = None
-        self._arm = arm
+        self.mounted_on = mounted_on
         self.finger_time_s = min(float(finger_time_s), self.limits.motion_timeout_s)
 
     def _on_configure(self) -> None:
         world = self._attach()
         with world.lock:
-            if self.name not in world.grippers:
-                world.add_gripper(self.name, self._arm)
+            g = world.grippers.get(self.name)
+            if g is None:
+                world.add_gripper(self.name, self.mounted_on)
+            elif g.mounted_on is None:
+                g.mounted_on = self.mounted_on
 
     def _on_shutdown(self) -> None:
         pass

@@ -136,6 +136,61 @@ def test_impedance_presses_with_the_commanded_force():
             forces.append(w.roller_force_n("drape"))
         assert np.mean(forces) == pytest.approx(20.0, abs=2.0)
         assert np.std(forces) < 1.0
+        # No ringing from one step to the next (explicit damping of the light wrist roll
+        # made the force alternate by about 3.4 N at 500 Hz).
+        every_step = []
+        for _ in range(200):
+            w.step(1)
+            every_step.append(w.roller_force_n("drape"))
+        assert np.abs(np.diff(every_step)).mean() < 0.3
+
+
+def _rest_move_spike_press(sleep: bool) -> tuple[list[np.ndarray], list[float]]:
+    """Joint states after resting, a move, a force spike and impedance, and physics times."""
+    from sim.trajectory import sample_hermite
+
+    states, times = [], []
+    with World(WorldOptions(ply=False, sleep_at_rest=sleep)) as w:
+        arm = w.add_arm("a", yaw_pose(0.7, 0.55, -140), "gripper")
+
+        def rest(seconds: float) -> None:
+            t0, s0 = w.physics_time_s, w.steps
+            w.run(seconds)
+            times.append((w.physics_time_s - t0) / (w.steps - s0))
+            states.append(arm.joint_state()[0])
+
+        rest(2.5)  # still for longer than Bullet's 2 s: asleep if it may sleep
+        rest(0.5)
+        assert np.abs(arm.applied_torques()).max() > 1.0  # asleep, it still holds itself up
+        q0 = states[-1]
+        q1 = q0 + np.array([0.2, 0, 0, 0, 0, 0, 0])
+        # A trajectory wakes it (Bullet alone would not wake it for new motor targets).
+        q_ref, qd_ref = sample_hermite([0.0, 0.5], [q0, q1], np.zeros((2, 7)), w.dt_s)
+        arm.follow(q_ref, qd_ref)
+        rest(1.0)
+        assert states[-1][0] == pytest.approx(q1[0], abs=2e-3)
+        rest(2.5)
+        # A force spike wakes it.
+        w.inject(flt.ForceSpike("a", (0.0, 0.0, 300.0), 0.1))
+        rest(0.1)
+        # Impedance mode never sleeps: its torques change every step.
+        arm.set_impedance(Impedance(np.full(3, 2000.0), 0.0))
+        rest(3.0)
+        w.inject(flt.ForceSpike("a", (0.0, 0.0, 30.0), 0.05))
+        rest(0.05)
+    return states, times
+
+
+def test_resting_arms_may_sleep_and_sleeping_changes_nothing():
+    awake, t_awake = _rest_move_spike_press(sleep=False)
+    asleep, t_asleep = _rest_move_spike_press(sleep=True)
+    for a, b in zip(awake, asleep, strict=True):
+        np.testing.assert_allclose(b, a, atol=1e-6)
+    # The spike moved the arm (it was woken), and so did impedance under the second spike.
+    assert np.abs(asleep[4] - asleep[3]).max() > 1e-7
+    assert np.abs(asleep[6] - asleep[5]).max() > 1e-5
+    # Asleep, a resting arm costs the physics a fraction of its awake cost.
+    assert t_asleep[1] < 0.5 * t_awake[1]
 
 
 @pytest.fixture

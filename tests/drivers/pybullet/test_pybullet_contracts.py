@@ -36,7 +36,7 @@ class TestPyBulletRobot(RobotContract):
 class TestPyBulletGripper(GripperContract):
     @pytest.fixture
     def make_gripper(self, world):
-        return lambda: PyBulletGripper("gripper", world=world, arm="grasp")
+        return lambda: PyBulletGripper("gripper", world=world, mounted_on="grasp")
 
     @pytest.fixture
     def place_object(self, world):
@@ -76,3 +76,16 @@ class TestPyBulletCamera(CameraContract):
         T[2, 3] = 1.4
         k = CameraIntrinsics.from_fov(640, 480, 65.0)
         return lambda: PyBulletCamera("camera", intrinsics=k, T_world_camera=T, world=world)
+
+
+def test_cell_config_tells_the_emulated_gripper_which_robot_carries_it(world):
+    # The configuration's key is `mounted_on`; the driver takes the same name, so the cell
+    # hands it over (a differently named parameter would silently never receive it).
+    from pathlib import Path
+
+    from cell.config import build_device, load_config
+
+    cfg = load_config(Path(__file__).resolve().parents[3] / "configs" / "sim.yaml")
+    gripper = build_device(cfg.devices["gripper_left"], world=world)
+    assert isinstance(gripper, PyBulletGripper)
+    assert gripper.mounted_on == "grasp_robot_left"
