@@ -43,9 +43,25 @@ def test_smoke_scenario_is_deterministic_for_a_seed():
 
 
 @pytest.mark.slow
-def test_layup_bench_sim_reports_both_renderings(capsys):
+def test_layup_bench_sim_reports_the_baseline_and_the_present_settings(capsys):
     assert main(["bench", "sim", "--seconds", "0.4", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["arms"] == 3 and out["physics_hz"] == 1000.0 and out["frames"] >= 2
     assert out["realtime_factor"] > 0 and out["realtime_factor_render_worker"] > 0
-    assert 0 < out["ply_share"] + out["render_share"] < 1
+    assert out["camera"] == "424x240" and out["render_worker"] and out["sleep_at_rest"]
+    base = out["settings"]["baseline"]
+    assert base["camera"] == "640x480" and not base["render_worker"]
+    assert out["speedup_vs_baseline"] == pytest.approx(
+        out["realtime_factor"] / base["realtime_factor"], rel=1e-2
+    )
+    for r in out["settings"].values():
+        shares = [r[k] for k in r if k.endswith("_share") and k != "physics_and_control_share"]
+        assert sum(shares) == pytest.approx(1.0, abs=1e-3)  # rounded to 4 places
+        assert r["physics_us_per_step"] > 0 and r["render_ms_per_frame"] > 0
+        assert r["mean_roller_force_n"] == pytest.approx(20.0, abs=2.0)
+    assert len(out["load_average_1min"]) == 2
+
+
+def test_layup_bench_sim_refuses_a_camera_mode_the_d415_lacks(capsys):
+    assert main(["bench", "sim", "--camera", "500x300"]) == 2
+    assert "D415 depth mode" in capsys.readouterr().err
