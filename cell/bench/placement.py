@@ -128,8 +128,11 @@ def measure_mold(
     gen_s /= samples
     ls_s /= samples
 
-    def evaluate_all(items, sequence):
-        ev = ExactEvaluator(task, roller, field, sequence=sequence, seed=seed)
+    def evaluate_all(items, sequence, use_map=True):
+        # Ours may re-assign a failed stroke's TCPs with the map; baseline 1 has no map.
+        ev = ExactEvaluator(
+            task, roller, field, sequence=sequence, seed=seed, cmap=cmap if use_map else None
+        )
         r = anytime_search(
             ev, _list_sampler(items), 1e9, seed=seed, stop_at_first=False, max_samples=len(items)
         )
@@ -154,7 +157,7 @@ def measure_mold(
 
     # Baseline 1: random samples, no map, every constraint at once, early stop.
     randoms = [(Placement.from_vector(v), None) for v in feasible.sample(rng, samples)]
-    r, per = evaluate_all(randoms, CS.ALL_AT_ONCE)
+    r, per = evaluate_all(randoms, CS.ALL_AT_ONCE, use_map=False)
     out["baseline1"] = {
         "successes": len(r.verified),
         "s_per_sample": per,
@@ -189,7 +192,7 @@ def measure_mold(
     ttf = []
     tried = []
     for k in range(runs):
-        ev = ExactEvaluator(task, roller, field, seed=seed + k)
+        ev = ExactEvaluator(task, roller, field, seed=seed + k, cmap=cmap)
         r = anytime_search(ev, layer1_sampler(layer1, feasible), 30.0, seed=seed + k)
         ttf.append(r.time_to_first_s)
         tried.append(r.samples_tried)

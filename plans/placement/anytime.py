@@ -47,11 +47,14 @@ def merge(parts: list[Evaluation], n_paths: int, order: list[list[int]]) -> Eval
     """Join the evaluations of a sample's path chunks into one, in path order."""
     q: list[np.ndarray | None] = [None] * n_paths
     variants = [0] * n_paths
+    tcps: list[np.ndarray | None] = [None] * n_paths
     for ev, paths in zip(parts, order, strict=True):
         for Q, k in zip(ev.q, paths, strict=True):
             q[k] = Q
         for v, k in zip(ev.variants, paths, strict=False):
             variants[k] = v
+        for T, k in zip(ev.T_flange_tcp, paths, strict=False):
+            tcps[k] = T
     solved = sum(e.solved for e in parts)
     failures = tuple(f for e in parts for f in e.failures)
     total = sum(e.waypoints for e in parts)
@@ -68,6 +71,7 @@ def merge(parts: list[Evaluation], n_paths: int, order: list[list[int]]) -> Eval
         max_torque_ratio=max(e.max_torque_ratio for e in parts),
         time_s=max(e.time_s for e in parts),
         variants=tuple(variants),
+        T_flange_tcp=tuple(tcps) if all(t is not None for t in tcps) else (),
     )
 
 

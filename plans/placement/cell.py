@@ -302,7 +302,7 @@ def place_cell(
             keepout=tuple((p.evaluation.placement.x_m, p.evaluation.placement.y_m) for p in placed),
             keepout_m=keepout_m,
         )
-        evaluator = ExactEvaluator(task, tool, field, seed=seed + k)
+        evaluator = ExactEvaluator(task, tool, field, seed=seed + k, cmap=cmap)
 
         exhaustive = grasp_plan is not None
 

@@ -20,10 +20,12 @@ from plans.robot.ik import (
     IkSettings,
     IkTarget,
     path_twists,
+    pinv_apply,
     solve_path,
 )
 from plans.robot.model import N_JOINTS, Iiwa14, manipulability_single
 from plans.robot.se3 import invert
+from plans.robot.tcp_assignment import assign_tcps, flange_poses
 from plans.robot.spheres import (
     DistanceField,
     SphereModel,
@@ -34,6 +36,9 @@ from plans.robot.spheres import (
 
 _SEED_TABLE = 6000
 _SALT_TABLE = 0x7AB1E
+# Node cost of a TCP orientation the capability map rejects at the placement: above any sum
+# of flange tilts along a path, below a tool-mold collision.
+_UNREACHED_COST = 1e3
 
 
 def _solved(res) -> int:
@@ -64,6 +69,9 @@ class ExactEvaluator:
         settings: IK settings; by default the task's force, delta = 0.01 and a 3 mm fork
             clearance (the TCP assignment keeps 5 mm, leaving room for the cone's tilt).
         seed: seed of the IK's random restarts and of the start-configuration table.
+        cmap: optionally the capability map; then a stroke that fails with the task's TCPs
+            is retried with TCPs assigned again for this placement, the map marking which
+            candidate orientations the arm can reach from here (:meth:`guided_targets`).
     """
 
     def __init__(
@@ -75,6 +83,7 @@ class ExactEvaluator:
         max_failures: int = 2,
         settings: IkSettings | None = None,
         seed: int = 0,
+        cmap=None,
     ) -> None:
         if max_failures < 1:
             raise LayupError("max_failures must be >= 1")
@@ -89,6 +98,7 @@ class ExactEvaluator:
             clearance_m=0.003,
             max_restarts=6,
         )
+        self.cmap = cmap
         self.robot = Iiwa14(payload=tool.payload)
         self.spheres = placement_spheres(self.robot, tool)
         self.seed = seed
@@ -155,6 +165,39 @@ class ExactEvaluator:
             for T, tcp in zip(T_wp, tcps, strict=True)
         ]
 
+    def guided_targets(self, placement: Placement, path: int) -> list[IkTarget] | None:
+        """The path's IK targets with TCPs assigned for this placement, or None.
+
+        The task's TCP assignment is placement-free (the flange as near vertical as it can
+        be, Sec. 7.6), which on a vertical face leaves the approach direction to chance. Here
+        the same shortest path over the TCP candidates and cone tilts also pays for every
+        orientation the capability map rejects from this base, so it keeps the flange upright
+        where it can and turns it towards reachable orientations where it must. None when
+        there is no map, no candidates, or the assignment would not change.
+        """
+        task = self.task
+        if self.cmap is None or task.tcp_candidates is None or task.cone_tilts is None:
+            return None
+        T_wp = task.T_mold_waypoints[path]
+        T_c, tilts = task.tcp_candidates, task.cone_tilts
+        n, m = len(T_wp), len(T_c) * len(tilts)
+        T_f = flange_poses(T_wp, T_c, tilts).reshape(n * m, 4, 4)
+        T_b = np.einsum("ij,njk->nik", placement.T_robot_world, T_f)
+        reached = np.asarray(self.cmap.accepts(T_b)).reshape(n, m)
+        if reached.all():
+            return None
+        a = assign_tcps(
+            T_wp, T_c, tilts, field=self.field, tool_spheres=task.tool_spheres,
+            clearance_m=task.clearance_m, node_penalty=_UNREACHED_COST * ~reached,
+        )
+        if np.allclose(a.T_flange_tcp, task.T_flange_tcp[path]):
+            return None
+        T_rw = placement.T_robot_world
+        return [
+            IkTarget(T_rw @ T, tcp, task.cone_rad)
+            for T, tcp in zip(T_wp, a.T_flange_tcp, strict=True)
+        ]
+
     def evaluate(
         self,
         placement: Placement,
@@ -187,12 +230,14 @@ class ExactEvaluator:
         stopped = False
         solved_poses: list[tuple[np.ndarray, np.ndarray]] = []
         variants: list[int] = []
+        tcps_used: list[np.ndarray] = []
         for k in idx:
             targets = self.targets(placement, k)
             total += len(targets)
             Q = np.full((len(targets), N_JOINTS), np.nan)
             q_paths.append(Q)
             variants.append(0)
+            tcps_used.append(np.array(task.T_flange_tcp[k]))
             if stopped:
                 continue
             if abort is not None and abort():
@@ -214,10 +259,14 @@ class ExactEvaluator:
                 # same frames from another start was measured to rescue nothing.
                 retries = []
                 if task.alternatives is not None:
-                    retries.append((1, self.targets(placement, k, alternative=True), None))
-                for variant, tg, avoid in retries:
+                    retries.append((1, lambda k=k: self.targets(placement, k, True), None))
+                retries.append((2, lambda k=k: self.guided_targets(placement, k), None))
+                for variant, make, avoid in retries:
                     if res.success:
                         break
+                    tg = make()
+                    if tg is None:
+                        continue
                     t = tg[0]
                     T_f = t.T_base_target @ invert(t.T_flange_tcp)
                     q1 = self.start_guess(T_f, other_than=avoid)
@@ -225,6 +274,7 @@ class ExactEvaluator:
                     if res2.success or _solved(res2) > _solved(res):
                         res, targets = res2, tg
                         variants[-1] = variant
+                        tcps_used[-1] = np.array([t.T_flange_tcp for t in tg])
                 results = res.results
                 twists, dts = path_twists(targets, task.speed_mps)
             else:
@@ -254,7 +304,7 @@ class ExactEvaluator:
                     tau = self.robot.gravity_torques(r.q) + J.T @ F
                     torque_ratio = max(torque_ratio, float(np.max(np.abs(tau) / lim.tau_max)))
                     if twists is not None:
-                        qd = np.linalg.lstsq(J, twists[i], rcond=None)[0]
+                        qd = pinv_apply(J, twists[i])
                         speed_ratio = max(speed_ratio, float(np.max(np.abs(qd) / lim.qd_max)))
                         if q_prev is not None and dts[i] > 0.0:
                             need = np.abs(r.q - q_prev) / (lim.qd_max * dts[i])
@@ -282,4 +332,5 @@ class ExactEvaluator:
             max_torque_ratio=torque_ratio,
             time_s=time.perf_counter() - t0,
             variants=tuple(variants),
+            T_flange_tcp=tuple(tcps_used),
         )

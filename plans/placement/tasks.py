@@ -14,8 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from plans.errors import LayupError
+from plans.robot.model import Iiwa14
 from plans.robot.se3 import rot_z
-from plans.robot.spheres import DistanceField
+from plans.robot.spheres import DistanceField, with_wrist
 from plans.robot.tcp_assignment import assign_tcps, flange_poses
 from plans.robot.tools import Gripper, Roller
 
@@ -61,6 +62,9 @@ class Task:
             them for a path that fails.
         continuous: whether each path is one continuous motion (drape strokes) or a set of
             separate point targets (grasp locations).
+        tcp_candidates: optionally, every TCP the tool offers, (k, 4, 4), with the cone tilts
+            ``cone_tilts`` (t,), the tool-and-wrist spheres and clearance the assignment used:
+            what layer 2 needs to assign the TCPs of a path again for a given placement.
     """
 
     name: str
@@ -75,6 +79,10 @@ class Task:
     continuous: bool
     waypoint_stages: np.ndarray
     alternatives: tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]] | None = None
+    tcp_candidates: np.ndarray | None = None
+    cone_tilts: np.ndarray | None = None
+    tool_spheres: object | None = None
+    clearance_m: float = 0.0
 
     def __post_init__(self) -> None:
         if len(self.T_mold_waypoints) != len(self.T_flange_tcp) or not self.T_mold_waypoints:
@@ -110,11 +118,20 @@ def cone_options(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Flange poses (n, k * t, 4, 4) over TCP candidates and cone tilts, and their validity.
 
-    A pose is invalid when a tool sphere comes closer than the clearance to the mold (contact
-    spheres: closer than 0), as layer 1 of Sec. 7.7.1 discards colliding cone orientations.
+    ``T_flange_tcps`` is either the candidates every waypoint may use, (k, 4, 4), or one TCP
+    per waypoint, (n, 1, 4, 4) (k = 1). A pose is invalid when a tool sphere comes closer than
+    the clearance to the mold (contact spheres: closer than 0), as layer 1 of Sec. 7.7.1
+    discards colliding cone orientations.
     """
-    n, k, t = len(T_mold_wp), len(T_flange_tcps), len(tilts_rad)
-    T_f = flange_poses(T_mold_wp, T_flange_tcps, tilts_rad).reshape(n, k * t, 4, 4)
+    n, t = len(T_mold_wp), len(tilts_rad)
+    if T_flange_tcps.ndim == 4:
+        k = 1
+        T_f = np.concatenate(
+            [flange_poses(T_mold_wp[i : i + 1], T_flange_tcps[i], tilts_rad) for i in range(n)]
+        ).reshape(n, t, 4, 4)
+    else:
+        k = len(T_flange_tcps)
+        T_f = flange_poses(T_mold_wp, T_flange_tcps, tilts_rad).reshape(n, k * t, 4, 4)
     valid = np.ones((n, k * t), dtype=bool)
     if field is not None:
         c = np.einsum("nmij,sj->nmsi", T_f[..., :3, :3], tool_spheres.centers_flange)
@@ -133,7 +150,7 @@ def drape_task(
     force_n: float = 20.0,
     cone_rad: float = np.deg2rad(10.0),
     tcp_step_rad: float = np.deg2rad(10.0),
-    n_tilts: int = 3,
+    n_tilts: int = 5,
     clearance_m: float = 0.005,
 ) -> Task:
     """The draping robot's task: every drape path, with a TCP per waypoint (Sec. 7.6).
@@ -146,7 +163,8 @@ def drape_task(
         force_n: drape force (N).
         cone_rad: 1-axis tolerance of the roller (rad).
         tcp_step_rad: spacing of the TCP candidates on the contact circle (rad).
-        n_tilts: tilts across the cone per candidate for layer 1 (odd keeps the centre).
+        n_tilts: tilts across the cone of each waypoint's assigned TCP for layer 1 (odd
+            keeps the centre).
         clearance_m: clearance of the fork spheres to the mold (m).
 
     Returns:
@@ -156,7 +174,9 @@ def drape_task(
     if not paths:
         raise LayupError("the drape result has no drape paths to place a robot for")
     _, T_c = roller.tcp_candidates(tcp_step_rad)
-    spheres = roller.spheres()
+    # The wrist goes with the flange pose: a TCP or cone orientation that puts link 7 or 6
+    # into the mold fails wherever the robot stands, so it is screened out here with the tool.
+    spheres = with_wrist(roller.spheres(), Iiwa14(payload=roller.payload))
     tilts = np.linspace(-cone_rad, cone_rad, max(1, n_tilts)) if n_tilts > 1 else np.zeros(1)
     wps, tcps, opts, valid, stages, wps_alt, tcps_alt = [], [], [], [], [], [], []
     for p in paths:
@@ -174,7 +194,11 @@ def drape_task(
             a = assign_tcps(Tw, T_c, field=field, tool_spheres=spheres, clearance_m=clearance_m)
             wl.append(Tw)
             tl.append(a.T_flange_tcp)
-            oo, vv = cone_options(Tw, T_c, tilts, field, spheres, clearance_m)
+            # Layer 1 screens the orientations layer 2 will try: the assigned TCP turned
+            # across its tolerance cone (Fig. 30), not TCPs layer 2 never uses.
+            oo, vv = cone_options(
+                Tw, a.T_flange_tcp[:, None], tilts, field, spheres, clearance_m
+            )
             o.append(oo)
             v.append(vv)
         opts.append(np.concatenate(o, axis=1))
@@ -193,6 +217,10 @@ def drape_task(
         path_stage=tuple(stages),
         continuous=True,
         alternatives=(tuple(wps_alt), tuple(tcps_alt)),
+        tcp_candidates=T_c,
+        cone_tilts=tilts,
+        tool_spheres=spheres,
+        clearance_m=float(clearance_m),
         waypoint_stages=np.concatenate(
             [np.full((len(T), 2), s, dtype=int) for T, s in zip(wps, stages, strict=True)]
         ),
@@ -345,7 +373,8 @@ def grasp_task(
         T[:3, 3] = loc.position
         T_wp.append(T)
     T_wp = np.array(T_wp)
-    opts, valid = cone_options(T_wp, T_tcp[None], tilts, field, gripper.spheres(), clearance_m)
+    spheres = with_wrist(gripper.spheres(), Iiwa14(payload=gripper.payload))
+    opts, valid = cone_options(T_wp, T_tcp[None], tilts, field, spheres, clearance_m)
     if neighbourhood_m > 0.0:
         g = neighbourhood_m * np.array([-1.0, 0.0, 1.0])
         shifts = np.array(np.meshgrid(g, g, g, indexing="ij")).reshape(3, -1).T  # (27, 3)
@@ -354,7 +383,7 @@ def grasp_task(
         T_n = np.repeat(T_wp[:, None], len(shifts), axis=1).copy()
         T_n[:, :, :3, 3] += shifts[None]
         o, v = cone_options(
-            T_n.reshape(-1, 4, 4), T_tcp[None], tilts, field, gripper.spheres(), clearance_m
+            T_n.reshape(-1, 4, 4), T_tcp[None], tilts, field, spheres, clearance_m
         )
         m = len(shifts) * len(tilts)
         opts = o.reshape(len(T_wp), len(shifts), len(tilts), 4, 4).reshape(len(T_wp), m, 4, 4)

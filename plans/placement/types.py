@@ -120,7 +120,10 @@ class Evaluation:
             velocity J^+ v of the process speed, and the transition from the previous one).
         max_torque_ratio: largest |tau| / tau_max over solved waypoints (gravity and force).
         time_s: wall time of the evaluation (s).
-        variants: per path, 0 if solved with the task's frames, 1 with its alternatives.
+        variants: per path, 0 if solved with the task's frames and TCPs, 1 with its
+            alternatives (roller turned half a turn), 2 with TCPs assigned for this placement.
+        T_flange_tcp: per path, the TCP used at each waypoint, (n_k, 4, 4) (empty tuple if
+            not recorded).
     """
 
     placement: Placement
@@ -134,6 +137,7 @@ class Evaluation:
     max_torque_ratio: float
     time_s: float
     variants: tuple[int, ...] = ()
+    T_flange_tcp: tuple[np.ndarray, ...] = ()
 
     def __post_init__(self) -> None:
         if self.verified and (self.failures or self.solved != self.waypoints):

@@ -13,7 +13,7 @@ import numpy as np
 
 from plans.errors import LayupError
 from plans.robot.model import N_JOINTS, Iiwa14, cross3
-from plans.robot.tools import Tool
+from plans.robot.tools import Tool, ToolSpheres
 
 # Link radii (m) of the iiwa 14 housings, from base to link 7; generous by a few millimetres.
 IIWA14_LINK_RADII_M = (0.10, 0.080, 0.080, 0.075, 0.075, 0.070, 0.065, 0.050)
@@ -110,6 +110,40 @@ def arm_spheres(robot: Iiwa14, radii: tuple[float, ...] = IIWA14_LINK_RADII_M) -
             centers.append(t * end)
             rr.append(radii[i])
     return SphereSet(np.array(link), np.array(centers), np.array(rr), np.zeros(len(rr), bool))
+
+
+def wrist_spheres(robot: Iiwa14, spheres: SphereSet | None = None) -> ToolSpheres:
+    """The arm's spheres that the flange pose alone fixes, in the flange frame.
+
+    Link 7 moves with the flange, and the spheres of link 6 and the wrist centre lie on the
+    joint 7 axis behind it, so these spheres sit in the same place for every configuration
+    that puts the flange at a pose. A TCP choice or cone orientation can therefore be screened
+    against the mold with them before any placement exists (Sec. 7.6, 7.7.1), as with the tool.
+    Returned as non-contact tool spheres (clearance applies).
+    """
+    s = spheres if spheres is not None else arm_spheres(robot)
+    Q = robot.random_configurations(np.random.default_rng(0), 4)
+    Q[0] = 0.0
+    pts = []
+    for q in Q:
+        T_links = robot.fk_links(q)
+        T_f = T_links[N_JOINTS] @ robot.T_link7_flange
+        Ts = T_links[s.link]
+        c = np.einsum("mij,mj->mi", Ts[:, :3, :3], s.centers_link) + Ts[:, :3, 3]
+        pts.append((c - T_f[:3, 3]) @ T_f[:3, :3])
+    pts = np.array(pts)  # (configurations, spheres, 3)
+    rigid = np.abs(pts - pts[0]).max(axis=(0, 2)) < 1e-9
+    return ToolSpheres(pts[0][rigid], s.radii[rigid], np.zeros(int(rigid.sum()), dtype=bool))
+
+
+def with_wrist(tool_spheres: ToolSpheres, robot: Iiwa14) -> ToolSpheres:
+    """The tool's spheres and the wrist's (:func:`wrist_spheres`) in one set."""
+    w = wrist_spheres(robot)
+    return ToolSpheres(
+        np.concatenate([tool_spheres.centers_flange, w.centers_flange]),
+        np.concatenate([tool_spheres.radii, w.radii]),
+        np.concatenate([tool_spheres.contact, w.contact]),
+    )
 
 
 def tool_sphere_set(robot: Iiwa14, tool: Tool) -> SphereSet:

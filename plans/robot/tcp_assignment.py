@@ -76,6 +76,7 @@ def assign_tcps(
     tool_spheres: ToolSpheres | None = None,
     clearance_m: float = 0.0,
     require_collision_free: bool = False,
+    node_penalty: np.ndarray | None = None,
 ) -> TcpAssignment:
     """Choose a TCP per waypoint minimising flange tilt from vertical and flange reorientation.
 
@@ -95,6 +96,8 @@ def assign_tcps(
         tool_spheres: the tool's spheres in the flange frame (with ``field``).
         clearance_m: clearance required of non-contact tool spheres (m).
         require_collision_free: raise :class:`InfeasibleError` if every path collides.
+        node_penalty: extra cost of each node, (n, k * t) in candidate-major order (e.g. for
+            orientations a capability map rejects at a given placement).
 
     Returns:
         The optimal assignment.
@@ -125,6 +128,8 @@ def assign_tcps(
         need = np.where(tool_spheres.contact, 0.0, clearance_m)
         colliding = np.any(d - tool_spheres.radii < need, axis=2)
     node = node + COLLISION_COST * colliding
+    if node_penalty is not None:
+        node = node + np.asarray(node_penalty, dtype=float).reshape(n, k * t)
 
     # Dynamic programming over layers; back pointers recover the path.
     best = node[0].copy()

@@ -17,7 +17,10 @@ def _recheck(ev, evaluation):
     pl = evaluation.placement
     n = 0
     for k, Q in enumerate(evaluation.q):
-        targets = ev.targets(pl, k, alternative=bool(evaluation.variants[k]))
+        targets = ev.targets(pl, k, alternative=evaluation.variants[k] == 1)
+        if evaluation.T_flange_tcp:  # the TCPs actually used (variant 2: assigned anew)
+            tcps = evaluation.T_flange_tcp[k]
+            targets = [type(t)(t.T_base_target, c, t.cone_rad) for t, c in zip(targets, tcps)]
         ik = ev._ik(pl, k)
         twists, dts = path_twists(targets, ev.task.speed_mps)
         assert not np.isnan(Q).any()

@@ -47,3 +47,21 @@ def test_distance_gradient_falls_back_to_differencing_the_field():
     g = distance_gradient(ball, p)
     expect = (p - ball.c) / np.linalg.norm(p - ball.c, axis=1, keepdims=True)
     assert np.allclose(g, expect, atol=1e-5)
+
+
+def test_wrist_spheres_follow_the_flange_pose_whatever_the_configuration():
+    from plans.robot.spheres import wrist_spheres, with_wrist
+
+    robot = Iiwa14()
+    w = wrist_spheres(robot)
+    # Links 6 and 7 and the wrist centre: on the flange z axis, behind the flange.
+    assert len(w.radii) >= 4 and np.allclose(w.centers_flange[:, :2], 0.0)
+    assert w.centers_flange[:, 2].min() < -0.12 and not w.contact.any()
+    model = SphereModel(robot)
+    for q in robot.random_configurations(np.random.default_rng(3), 5):
+        T_f = robot.fk(q)
+        c = model.centers(q)
+        for p in (T_f[:3, :3] @ w.centers_flange.T + T_f[:3, 3:4]).T:
+            assert np.min(np.linalg.norm(c - p, axis=1)) < 1e-9
+    both = with_wrist(Roller().spheres(), robot)
+    assert len(both.radii) == len(Roller().spheres().radii) + len(w.radii)
