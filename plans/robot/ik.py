@@ -73,7 +73,10 @@ def _rigid(name: str, T: np.ndarray) -> np.ndarray:
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise LayupError(f"{name} must be a finite 4x4 transform")
     R = T[:3, :3]
-    if np.abs(R.T @ R - _EYE3).max() > 1e-6 or np.linalg.det(R) < 0.0:
+    # det(R) = x . (y x z) in plain floats: np.linalg.det costs more than the whole check.
+    (a, b, c), (d, e, f), (g, h, i) = R.tolist()
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    if np.abs(R.T @ R - _EYE3).max() > 1e-6 or det < 0.0:
         raise LayupError(f"{name} must be a rigid transform (orthonormal, right-handed)")
     T.setflags(write=False)
     return T
@@ -102,7 +105,12 @@ class IkTarget:
         """The same waypoint without tolerance: the TCP frame on the waypoint frame."""
         c = self.__dict__.get("_centre_target")
         if c is None:
-            c = IkTarget(self.T_base_target, self.T_flange_tcp)
+            # The same, already checked frames: skip the checks of a fresh target.
+            c = object.__new__(IkTarget)
+            object.__setattr__(c, "T_base_target", self.T_base_target)
+            object.__setattr__(c, "T_flange_tcp", self.T_flange_tcp)
+            object.__setattr__(c, "cone_rad", None)
+            object.__setattr__(c, "_M_target_base", self._M_target_base)
             object.__setattr__(self, "_centre_target", c)  # derived data, not state
         return c
 
@@ -216,6 +224,16 @@ class _Context:
     J_prev: np.ndarray | None
     twist: np.ndarray | None
     transition_time_s: float | None
+    # J_prev flattened minus its mean, and that vector's norm: the fixed half of Eq.'s
+    # Pearson correlation, computed once per solve instead of once per iteration.
+    a_prev: np.ndarray | None = None
+    na_prev: float = 1.0
+
+    def correlation(self, J: np.ndarray) -> float:
+        """Pearson correlation of ``J`` with the previous waypoint's Jacobian."""
+        b = J.ravel()
+        b = b - b.mean()
+        return float(self.a_prev @ b) / (self.na_prev * math.sqrt(float(b @ b)))
 
 
 @dataclass(frozen=True)
@@ -358,17 +376,20 @@ class ConstrainedIk:
     def _context(
         self, q_prev: np.ndarray | None, twist: np.ndarray | None, dt: float | None
     ) -> _Context:
-        J_prev = None
+        J_prev = a_prev = None
+        na_prev = 1.0
         if q_prev is not None:
             q_prev = np.asarray(q_prev, dtype=float).reshape(N_JOINTS)
             J_prev = self.robot.jacobian(q_prev)
+            a_prev = J_prev.ravel() - J_prev.mean()
+            na_prev = math.sqrt(float(a_prev @ a_prev))
         if twist is not None:
             twist = np.asarray(twist, dtype=float).reshape(6)
             if not np.all(np.isfinite(twist)):
                 raise LayupError("twist must be finite")
         if dt is not None and not dt > 0.0:
             raise LayupError(f"transition_time_s must be positive, got {dt}")
-        return _Context(q_prev, J_prev, twist, dt)
+        return _Context(q_prev, J_prev, twist, dt, a_prev, na_prev)
 
     def _bounds(self, ctx: _Context, active: frozenset[Constraint]) -> tuple[np.ndarray, ...]:
         lo, hi = self._lo, self._hi
@@ -615,7 +636,7 @@ class ConstrainedIk:
                 jacs.append(_W_PEN * np.diag(np.sign(step) / s.max_joint_step_rad)[bad])
             c_min = s.min_jacobian_correlation
             want = min(c_min + _BAND * (1.0 - c_min), 1.0)
-            corr = _correlation(ctx.J_prev, J)
+            corr = ctx.correlation(J)
             if corr < want:
                 hard |= corr < min(c_min + _MARGIN * (1.0 - c_min), 1.0)
                 if dJ is None:
@@ -682,11 +703,20 @@ class ConstrainedIk:
             dtau = dtau + J[:3].T @ dF.T
         return tau, dtau
 
+    def _clearance(self, q: np.ndarray) -> np.ndarray:
+        """Sphere clearances at ``q``; the last one is kept, as the final check repeats it."""
+        key = q.tobytes()
+        hit = self.__dict__.get("_clr_last")
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        clr = self.spheres.clearance(q, self.field, self.T_mold_base)
+        self._clr_last = (key, clr)
+        return clr
+
     def _collides(self, q: np.ndarray) -> bool:
         if self.field is None:
             return False
-        clr = self.spheres.clearance(q, self.field, self.T_mold_base)
-        return bool(np.any(clr < self._required_clearance()))
+        return bool(np.any(self._clearance(q) < self._required_clearance()))
 
     # -- exact evaluation ------------------------------------------------------------------
 
@@ -709,6 +739,7 @@ class ConstrainedIk:
             j = int(np.argmax(excess))
             out.append(Violation(Constraint.JOINT_LIMITS, float(excess[j]), f"joint {j + 1}"))
         T, J = self.robot.kinematics(q, target.T_flange_tcp)
+        self._kin_last = (q.tobytes(), T, J)
         Tt = target.T_base_target
         R = T[:3, :3]
         perr = float(np.linalg.norm(T[:3, 3] - Tt[:3, 3]))
@@ -745,7 +776,7 @@ class ConstrainedIk:
                 )
         if want(Constraint.CONTINUITY) and ctx.q_prev is not None:
             step = float(np.max(np.abs(q - ctx.q_prev)))
-            corr = _correlation(ctx.J_prev, J)
+            corr = ctx.correlation(J)
             if step > s.max_joint_step_rad:
                 out.append(
                     Violation(
@@ -773,7 +804,7 @@ class ConstrainedIk:
                     )
                 )
         if want(Constraint.VELOCITY) and ctx.twist is not None:
-            qd = np.linalg.lstsq(J, ctx.twist, rcond=None)[0]
+            qd = pinv_apply(J, ctx.twist)
             ratio = np.abs(qd) / self._qd
             j = int(np.argmax(ratio))
             if ratio[j] > 1.0:
@@ -795,7 +826,7 @@ class ConstrainedIk:
                     )
                 )
         if want(Constraint.COLLISION) and self.field is not None:
-            clr = self.spheres.clearance(q, self.field, self.T_mold_base)
+            clr = self._clearance(q)
             short = self._required_clearance() - clr
             k = int(np.argmax(short))
             if short[k] > 0.0:
@@ -813,7 +844,9 @@ class ConstrainedIk:
         self, target: IkTarget, q: np.ndarray, ctx: _Context, iterations: int, restarts: int
     ) -> IkResult:
         violations = self._violations(q, target, ctx, None)
-        T, J = self.robot.kinematics(q, target.T_flange_tcp)
+        key, T, J = self._kin_last
+        if key != q.tobytes():
+            T, J = self.robot.kinematics(q, target.T_flange_tcp)
         Tt = target.T_base_target
         if target.cone_rad is None:
             oerr = float(np.linalg.norm(pin.log3(T[:3, :3] @ Tt[:3, :3].T)))
@@ -844,6 +877,18 @@ def _spd_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     return x
 
 
+def pinv_apply(J: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Return ``J^+ v`` (7,) for a Jacobian (6, 7): the least-norm joint rates for twist v.
+
+    J^T (J J^T)^-1 v by a Cholesky solve, much cheaper than ``lstsq``; a rank-deficient J
+    falls back to the least-squares solution.
+    """
+    _, y, info = _dposv(J @ J.T, v)
+    if info != 0:
+        return np.linalg.lstsq(J, v, rcond=None)[0]
+    return J.T @ y
+
+
 def _spd_solve_many(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """Solve A X = B for SPD A (7, 7) and several right-hand sides B (7, k)."""
     _, X, info = _dposv(A, B)
@@ -858,12 +903,6 @@ _NO_ROWS = np.zeros(0)
 _NO_ROWS.setflags(write=False)
 _NO_JAC = np.zeros((0, N_JOINTS))
 _NO_JAC.setflags(write=False)
-
-
-def _correlation(A: np.ndarray, B: np.ndarray) -> float:
-    a = A.ravel() - A.mean()
-    b = B.ravel() - B.mean()
-    return float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
 
 
 def _correlation_gradient(
