@@ -156,9 +156,15 @@ class Layer1:
         # A waypoint with no collision-free cone orientation fails wherever the robot stands;
         # it is the task's problem, not the placement's, and would only flatten the scores.
         self._has_option = self._valid.any(axis=1)
+        self._options_flat = self._options.reshape(-1, 4, 4)
+        self._n_waypoints = task.n_waypoints
         self._speed = task.speed_mps or 0.0
         self._force = task.force_n
         self._fine: Layer1 | None = None
+        if max_waypoints < N or max_options < 12:
+            # Built now, not on the first ranking: it would otherwise count in the time to
+            # the first placement.
+            self._fine = Layer1(task, cmap, max_waypoints=10**9, max_options=12)
 
     @property
     def fine(self) -> Layer1:
@@ -172,27 +178,24 @@ class Layer1:
         V = np.atleast_2d(V)
         w, o = self._valid.shape
         n = len(V)
-        T_rw = np.array([Placement.from_vector(v).T_robot_world for v in V])  # (n, 4, 4)
-        R = np.einsum("nij,wojk->nwoik", T_rw[:, :3, :3], self._options[..., :3, :3])
-        p = np.einsum("nij,woj->nwoi", T_rw[:, :3, :3], self._options[..., :3, 3])
-        p = p + T_rw[:, None, None, :3, 3]
+        T_rw = _robot_world(V)  # (n, 4, 4)
         valid = np.broadcast_to(self._valid, (n, w, o))
         flat = valid.reshape(-1)
-        T = np.zeros((int(flat.sum()), 4, 4))
-        T[:, :3, :3] = R.reshape(-1, 3, 3)[flat]
-        T[:, :3, 3] = p.reshape(-1, 3)[flat]
-        T[:, 3, 3] = 1.0
+        # Only the collision-free options, as one batched product (einsum is slow here).
+        opts = self._options_flat  # (w * o, 4, 4)
+        keep = self._valid.reshape(-1)
+        T = (T_rw[:, None] @ opts[None, keep]).reshape(-1, 4, 4)
         ok = np.zeros(n * w * o, dtype=bool)
         sigma = np.zeros(n * w * o)
         if len(T):
-            acc = self.cmap.accepts(T)
-            speed, force = self.cmap.capacity(T[:, :3, 3])
+            cm = self.cmap
+            acc = cm.accepts(T)  # False outside the map
+            v0 = np.maximum(cm.grid.index(T[:, :3, 3]), 0)
             # The map bounds what any configuration in a voxel can do: a process needing more
             # cannot be served there (Sec. 7.7.1, last paragraph).
-            acc &= (speed >= self._speed) & (force >= self._force)
+            acc &= (cm.speed_mps[v0] >= self._speed) & (cm.force_n[v0] >= self._force)
             ok[flat] = acc
-            vv = self.cmap.grid.index(T[:, :3, 3])
-            sigma[flat] = np.where(vv >= 0, self.cmap.manipulability[np.maximum(vv, 0)], 0.0)
+            sigma[flat] = np.where(acc, cm.manipulability[v0], 0.0)
         ok = ok.reshape(n, w, o)
         sigma = sigma.reshape(n, w, o)
         n_valid = max(int(self._valid.sum()), 1)
@@ -202,7 +205,7 @@ class Layer1:
             acc_k = ok[k]
             manip = float(sigma[k][acc_k].mean()) if acc_k.any() else 0.0
             # Violations count over the scoring subset, scaled to all waypoints.
-            viol = int(round((w - int(reached.sum())) * self.task.n_waypoints / w))
+            viol = int(round((w - int(reached.sum())) * self._n_waypoints / w))
             out.append(Score(viol, float(acc_k.sum()) / n_valid, manip))
         return out
 
@@ -277,6 +280,19 @@ class Layer1:
         fine = self.fine.score_vectors(np.array(found))
         ranked = sorted(zip(found, fine, strict=True), key=lambda vs: vs[1].key())[:n_keep]
         return [(Placement.from_vector(v), s) for v, s in ranked]
+
+
+def _robot_world(V: np.ndarray) -> np.ndarray:
+    """``Placement.T_robot_world`` of placement vectors (n, 4), batched: (n, 4, 4)."""
+    c, s = np.cos(V[:, 2]), np.sin(V[:, 2])
+    T = np.zeros((len(V), 4, 4))
+    T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, s, -s, c
+    T[:, 2, 2] = T[:, 3, 3] = 1.0
+    x, y, z = V[:, 0], V[:, 1], V[:, 3]
+    T[:, 0, 3] = -(c * x + s * y)
+    T[:, 1, 3] = -(-s * x + c * y)
+    T[:, 2, 3] = -z
+    return T
 
 
 def _near(a: np.ndarray, b: np.ndarray) -> bool:
