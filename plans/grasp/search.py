@@ -89,6 +89,7 @@ class _Worker:
     def __init__(self, problem: GraspProblem):
         self.p = problem
         self.cache: dict[tuple, SolveResult] = {}
+        self.memo: dict[tuple, tuple[StageEval, SolveResult]] = {}
         self.solves = 0
         self.unconverged = 0
 
@@ -111,6 +112,12 @@ class _Worker:
         the solver predict the new state from that solution's factorised Hessian, which takes
         a handful of Newton steps instead of a dozen or more.
         """
+        key = (robot, stage, tuple(holds))
+        hit = self.memo.get(key)
+        if hit is not None:
+            # The same grasps were simulated before (a probe the search starts from, or a
+            # location the descent comes back to); the solve is deterministic.
+            return hit
         gp = holds[0][0] if len(holds) == 1 else None
         state = self.p.solve(robot, stage, holds, warm=self._warm(robot, stage, gp))
         self.solves += 1
@@ -118,7 +125,9 @@ class _Worker:
         if state.converged:
             self.cache[(robot, stage, gp)] = state
             self.cache[(robot, stage, None)] = state
-        return self.p.price(robot, stage, state), state
+        out = self.p.price(robot, stage, state), state
+        self.memo[key] = out
+        return out
 
     def probe(self, robot: int, stage: int, gps: list[int], heights: list[float]) -> list[Probe]:
         out = []
@@ -424,6 +433,7 @@ def plan_robot(
     history = [(time.perf_counter() - t0, path.cost)]
     solves, unconv = _solves(results)
     flags = {s: True for s in stages}
+    _update_order(problem, queue, heuristic, evaluated, path)
     idle_rounds = 0
     stop = "all nodes evaluated"
     while True:
@@ -439,7 +449,7 @@ def plan_robot(
             if idle_rounds >= patience:
                 stop = "no further improvement"
                 break
-            flags = {s: True for s in stages}
+            flags = {st: True for st in stages}
             continue
         picks = {s: queue[s].pop(0) for s in active}
         results = evaluator.map(search_calls(picks))
@@ -456,7 +466,7 @@ def plan_robot(
                 history.append((time.perf_counter() - t0, path.cost))
             else:
                 flags[s] = False
-            _update_order(problem, queue, heuristic, evaluated, path, s)
+        _update_order(problem, queue, heuristic, evaluated, path)
         if improved_any:
             idle_rounds = 0
     return RobotSearch(
@@ -505,32 +515,75 @@ def _initial_picks(problem: GraspProblem, probes: dict[int, list[Probe]]) -> dic
     return dict(zip(stages, seq, strict=True))
 
 
-def _update_order(problem, queue, heuristic, evaluated, path: Path, s: int) -> None:
-    """UpdateOrder: re-rank the stage's remaining nodes with what the evaluations taught.
+def _update_order(problem, queue, heuristic, evaluated, path: Path) -> None:
+    """UpdateOrder: re-rank every stage's remaining nodes with what the evaluations taught.
 
-    The heuristic's error on the nodes evaluated so far (their searched over probed cost)
-    corrects the others' predictions, and each candidate is charged the regrasp cost to the
-    current path's neighbours, which is what decides between nodes of similar cost.
+    A candidate is ranked by the cost of the best path through it: the cheapest way to reach
+    it over the evaluated nodes of the earlier stages, its predicted cost, and the cheapest
+    way on over the evaluated nodes of the later stages (regrasp distances included). Its
+    predicted cost is its probe's, corrected by the stage's best heuristic error on the nodes
+    evaluated so far (the lowest ratio of searched to probed cost: optimistic, so a node
+    that might improve the path is not dismissed). Ranking by the path, not the node alone,
+    is what finds a grasp point that lets the robot hold on over several stages instead of
+    regrasping; for the same reason the grasp points the current path holds in the
+    neighbouring stages are tried first.
     """
-    if not queue[s]:
-        return
-    ratios = [
-        r.cost / heuristic[s][gp].cost
-        for gp, r in evaluated[s].items()
-        if math.isfinite(r.cost) and heuristic[s][gp].cost > 1e-12
-    ]
-    ratio = float(np.median(ratios)) if ratios else 1.0
-    by_stage = {n.stage: n for n in path.nodes}
+    stages = sorted(evaluated)
+    layers = {s: list(evaluated[s].values()) for s in stages}
+    # fwd[s][k]: cheapest path over stages up to s ending at node k of s (its cost included);
+    # bwd[s][k]: cheapest path from node k of s to the last stage (its cost included).
+    fwd: dict[int, np.ndarray] = {}
+    for i, s in enumerate(stages):
+        own = np.array([n.cost for n in layers[s]])
+        if i == 0:
+            fwd[s] = own
+            continue
+        prev = stages[i - 1]
+        t = _transitions(problem, layers[prev], [n.location for n in layers[s]])
+        fwd[s] = own + (fwd[prev][:, None] + t).min(axis=0)
+    bwd: dict[int, np.ndarray] = {}
+    for i in range(len(stages) - 1, -1, -1):
+        s = stages[i]
+        own = np.array([n.cost for n in layers[s]])
+        if i == len(stages) - 1:
+            bwd[s] = own
+            continue
+        nxt = stages[i + 1]
+        t = _transitions(problem, layers[nxt], [n.location for n in layers[s]])
+        bwd[s] = own + (bwd[nxt][:, None] + t).min(axis=0)
+    for i, s in enumerate(stages):
+        if not queue[s]:
+            continue
+        ratios = [
+            r.cost / heuristic[s][gp].cost
+            for gp, r in evaluated[s].items()
+            if math.isfinite(r.cost) and heuristic[s][gp].cost > 1e-12
+        ]
+        ratio = min(min(ratios), 1.0) if ratios else 1.0
+        locs = [problem.location(pr.gp, pr.yz) for pr in queue[s]]
+        score = np.array([pr.cost * ratio for pr in queue[s]])
+        if i > 0:
+            prev = stages[i - 1]
+            score += (fwd[prev][:, None] + _transitions(problem, layers[prev], locs)).min(axis=0)
+        if i < len(stages) - 1:
+            nxt = stages[i + 1]
+            score += (bwd[nxt][:, None] + _transitions(problem, layers[nxt], locs)).min(axis=0)
+        # Holding on: the grasp points the path uses in the neighbouring stages go first.
+        # Keeping one grasp point over several stages saves regrasps, which a node's own
+        # predicted cost does not show.
+        held = {n.gp for n in path.nodes if abs(n.stage - s) == 1}
+        hold = np.array([pr.gp not in held for pr in queue[s]])
+        order = np.lexsort((score, hold))
+        queue[s] = [queue[s][k] for k in order]
 
-    def predicted(pr: Probe) -> float:
-        loc = problem.location(pr.gp, pr.yz)
-        c = pr.cost * ratio
-        for t in (s - 1, s + 1):
-            if t in by_stage:
-                c += problem.transition_cost(by_stage[t].location, loc)
-        return c
 
-    queue[s].sort(key=predicted)
+def _transitions(problem, nodes: list[NodeResult], locs: list[np.ndarray]) -> np.ndarray:
+    """Regrasp costs ``(len(nodes), len(locs))`` from evaluated nodes to locations."""
+    a = np.array([n.location for n in nodes]).reshape(-1, 3)
+    b = np.array(locs).reshape(-1, 3)
+    dist = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)
+    s = problem.settings
+    return s.w_regrasp * dist / s.regrasp_ref_m
 
 
 def brute_force(problem: GraspProblem, robot: int, evaluator: Evaluator) -> RobotSearch:
