@@ -65,8 +65,10 @@ def impedance_torques(
     """Joint torques of the impedance law (see :func:`sim.arm.impedance_law`), N m, (7,).
 
     Args:
-        q, qd: Joint positions and speeds, (7,).
-        T, J: TCP pose (4, 4) and Jacobian (6, 7, rows v then omega), base frame.
+        q: Joint positions, rad, (7,).
+        qd: Joint speeds, rad/s, (7,).
+        T: TCP pose, base frame, (4, 4).
+        J: TCP Jacobian, base frame, rows v then omega, (6, 7).
         M_upper: Joint-space mass matrix; only its upper triangle is read, (7, 7).
         T_d: Desired TCP pose, base frame, (4, 4).
         q_null: Posture the nullspace spring pulls towards, (7,).
@@ -77,7 +79,10 @@ def impedance_torques(
         bias: Gravity and Coriolis torques, N m, (7,).
         tau_max: Torque bounds, N m, (7,).
         dt: Physics time step, s.
-        rot_stiffness, null_stiffness, null_damping, jjt_reg: As in :mod:`sim.arm`.
+        rot_stiffness: Rotational stiffness, N m/rad.
+        null_stiffness: Nullspace posture stiffness, N m/rad.
+        null_damping: Nullspace damping, N m s/rad.
+        jjt_reg: Regularisation added to the diagonal of J J^T.
     """
     n = 7
     # Springs along the desired tool axes, and the commanded force.

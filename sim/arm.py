@@ -318,8 +318,11 @@ class Arm:
                 self._position_hold(last)
 
     def _impedance_torques(self, T_d: np.ndarray, q_null: np.ndarray) -> None:
-        """One step of the impedance law (:func:`impedance_law`, compiled); ``T_d`` in the
-        robot's base frame, where the planner's model gives pose and Jacobian in one call."""
+        """One step of the impedance law (:func:`impedance_law`, compiled).
+
+        ``T_d`` is in the robot's base frame, where the planner's model gives the TCP's pose
+        and Jacobian in one call.
+        """
         s = pb.getJointStates(self.body, self.joints, physicsClientId=self.client)
         q = np.array([x[0] for x in s])
         qd = np.array([x[1] for x in s])

@@ -23,10 +23,13 @@ from sim.camera import DepthNoise, Pinhole, apply_noise
 from sim.urdf import SCRATCH_ENV, scratch_dir
 
 
-def _serve(conn: Any, near_m: float, far_m: float, arm_triangles: int | None) -> None:
+def _serve(
+    conn: Any, near_m: float, far_m: float, arm_triangles: int | None, layers: bool
+) -> None:
     from sim.render import SceneRenderer
 
-    renderer = SceneRenderer(near_m, far_m, arm_triangles)
+    renderer = SceneRenderer(near_m, far_m, arm_triangles, layers)
+    last_faces = None
     try:
         while True:
             msg = conn.recv()
@@ -36,15 +39,18 @@ def _serve(conn: Any, near_m: float, far_m: float, arm_triangles: int | None) ->
                 getattr(renderer, msg[1])(*msg[2])
                 continue
             _, key, k, T, arm_q, ply, noise, seed = msg
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             for name, q in arm_q.items():
                 renderer.sync_arm(name, q)
             if ply is not None:
-                renderer.sync_ply(*ply)
+                verts, faces = ply
+                faces = last_faces = faces if faces is not None else last_faces
+                renderer.sync_ply(verts, faces)
             depth = renderer.depth(k, T)
             if noise is not None:
                 depth = apply_noise(depth, noise, np.random.default_rng(seed))
-            conn.send((key, depth.astype(np.float32), time.perf_counter() - t0))
+            conn.send((key, depth.astype(np.float32), time.perf_counter() - t0,
+                       time.process_time() - c0))  # fmt: skip
     except (EOFError, KeyboardInterrupt):
         pass
     finally:
@@ -55,16 +61,22 @@ class RenderWorker:
     """The child process and its pipe.
 
     Args:
-        near_m, far_m, arm_triangles: As for :class:`sim.render.SceneRenderer`.
+        near_m, far_m, arm_triangles, layers: As for :class:`sim.render.SceneRenderer`.
     """
 
-    def __init__(self, near_m: float = 0.1, far_m: float = 4.0, arm_triangles: int | None = 600):
+    def __init__(
+        self,
+        near_m: float = 0.1,
+        far_m: float = 4.0,
+        arm_triangles: int | None = 600,
+        layers: bool = True,
+    ) -> None:
         # A fresh interpreter on an inherited pipe: unlike multiprocessing's spawn it does not
         # re-run the parent's main script, and unlike fork it shares no PyBullet state.
         self._conn, child = Pipe()
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "sim.render_worker", str(child.fileno()), repr(near_m),
-             repr(far_m), repr(arm_triangles)],
+             repr(far_m), repr(arm_triangles), repr(bool(layers))],
             pass_fds=[child.fileno()],
             env={**os.environ, SCRATCH_ENV: str(scratch_dir())},
         )  # fmt: skip
@@ -73,6 +85,9 @@ class RenderWorker:
         self._done: dict[Any, np.ndarray] = {}
         #: Time the child spent on the frames collected so far (render and noise), s.
         self.render_time_s = 0.0
+        #: The child's processor time on those frames, s (less than the wall time when
+        #: other processes share its core).
+        self.render_cpu_s = 0.0
         #: Frames collected so far.
         self.frames = 0
 
@@ -99,10 +114,11 @@ class RenderWorker:
         self._pending.append(key)
 
     def _collect(self) -> Any:
-        key, depth, seconds = self._conn.recv()
+        key, depth, seconds, cpu_seconds = self._conn.recv()
         self._pending.popleft()
         self._done[key] = depth
         self.render_time_s += seconds
+        self.render_cpu_s += cpu_seconds
         self.frames += 1
         return key
 
@@ -112,12 +128,12 @@ class RenderWorker:
             self._collect()
 
     def result(self, key: Any) -> np.ndarray:
-        """The depth of frame ``key``, waiting for it if needed (older results are kept)."""
+        """The depth of frame ``key``, waiting for it if needed (kept until discarded)."""
         while key not in self._done:
             if key not in self._pending:
                 raise KeyError(f"frame {key!r} was never requested")
             self._collect()
-        return self._done.pop(key)
+        return self._done[key].copy()  # a frame may be read more than once
 
     def discard(self, keep: set[Any]) -> None:
         """Forget finished frames not in ``keep``."""
@@ -172,4 +188,4 @@ class WorkerScene:
 
 if __name__ == "__main__":
     _serve(Connection(int(sys.argv[1])), float(sys.argv[2]), float(sys.argv[3]),
-           ast.literal_eval(sys.argv[4]))  # fmt: skip
+           ast.literal_eval(sys.argv[4]), ast.literal_eval(sys.argv[5]))  # fmt: skip

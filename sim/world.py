@@ -53,11 +53,16 @@ class WorldOptions:
         noise: Depth camera error model.
         heater_time_constant_s: Air temperature time constant, s.
         contact_mesh_step_m: Grid step of the mold's collision mesh, m.
-        render_worker: Render depth in a child process. The cameras then stream at
-            ``camera_hz``: every period the world hands the scene to the worker and steps on,
-            and a capture returns the newest frame at least one period old (a streaming
-            camera's one-frame latency; the frame's stamp says when it was taken).
+        render_worker: Render depth (and its noise) in a child process. The cameras then
+            stream at ``camera_hz`` while they are read (from a capture until two periods
+            after it): every period the world hands the scene to the worker and steps on, and
+            a capture returns the newest frame at least one period old (a streaming camera's
+            one-frame latency; the frame's stamp says when it was taken). The first capture
+            of a stream waits for a frame of the present scene.
         camera_hz: Frame rate of the streaming cameras, Hz.
+        render_layers: Render each moving body in its own layer, kept while it is still
+            and cropped to where it is in the image (``sim.render.SceneRenderer``); False
+            renders all of them over the whole image every frame. Same pictures either way.
         seed: Seed of every random draw in the world (camera noise, random faults).
         sleep_at_rest: Let Bullet put an arm that holds a position perfectly still for 2 s to
             sleep (skipped by dynamics and solver until a command, a force-spike fault or a
@@ -78,6 +83,7 @@ class WorldOptions:
     contact_mesh_step_m: float = 0.01
     render_worker: bool = False
     camera_hz: float = 5.0
+    render_layers: bool = True
     seed: int = 0
     sleep_at_rest: bool = True
 
@@ -106,6 +112,7 @@ class CameraModel:
     index: int
     frames: int = 0
     stream: list[tuple[int, float]] = field(default_factory=list)
+    read_until_s: float = -np.inf
 
 
 class CameraFailure(RuntimeError):
@@ -138,10 +145,10 @@ class World:
         pb.setTimeStep(self.dt_s, physicsClientId=c)
         self._worker: RenderWorker | None = None
         if opt.render_worker:
-            self._worker = RenderWorker()
+            self._worker = RenderWorker(layers=opt.render_layers)
             self.renderer = WorkerScene(self._worker)
         else:
-            self.renderer = SceneRenderer()
+            self.renderer = SceneRenderer(layers=opt.render_layers)
         self._frame_every = max(1, int(round(opt.physics_hz / opt.camera_hz)))
         self._next_frame_step = self._frame_every
         self._frame_index = 0
@@ -530,12 +537,15 @@ class World:
             self.render_time_s += time.perf_counter() - t0
             return out, t
 
-    def worker_render_time(self) -> tuple[float, int] | None:
-        """``(seconds, frames)`` the render worker spent on the frames collected so far, or
-        None without a worker."""
+    def worker_render_time(self) -> tuple[float, int, float] | None:
+        """The render worker's ``(seconds, frames, cpu_seconds)`` so far, or None without one.
+
+        Wall and processor time the worker spent on the frames collected so far.
+        """
         if self._worker is None:
             return None
-        return self._worker.render_time_s, self._worker.frames
+        w = self._worker
+        return w.render_time_s, w.frames, w.render_cpu_s
 
     def _frame_rng(self, cam: CameraModel, index: int) -> np.random.Generator:
         return np.random.default_rng([self.options.seed, cam.index, index])
@@ -546,39 +556,52 @@ class World:
         if self.ply is not None:
             verts = self.ply.positions_world(self.T_world_mold)
             if self._ply_sent is None or not np.array_equal(verts, self._ply_sent):
-                ply = (verts, self.ply.faces())
+                # The triangles never change: the worker keeps them from the first frame.
+                ply = (verts, self.ply.faces() if self._ply_sent is None else None)
                 self._ply_sent = verts
         return arm_q, ply
 
-    def _trigger_frames(self) -> None:
-        """Hand the present scene to the render worker, one frame per camera."""
+    def _trigger_frames(self, fresh: CameraModel | None = None) -> None:
+        """Hand the present scene to the render worker, one frame per streaming camera.
+
+        A camera streams while it is read: from a capture until two periods after it.
+        Frames nobody reads would queue up in the worker (it renders them in order) and
+        delay the next reader by as many frames. ``fresh`` is a camera that needs a frame
+        now whatever its clock says.
+        """
         # Frames stay on the camera's clock (multiples of its period) whatever triggered them.
         self._next_frame_step = (self.steps // self._frame_every + 1) * self._frame_every
-        if not self.cameras:
+        now = self.time_s
+        cams = [c for c in self.cameras.values() if c is fresh or now <= c.read_until_s + 1e-9]
+        if not cams:
             return
         t0 = time.perf_counter()
         self._frame_index += 1
         arm_q, ply = self._snapshot()
-        for cam in self.cameras.values():
+        for cam in cams:
             key = (cam.name, self._frame_index)
             self._worker.request(key, cam.intrinsics, cam.T_world_camera, arm_q, ply,
                                  self.options.noise,
                                  [self.options.seed, cam.index, self._frame_index])  # fmt: skip
             ply = None
-            cam.stream.append((self._frame_index, self.time_s))
+            cam.stream.append((self._frame_index, now))
             del cam.stream[:-3]
         self._worker.poll()
         self._worker.discard({(c.name, i) for c in self.cameras.values() for i, _ in c.stream})
         self.render_time_s += time.perf_counter() - t0
 
     def _streamed_depth(self, cam: CameraModel) -> tuple[np.ndarray, float, int]:
+        """The newest frame at least one period old (else the oldest still current one)."""
         period = self._frame_every * self.dt_s
-        old = [(i, t) for i, t in cam.stream if t <= self.time_s - period + 1e-9]
-        if not old:
-            # Nothing streamed yet: take a frame now and wait for it.
-            self._trigger_frames()
-            old = [cam.stream[-1]]
-        index, stamp = old[-1]
+        now = self.time_s
+        cam.read_until_s = now + 2 * period
+        current = [(i, t) for i, t in cam.stream if t >= now - 2 * period - 1e-9]
+        if not current:
+            # Not streaming (never read, or not for a while): take a frame now, wait for it.
+            self._trigger_frames(fresh=cam)
+            current = [cam.stream[-1]]
+        old = [(i, t) for i, t in current if t <= now - period + 1e-9]
+        index, stamp = old[-1] if old else current[0]
         depth = self._worker.result((cam.name, index))
         return depth, stamp, index
 

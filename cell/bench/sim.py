@@ -43,12 +43,15 @@ class Setting:
     Attributes:
         name: Column title.
         render_worker: Render (and add the sensor noise) in a child process.
+        render_layers: Per-body render layers, cached and cropped
+            (``sim.world.WorldOptions.render_layers``).
         sleep_at_rest: Let resting arms sleep (``sim.world.WorldOptions.sleep_at_rest``).
         camera: Depth resolution ``(width, height)``, or None for the configured one.
     """
 
     name: str
     render_worker: bool
+    render_layers: bool
     sleep_at_rest: bool
     camera: tuple[int, int] | None
 
@@ -78,6 +81,7 @@ def bench(
     worker: bool = True,
     sleep_at_rest: bool = True,
     camera: tuple[int, int] | None = None,
+    render_layers: bool = True,
 ) -> dict:
     """Run the benchmark once; return its figures.
 
@@ -88,6 +92,7 @@ def bench(
         worker: Render in a child process while the physics steps on (else in the loop).
         sleep_at_rest: Let resting arms sleep.
         camera: Depth resolution (width, height), or None for the configured one.
+        render_layers: Per-body render layers, cached and cropped.
     """
     from drivers.pybullet.worlds import world_for_config
     from sim.trajectory import sample_hermite
@@ -95,7 +100,7 @@ def bench(
 
     config = with_camera_mode(load_config(DEFAULT_CONFIG), camera)
     options = WorldOptions(seed=seed, render_worker=worker, camera_hz=camera_hz,
-                           sleep_at_rest=sleep_at_rest)  # fmt: skip
+                           sleep_at_rest=sleep_at_rest, render_layers=render_layers)  # fmt: skip
     world = world_for_config(config, options)
     devices = build_cell(config, world=world)
     try:
@@ -118,6 +123,7 @@ def bench(
                   ("render_time_s", "ply_time_s", "control_time_s", "physics_time_s")}  # fmt: skip
         worker0 = world.worker_render_time()
         wall0, sim0, steps0 = time.perf_counter(), world.time_s, world.steps
+        cpu0 = time.process_time()
         arm = world.arms[drape.name]
         forward = True
         while world.time_s - sim0 < seconds:
@@ -137,12 +143,15 @@ def bench(
                     frames += 1
             forward = not forward
         wall = time.perf_counter() - wall0
+        cpu = time.process_time() - cpu0
         steps = world.steps - steps0
         sim_t = world.time_s - sim0
         spent = {k: getattr(world, k) - v for k, v in before.items()}
+        worker_cpu = 0.0
         if worker0 is not None:
-            w_s, w_n = world.worker_render_time()
+            w_s, w_n, w_cpu = world.worker_render_time()
             render_ms = 1e3 * (w_s - worker0[0]) / max(w_n - worker0[1], 1)
+            worker_cpu = w_cpu - worker0[2]
         else:
             render_ms = 1e3 * spent["render_time_s"] / max(frames, 1)
         camera_s = spent["render_time_s"] + hal_s
@@ -157,6 +166,12 @@ def bench(
         shares["other_share"] = 1.0 - sum(shares.values())
         return {
             "realtime_factor": sim_t / wall,
+            # Processor time rather than wall time: what the run would take if its processes
+            # had their cores to themselves (the worker renders in parallel with the physics,
+            # so the slower of the two sets the pace). Robust to other load on the machine.
+            "realtime_factor_cpu": sim_t / max(cpu, worker_cpu, 1e-9),
+            "main_cpu_s": cpu,
+            "worker_cpu_s": worker_cpu,
             "sim_time_s": sim_t,
             "wall_time_s": wall,
             "arms": len(world.arms),
@@ -165,6 +180,7 @@ def bench(
             "camera": f"{k.width}x{k.height}",
             "frames": frames,
             "render_worker": worker,
+            "render_layers": render_layers,
             "sleep_at_rest": sleep_at_rest,
             "physics_us_per_step": 1e6 * spent["physics_time_s"] / steps,
             "control_us_per_step": 1e6 * spent["control_time_s"] / steps,
@@ -207,14 +223,17 @@ def run(args: argparse.Namespace) -> int:
     mode = _mode(args.camera)
     settings = [
         # What bench sim ran before: rendering in the physics loop at the configured
-        # resolution, every arm stepped every step.
-        Setting("baseline", render_worker=False, sleep_at_rest=False, camera=None),
-        Setting("all_awake", render_worker=True, sleep_at_rest=False, camera=mode),
-        Setting("now", render_worker=True, sleep_at_rest=True, camera=mode),
+        # resolution, every moving body over the whole image, every arm stepped every step.
+        Setting("baseline", render_worker=False, render_layers=False, sleep_at_rest=False,
+                camera=None),
+        Setting("all_awake", render_worker=True, render_layers=True, sleep_at_rest=False,
+                camera=mode),
+        Setting("now", render_worker=True, render_layers=True, sleep_at_rest=True, camera=mode),
     ]
     load0 = os.getloadavg()[0]
     results = {s.name: bench(args.seconds, seed=args.seed, worker=s.render_worker,
-                             sleep_at_rest=s.sleep_at_rest, camera=s.camera)
+                             sleep_at_rest=s.sleep_at_rest, camera=s.camera,
+                             render_layers=s.render_layers)
                for s in settings}  # fmt: skip
     now, base = results["now"], results["baseline"]
     out: dict = {k: _round(v) for k, v in now.items()}
@@ -270,9 +289,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="real-time factor of the emulated cell",
         description="Run the emulated cell (three arms at 1 kHz, impedance rolling, ply, camera "
         "at 5 Hz) with the earlier settings (baseline: rendering in the physics loop at the "
-        "configured resolution, every arm stepped every step), with rendering in a worker "
-        "process at a D415 depth mode, and with resting arms asleep as well; report how much "
-        "faster than real time each runs and where the time goes.",
+        "configured resolution over the whole image, every arm stepped every step), with "
+        "rendering in a worker process at a D415 depth mode in cached, cropped layers "
+        "(all_awake), and with resting arms asleep as well (now); report how much faster than "
+        "real time each runs and where the time goes.",
     )
     p.add_argument("--seconds", type=float, default=4.0, help="emulated seconds (default 4)")
     p.add_argument("--camera", default="424x240", metavar="WxH",

@@ -343,11 +343,71 @@ def test_render_worker_streams_the_same_frames_one_period_late():
             q_ref, qd_ref = sample_hermite([0, 1.0], [q0, q0 + 0.3], np.zeros((2, 7)), w.dt_s)
             arm.follow(q_ref, qd_ref)
             if worker:
-                w.run(0.5)
-                frames[worker] = w.capture("c")
+                # The first capture starts the stream (a frame of the present scene) ...
+                assert w.capture("c")[1] == 0.0
+                w.run(0.2)
+                assert w.capture("c")[1] == 0.0  # ... one period late from then on
+                w.run(0.2)
+                frames[worker] = w.capture("c")  # at 0.4 s: the frame taken at 0.2 s ...
             else:
-                w.run(0.2)  # the streamed frame at 0.5 s is the one taken at 0.2 s ...
+                w.run(0.2)
                 frames[worker] = w.capture("c")
     (d0, t0), (d1, t1) = frames[False], frames[True]
     assert t1 == pytest.approx(0.2) and t0 == pytest.approx(0.2)
     np.testing.assert_allclose(d1, d0, atol=1e-5)  # ... and it is the same picture
+
+
+@pytest.mark.slow
+def test_render_worker_renders_only_while_the_camera_is_read():
+    with World(WorldOptions(ply=False, render_worker=True, camera_hz=5.0)) as w:
+        w.add_camera("c", down_camera(0.0, 0.0, 1.4), K)
+        w.run(2.0)  # nobody reads: nothing is rendered
+        assert w.worker_render_time()[1] == 0
+        _, stamp = w.capture("c")
+        assert stamp == pytest.approx(2.0)  # a frame of the present scene
+        for _ in range(3):
+            w.run(0.2)
+            w.capture("c")
+        w.run(2.0)  # the stream stops two periods after the last read
+        w.capture("c")
+        assert w.worker_render_time()[1] <= 4 + 2 + 1
+
+
+@pytest.mark.parametrize("k", [K, Pinhole(424, 240, 332.8, 332.8, 211.5, 119.5)])
+def test_layered_rendering_gives_the_same_picture(k):
+    # Per-body layers, kept while still and cropped to their box in the image, against all
+    # moving bodies rendered over the whole image.
+    from sim.render import SceneRenderer
+    from sim.urdf import ToolSpec
+
+    rng = np.random.default_rng(1)
+    cam = down_camera(0.0, 0.0, 1.4)
+    arms = {"d": (yaw_pose(0, -0.75, 90), "roller"), "l": (yaw_pose(-0.7, 0.55, -40), "gripper"),
+            "r": (yaw_pose(0.7, 0.55, -140), "gripper")}  # fmt: skip
+    gx, gy = np.meshgrid(np.linspace(-0.15, 0.15, 9), np.linspace(-0.15, 0.15, 9))
+    verts = np.column_stack([gx.ravel(), gy.ravel(), 0.06 + 0.01 * np.sin(20 * gx.ravel())])
+    idx = np.arange(81).reshape(9, 9)
+    a, b = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel()
+    c, d = idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    tri = np.concatenate([np.column_stack([a, b, d]), np.column_stack([a, d, c])])
+    faces = np.concatenate([tri, tri[:, ::-1]])
+    renderers = [SceneRenderer(layers=False), SceneRenderer(layers=True)]
+    try:
+        for r in renderers:
+            r.add_static_box("table", np.array([1.2, 1.2, 0.02]), np.eye(4))
+            for name, (T, tool) in arms.items():
+                r.add_arm(name, ToolSpec(tool), T)
+        q_park = np.array([0, 0.35, 0, -1.7, 0, 1.1, 0])
+        for frame in range(3):
+            qs = {n: q_park + rng.normal(0, 0.3, 7) for n in arms} if frame < 2 else {"d": q_park}
+            pics = []
+            for r in renderers:
+                for n, q in qs.items():
+                    r.sync_arm(n, q)
+                r.sync_ply(verts + [0, 0, 0.002 * frame], faces)
+                pics.append(r.depth(k, cam))
+            full, layered = (np.where(np.isfinite(p), p, -1.0) for p in pics)
+            np.testing.assert_allclose(layered, full, atol=1e-5)
+    finally:
+        for r in renderers:
+            r.close()
