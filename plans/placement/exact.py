@@ -39,6 +39,10 @@ _SALT_TABLE = 0x7AB1E
 # Node cost of a TCP orientation the capability map rejects at the placement: above any sum
 # of flange tilts along a path, below a tool-mold collision.
 _UNREACHED_COST = 1e3
+# ... and of one that puts the wrist centre within _SHELL_MARGIN_M of the reachable shell's
+# edge (joint 4 near a limit, where the next waypoint may already be out of reach).
+_EDGE_COST = 10.0
+SHELL_MARGIN_M = 0.03
 
 
 def _solved(res) -> int:
@@ -184,11 +188,12 @@ class ExactEvaluator:
         T_f = flange_poses(T_wp, T_c, tilts).reshape(n * m, 4, 4)
         T_b = np.einsum("ij,njk->nik", placement.T_robot_world, T_f)
         reached = np.asarray(self.cmap.accepts(T_b)).reshape(n, m)
-        if reached.all():
-            return None
+        margin = self.cmap.shell_margin(T_b).reshape(n, m)
+        edge = np.clip((SHELL_MARGIN_M - margin) / SHELL_MARGIN_M, 0.0, 1.0)
+        penalty = _UNREACHED_COST * ~reached + _EDGE_COST * edge
         a = assign_tcps(
             T_wp, T_c, tilts, field=self.field, tool_spheres=task.tool_spheres,
-            clearance_m=task.clearance_m, node_penalty=_UNREACHED_COST * ~reached,
+            clearance_m=task.clearance_m, node_penalty=penalty,
         )
         if np.allclose(a.T_flange_tcp, task.T_flange_tcp[path]):
             return None

@@ -14,6 +14,7 @@ import numpy as np
 
 from plans.errors import LayupError
 from plans.placement.tasks import Task
+from plans.placement.exact import SHELL_MARGIN_M
 from plans.placement.types import Placement
 from plans.robot.capability import CapabilityMap
 
@@ -110,18 +111,29 @@ class Score:
     """Layer-1 score of one placement (Sec. 7.7.1).
 
     Attributes:
-        violations: waypoints none of whose cone orientations the map accepts.
-        reachability: share of all collision-free cone orientations the map accepts.
+        violations: waypoints none of whose orientations the map accepts, with any TCP the
+            tool offers (what layer 2 can still try) when the task lists them.
+        reachability: share of all collision-free cone orientations the map accepts with the
+            wrist centre at least ``SHELL_MARGIN_M`` inside the reachable shell.
         manipulability: mean manipulability of the voxels of the accepted orientations.
+        assigned_violations: waypoints none of whose cone orientations about the assigned
+            TCP the map accepts (layer 2's first attempt).
     """
 
     violations: int
     reachability: float
     manipulability: float
+    assigned_violations: int = 0
 
-    def key(self) -> tuple[float, float, float]:
-        """Sort key: fewest violations, then most reachability, then most manipulability."""
-        return (self.violations, -round(self.reachability, 3), -self.manipulability)
+    def key(self) -> tuple[float, ...]:
+        """Sort key: fewest violations (any TCP, then assigned), most reachability, then
+        most manipulability."""
+        return (
+            self.violations,
+            self.assigned_violations,
+            -round(self.reachability, 3),
+            -self.manipulability,
+        )
 
 
 class Layer1:
@@ -141,6 +153,7 @@ class Layer1:
         cmap: CapabilityMap,
         max_waypoints: int = 48,
         max_options: int = 6,
+        max_any: int = 12,
     ) -> None:
         self.task = task
         self.cmap = cmap
@@ -153,6 +166,14 @@ class Layer1:
         pick = np.unique(np.linspace(0, m - 1, min(max_options, m)).round().astype(int))
         self._options = opts[:, pick]  # (w, o, 4, 4)
         self._valid = valid[:, pick]
+        self._n_assigned = self._options.shape[1]
+        if task.T_mold_flange_any is not None and max_any > 0:
+            a_opts = task.T_mold_flange_any[self.waypoints]
+            a_valid = task.any_valid[self.waypoints]
+            ma = a_opts.shape[1]
+            pick = np.unique(np.linspace(0, ma - 1, min(max_any, ma)).round().astype(int))
+            self._options = np.concatenate([self._options, a_opts[:, pick]], axis=1)
+            self._valid = np.concatenate([self._valid, a_valid[:, pick]], axis=1)
         # A waypoint with no collision-free cone orientation fails wherever the robot stands;
         # it is the task's problem, not the placement's, and would only flatten the scores.
         self._has_option = self._valid.any(axis=1)
@@ -164,13 +185,15 @@ class Layer1:
         if max_waypoints < N or max_options < 12:
             # Built now, not on the first ranking: it would otherwise count in the time to
             # the first placement.
-            self._fine = Layer1(task, cmap, max_waypoints=10**9, max_options=12)
+            self._fine = Layer1(task, cmap, max_waypoints=10**9, max_options=12, max_any=12)
 
     @property
     def fine(self) -> Layer1:
         """The same scorer over every waypoint and more cone orientations (for final ranks)."""
         if self._fine is None:
-            self._fine = Layer1(self.task, self.cmap, max_waypoints=10**9, max_options=12)
+            self._fine = Layer1(
+                self.task, self.cmap, max_waypoints=10**9, max_options=12, max_any=12
+            )
         return self._fine
 
     def score_vectors(self, V: np.ndarray) -> list[Score]:
@@ -186,6 +209,7 @@ class Layer1:
         keep = self._valid.reshape(-1)
         T = (T_rw[:, None] @ opts[None, keep]).reshape(-1, 4, 4)
         ok = np.zeros(n * w * o, dtype=bool)
+        deep = np.zeros(n * w * o, dtype=bool)
         sigma = np.zeros(n * w * o)
         if len(T):
             cm = self.cmap
@@ -196,17 +220,29 @@ class Layer1:
             acc &= (cm.speed_mps[v0] >= self._speed) & (cm.force_n[v0] >= self._force)
             ok[flat] = acc
             sigma[flat] = np.where(acc, cm.manipulability[v0], 0.0)
+            # Overall reachability counts the orientations reached with the wrist centre
+            # clear of the shell's edge, where joint 4 would sit at a limit.
+            deep[flat] = acc & (cm.shell_margin(T) >= SHELL_MARGIN_M)
         ok = ok.reshape(n, w, o)
+        deep = deep.reshape(n, w, o)
         sigma = sigma.reshape(n, w, o)
-        n_valid = max(int(self._valid.sum()), 1)
+        a = self._n_assigned
+        n_valid = max(int(self._valid[:, :a].sum()), 1)
+        scale = self._n_waypoints / w  # violations count over the subset, scaled to all
         out = []
         for k in range(n):
-            reached = ok[k].any(axis=1) | ~self._has_option
-            acc_k = ok[k]
-            manip = float(sigma[k][acc_k].mean()) if acc_k.any() else 0.0
-            # Violations count over the scoring subset, scaled to all waypoints.
-            viol = int(round((w - int(reached.sum())) * self._n_waypoints / w))
-            out.append(Score(viol, float(acc_k.sum()) / n_valid, manip))
+            acc_k = ok[k, :, :a]
+            reached_assigned = acc_k.any(axis=1) | ~self._has_option
+            reached = reached_assigned | ok[k, :, a:].any(axis=1)
+            manip = float(sigma[k, :, :a][acc_k].mean()) if acc_k.any() else 0.0
+            out.append(
+                Score(
+                    int(round((w - int(reached.sum())) * scale)),
+                    float(deep[k, :, :a].sum()) / n_valid,
+                    manip,
+                    int(round((w - int(reached_assigned.sum())) * scale)),
+                )
+            )
         return out
 
     def local_search(

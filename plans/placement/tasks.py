@@ -65,6 +65,9 @@ class Task:
         tcp_candidates: optionally, every TCP the tool offers, (k, 4, 4), with the cone tilts
             ``cone_tilts`` (t,), the tool-and-wrist spheres and clearance the assignment used:
             what layer 2 needs to assign the TCPs of a path again for a given placement.
+        T_mold_flange_any: optionally, per waypoint, flange poses over a spread of all TCP
+            candidates (both frame variants) and the cone's edges and centre, (N, m', 4, 4),
+            with ``any_valid`` (N, m'): what that re-assignment may reach, for layer 1.
     """
 
     name: str
@@ -83,6 +86,8 @@ class Task:
     cone_tilts: np.ndarray | None = None
     tool_spheres: object | None = None
     clearance_m: float = 0.0
+    T_mold_flange_any: np.ndarray | None = None
+    any_valid: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if len(self.T_mold_waypoints) != len(self.T_flange_tcp) or not self.T_mold_waypoints:
@@ -179,6 +184,11 @@ def drape_task(
     spheres = with_wrist(roller.spheres(), Iiwa14(payload=roller.payload))
     tilts = np.linspace(-cone_rad, cone_rad, max(1, n_tilts)) if n_tilts > 1 else np.zeros(1)
     wps, tcps, opts, valid, stages, wps_alt, tcps_alt = [], [], [], [], [], [], []
+    any_opts, any_valid = [], []
+    # Every other candidate at the cone's edges and centre: the spread a re-assignment of
+    # TCPs for a placement (layer 2's last retry) chooses from, screened for layer 1.
+    T_spread = T_c[::2]
+    tilts_spread = np.array([-cone_rad, 0.0, cone_rad])
     for p in paths:
         # Drape path frames are the roller's TCP targets: z into the mold (pressing).
         T = np.tile(np.eye(4), (len(p.positions), 1, 1))
@@ -190,6 +200,7 @@ def drape_task(
         T_alt = T.copy()
         T_alt[:, :3, :3] = T[:, :3, :3] @ _R_HALF_TURN_Z
         o, v = [], []
+        ao, av = [], []
         for Tw, wl, tl in ((T, wps, tcps), (T_alt, wps_alt, tcps_alt)):
             a = assign_tcps(Tw, T_c, field=field, tool_spheres=spheres, clearance_m=clearance_m)
             wl.append(Tw)
@@ -201,6 +212,11 @@ def drape_task(
             )
             o.append(oo)
             v.append(vv)
+            oo, vv = cone_options(Tw, T_spread, tilts_spread, field, spheres, clearance_m)
+            ao.append(oo)
+            av.append(vv)
+        any_opts.append(np.concatenate(ao, axis=1))
+        any_valid.append(np.concatenate(av, axis=1))
         opts.append(np.concatenate(o, axis=1))
         valid.append(np.concatenate(v, axis=1))
         stages.append(int(p.stage))
@@ -221,6 +237,8 @@ def drape_task(
         cone_tilts=tilts,
         tool_spheres=spheres,
         clearance_m=float(clearance_m),
+        T_mold_flange_any=np.concatenate(any_opts),
+        any_valid=np.concatenate(any_valid),
         waypoint_stages=np.concatenate(
             [np.full((len(T), 2), s, dtype=int) for T, s in zip(wps, stages, strict=True)]
         ),

@@ -238,6 +238,17 @@ class ArmBounds:
         a, b = self.upper_m, self.fore_m
         return math.sqrt(a * a + b * b + 2.0 * a * b * math.cos(self.q4_max_rad)), a + b
 
+    def shell_margin(self, p_flange: np.ndarray, z_flange: np.ndarray) -> np.ndarray:
+        """How far (m) the wrist centre lies inside the shell, (n,); negative outside.
+
+        Joint 4 sits at a limit where it is 0: a path that starts there cannot move closer
+        to the shoulder (or further) on that branch, so placement prefers some margin.
+        """
+        v = p_flange - self.wrist_offset_m * z_flange - self.shoulder
+        d = np.sqrt(np.einsum("ni,ni->n", v, v))
+        d_min, d_max = self.shell_m
+        return np.minimum(d - d_min, d_max - d)
+
     def accepts(self, p_flange: np.ndarray, z_flange: np.ndarray) -> np.ndarray:
         """Whether flange positions (n, 3) with z axes (n, 3) pass all three tests."""
         a, b, t = self.upper_m, self.fore_m, self.tol
@@ -378,6 +389,16 @@ class CapabilityMap:
         ok &= ((self.cells[vv, c >> 3] >> (7 - (c & 7))) & 1).astype(bool)
         ok &= self._in_cones(vv, T[:, :3, :3], (0, 1, 2))
         return bool(ok[0]) if single else ok
+
+    def shell_margin(self, T_base_flange: np.ndarray) -> np.ndarray:
+        """The wrist centre's depth inside the reachable shell (m) of flange poses (n, 4, 4).
+
+        See :meth:`ArmBounds.shell_margin`; infinite when the map has no bounds.
+        """
+        T = np.asarray(T_base_flange, dtype=float).reshape(-1, 4, 4)
+        if self.bounds is None:
+            return np.full(len(T), np.inf)
+        return self.bounds.shell_margin(T[:, :3, 3], T[:, :3, 2])
 
     def accepts_direction(self, p_base: np.ndarray, z_base: np.ndarray) -> np.ndarray:
         """Return whether the flange z axis can point along ``z_base`` (n, 3) at ``p_base``.

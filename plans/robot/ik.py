@@ -232,7 +232,7 @@ class _Context:
     def correlation(self, J: np.ndarray) -> float:
         """Pearson correlation of ``J`` with the previous waypoint's Jacobian."""
         b = J.ravel()
-        b = b - b.mean()
+        b = b - b.sum() / b.size
         return float(self.a_prev @ b) / (self.na_prev * math.sqrt(float(b @ b)))
 
 
@@ -646,8 +646,7 @@ class ConstrainedIk:
                 rows.append(np.array([scale * (want - corr)]))
                 jacs.append(-scale * dcorr[None])
         if active.velocity:
-            M = np.linalg.inv(J @ J.T)
-            qd = J.T @ (M @ ctx.twist)
+            qd = pinv_apply(J, ctx.twist)
             ratio = np.abs(qd) / self._qd
             bad = ratio > 1.0 - _BAND
             if bad.any():

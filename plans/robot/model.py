@@ -6,6 +6,7 @@ imported here) and replaces the URDF's placeholder limits with the datasheet val
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, field
 
@@ -150,7 +151,7 @@ def manipulability_single(J: np.ndarray) -> float:
     c, info = _dpotrf(J @ J.T)
     if info != 0:
         return 0.0
-    return float(np.prod(np.diag(c)))
+    return math.prod(c.diagonal().tolist())
 
 
 def manipulability_gradient(J: np.ndarray, dJ: np.ndarray) -> tuple[float, np.ndarray]:
