@@ -230,11 +230,20 @@ def run(args: argparse.Namespace) -> int:
                 camera=mode),
         Setting("now", render_worker=True, render_layers=True, sleep_at_rest=True, camera=mode),
     ]
+    if not (1 <= args.repeat <= 20):
+        raise LayupError(f"--repeat must be in [1, 20], got {args.repeat}")
     load0 = os.getloadavg()[0]
-    results = {s.name: bench(args.seconds, seed=args.seed, worker=s.render_worker,
-                             sleep_at_rest=s.sleep_at_rest, camera=s.camera,
-                             render_layers=s.render_layers)
-               for s in settings}  # fmt: skip
+    # Settings take turns, so a burst of other load on the machine hits all of them alike;
+    # each keeps its fastest run.
+    results: dict[str, dict] = {}
+    for _ in range(args.repeat):
+        for s in settings:
+            r = bench(args.seconds, seed=args.seed, worker=s.render_worker,
+                      sleep_at_rest=s.sleep_at_rest, camera=s.camera,
+                      render_layers=s.render_layers)  # fmt: skip
+            best = results.get(s.name)
+            if best is None or r["realtime_factor"] > best["realtime_factor"]:
+                results[s.name] = r
     now, base = results["now"], results["baseline"]
     out: dict = {k: _round(v) for k, v in now.items()}
     out["speedup_vs_baseline"] = round(now["realtime_factor"] / base["realtime_factor"], 3)
@@ -249,6 +258,7 @@ def run(args: argparse.Namespace) -> int:
     # The machine's load says how far these figures are from an idle machine's.
     out["load_average_1min"] = [round(load0, 2), round(os.getloadavg()[0], 2)]
     out["cpus"] = os.cpu_count()
+    out["repeat"] = args.repeat
     if args.json:
         print(json.dumps(out, indent=2))
         return 0
@@ -299,5 +309,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="depth mode of the camera in the worker runs: a D415 mode, or config "
                    "for the configured resolution (default 424x240)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="emulator seed (default 0)")
+    p.add_argument("--repeat", type=int, default=1, metavar="N",
+                   help="run the settings N times in turn and keep each one's fastest run "
+                   "(default 1)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=run)
