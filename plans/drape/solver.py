@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
@@ -110,6 +110,10 @@ class SolveResult:
         start: ``"cold"`` (generated guess) or ``"warm"`` (from a previous state).
         message: Why the solve stopped.
         n_free: Number of free particles.
+        predictor: What a warm start from this state on the same mask needs for the
+            first-order predictor: the free gradient and the factorised Hessian at the
+            solution (None when the solve did not converge). It is held by the result, not by
+            the solver, so a warm start does not depend on what the solver did in between.
     """
 
     positions: np.ndarray
@@ -123,6 +127,7 @@ class SolveResult:
     start: str
     message: str = ""
     n_free: int = 0
+    predictor: tuple | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.positions.shape != (*self.fixed.shape, 3):
@@ -245,7 +250,6 @@ class _MaskPlan:
             self.lap_ff = None
             self.sag = np.zeros(nf)
 
-        self.last: tuple[np.ndarray, np.ndarray, object] | None = None
 
     def _band_layout(self, rows: np.ndarray, cols: np.ndarray) -> None:
         """Order the free DOFs for a banded Cholesky and map the CSR data into the band.
@@ -427,7 +431,9 @@ class DrapeSolver:
         energy_at(a_best)
         return e_best
 
-    def _warm(self, plan: _MaskPlan, targets_f: np.ndarray, prev: np.ndarray) -> np.ndarray:
+    def _warm(
+        self, plan: _MaskPlan, targets_f: np.ndarray, prev: np.ndarray, predictor=None
+    ) -> np.ndarray:
         x = np.array(prev, dtype=float).reshape(-1, 3)
         if x.shape != targets_f.shape or not np.isfinite(x).all():
             raise JobError(
@@ -437,12 +443,12 @@ class DrapeSolver:
         if not (plan.nf and np.any(delta)):
             x[plan.fixed_idx] = targets_f[plan.fixed_idx]
             return x
-        last = plan.last
-        if last is not None and np.array_equal(x, last[0]):
-            # The warm state is the last solution on this mask, whose factorised Hessian is at
-            # hand: move the free particles by the equilibrium's first-order response
+        if predictor is not None:
+            # The warm state is a solution on this mask with its factorised Hessian: move
+            # the free particles by the equilibrium's first-order response
             # dx_f = -H_ff^-1 H_fc dx_c, with H_fc dx_c a directional difference of the gradient.
-            x_sol, g_sol, lu = last
+            g_sol, lu = predictor
+            x_sol = x
             eps = 1e-6 / max(float(np.abs(delta).max()), 1e-12)
             probe = x_sol.copy()
             probe[plan.fixed_idx] += eps * delta
@@ -734,8 +740,12 @@ class DrapeSolver:
         fixed_f, targets_f = self._check(fixed, targets)
         plan = self._plan(fixed_f)
         if warm is not None:
-            prev = warm.positions if isinstance(warm, SolveResult) else warm
-            x = self._warm(plan, targets_f, prev)
+            prev, pred = warm, None
+            if isinstance(warm, SolveResult):
+                prev = warm.positions
+                if warm.predictor is not None and np.array_equal(warm.fixed.reshape(-1), fixed_f):
+                    pred = warm.predictor
+            x = self._warm(plan, targets_f, prev, pred)
             start = "warm"
         else:
             x = self._cold(plan, targets_f)
@@ -745,6 +755,7 @@ class DrapeSolver:
         gtol = opts.gtol_rel * self.model.particle_weight_n
         max_step = opts.max_step_links * self.model.link_m
         it, converged, message, gnorm = 0, False, "", 0.0
+        predictor = None
         if plan.nf == 0:
             converged, message = True, "every particle is fixed"
         else:
@@ -767,7 +778,8 @@ class DrapeSolver:
             it += it2
             if not converged and it >= limit:
                 message = f"not converged after {it} Newton steps (max force {gnorm:.3g} N)"
-            plan.last = (x.copy(), g.copy(), lu) if converged and lu is not None else None
+            if converged and lu is not None:
+                predictor = (g.copy(), lu)
         pos = x.reshape(*self.model.shape, 3)
         bd = self._breakdown(plan, x)
         if opts.contact is not None and plan.nf:
@@ -786,6 +798,7 @@ class DrapeSolver:
             start=start,
             message=message,
             n_free=plan.nf,
+            predictor=predictor,
         )
 
 

@@ -16,7 +16,7 @@ import multiprocessing as mp
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -94,12 +94,10 @@ class _Worker:
         self.unconverged = 0
 
     def _warm(self, robot, stage: int, gp: int | None) -> SolveResult | None:
-        for key in (
-            (robot, stage, gp),
-            (robot, stage, None),
-            (robot, stage - 1, gp),
-            (robot, stage + 1, gp),
-        ):
+        # Only states of the same stage: a stage's solves then depend on nothing but the order
+        # of its own calls, which is fixed, and not on which worker ran the other stages, so
+        # a plan is the same for any number of workers.
+        for key in ((robot, stage, gp), (robot, stage, None)):
             state = self.cache.get(key)
             if state is not None:
                 return state
@@ -126,7 +124,9 @@ class _Worker:
             self.cache[(robot, stage, gp)] = state
             self.cache[(robot, stage, None)] = state
         out = self.p.price(robot, stage, state), state
-        self.memo[key] = out
+        # The memo keeps states without their factorised Hessians (a few hundred kB each);
+        # only the latest state per grasp point, in the warm-start cache, needs one.
+        self.memo[key] = (out[0], replace(state, predictor=None))
         return out
 
     def probe(self, robot: int, stage: int, gps: list[int], heights: list[float]) -> list[Probe]:
@@ -515,6 +515,9 @@ def _initial_picks(problem: GraspProblem, probes: dict[int, list[Probe]]) -> dic
     return dict(zip(stages, seq, strict=True))
 
 
+_HOLD_MARGIN = 0.05  # paths this much dearer than the best still steer the ordering
+
+
 def _update_order(problem, queue, heuristic, evaluated, path: Path) -> None:
     """UpdateOrder: re-rank every stage's remaining nodes with what the evaluations taught.
 
@@ -551,6 +554,8 @@ def _update_order(problem, queue, heuristic, evaluated, path: Path) -> None:
         nxt = stages[i + 1]
         t = _transitions(problem, layers[nxt], [n.location for n in layers[s]])
         bwd[s] = own + (bwd[nxt][:, None] + t).min(axis=0)
+    # The cheapest complete path through each evaluated node.
+    through = {s: fwd[s] + bwd[s] - np.array([n.cost for n in layers[s]]) for s in stages}
     for i, s in enumerate(stages):
         if not queue[s]:
             continue
@@ -568,10 +573,15 @@ def _update_order(problem, queue, heuristic, evaluated, path: Path) -> None:
         if i < len(stages) - 1:
             nxt = stages[i + 1]
             score += (bwd[nxt][:, None] + _transitions(problem, layers[nxt], locs)).min(axis=0)
-        # Holding on: the grasp points the path uses in the neighbouring stages go first.
-        # Keeping one grasp point over several stages saves regrasps, which a node's own
-        # predicted cost does not show.
+        # Holding on: the grasp points that the best path, or a path within a few per cent
+        # of it, holds in a neighbouring stage go first. Keeping one grasp point over several
+        # stages saves regrasps, which a node's own predicted cost does not show, and a chain
+        # of such nodes only pays off once it is complete.
         held = {n.gp for n in path.nodes if abs(n.stage - s) == 1}
+        for t in (s - 1, s + 1):
+            if t in through:
+                near = through[t] <= path.cost * (1.0 + _HOLD_MARGIN) + 1e-12
+                held |= {n.gp for n, ok in zip(layers[t], near, strict=True) if ok}
         hold = np.array([pr.gp not in held for pr in queue[s]])
         order = np.lexsort((score, hold))
         queue[s] = [queue[s][k] for k in order]
