@@ -275,7 +275,7 @@ def run(args: argparse.Namespace) -> int:
         a, b = now[key], base[key]
         ratio = ""
         if isinstance(a, float) and isinstance(b, float) and b and key.endswith(
-            ("factor", "per_step", "per_frame", "camera")
+            ("factor", "factor_cpu", "per_step", "per_frame")
         ):
             ratio = f"{a / b:.3g}"
         table.add_row(key, *row, ratio)
