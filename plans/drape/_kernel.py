@@ -8,7 +8,9 @@ few hundred terms; here one call costs about what the arithmetic costs.
 
 Block entries are addressed as in the solver's ``_MaskPlan.pos``: for each term (links, then
 hinges, then corners) its ``(3 k) x (3 k)`` block in particle-major DOF order, row-major, maps
-to a CSR slot, or to the dump slot ``nnz`` when it touches a fixed DOF.
+to a CSR slot, or to the dump slot ``nnz`` (the last) when it touches a fixed DOF. Entries
+mapped to the dump slot are skipped, so a caller that needs only the upper triangle of the
+(reordered) matrix, as the banded Cholesky does, maps the others there and saves their work.
 """
 
 from __future__ import annotations
@@ -150,6 +152,7 @@ def _angle_term(x, p0, p1, p2, bu, bv, e_of_c, params, w, order, grad, pos, base
             grad[pm + i] += d1 * (bu[m] * gu[i] + bv[m] * gv[i])
     if order < 2:
         return e
+    dump = data.shape[0] - 1
     s_u = d1 * iu
     s_v = d1 * iv
     k_u = d1 * c * iu * iu
@@ -172,8 +175,11 @@ def _angle_term(x, p0, p1, p2, bu, bv, e_of_c, params, w, order, grad, pos, base
             for i in range(3):
                 row = base + (3 * m + i) * 9 + 3 * n
                 for j in range(3):
+                    slot = pos[row + j]
+                    if slot == dump:  # a fixed DOF, or an entry the caller does not want
+                        continue
                     val = cuu * a[0, i, j] + cuv * a[2, i, j] + cvu * a[2, j, i] + cvv * a[1, i, j]
-                    data[pos[row + j]] += val
+                    data[slot] += val
     return e
 
 
@@ -220,6 +226,7 @@ def evaluate(
     n = x.shape[0]
     if order >= 1:
         grad[:] = 0.0
+    dump = data.shape[0] - 1
     if order >= 2:
         data[:] = 0.0
         clamp[:] = 0.0
@@ -264,6 +271,8 @@ def evaluate(
                         row = base + (3 * m + i) * 6 + 3 * nn
                         for j in range(3):
                             slot = pos[row + j]
+                            if slot == dump:
+                                continue
                             data[slot] += sgn * h[i, j]
                             clamp[slot] += sgn * f[i, j]
         base += 36

@@ -65,7 +65,9 @@ class SolveOptions:
         max_step_links: Largest particle displacement of one Newton step, in link lengths;
             longer steps are scaled down (a trust region in all but name).
         contact: Optional soft contact penalty.
-        mask_cache: How many boundary-condition masks keep their precomputed structures.
+        mask_cache: How many boundary-condition masks keep their precomputed structures
+            (about 0.7 MB each at 150 free particles; a grasp search has one mask per stage
+            and grasp point, 80-150 per worker on the built-in molds).
         cold_spring_scale: A cold solve first settles the ply with the spring constant scaled
             by this (1 turns the continuation off), ...
         cold_gtol_rel: ... to a force tolerance of this many particle weights.
@@ -75,7 +77,7 @@ class SolveOptions:
     gtol_rel: float = 1e-4
     max_step_links: float = 2.0
     contact: ContactPenalty | None = None
-    mask_cache: int = 64
+    mask_cache: int = 256
     cold_spring_scale: float = 0.03
     cold_gtol_rel: float = 1.0
 
@@ -233,6 +235,11 @@ class _MaskPlan:
         self.diag_block_pos = np.searchsorted(uniq, diag_lin.ravel()) if nf else np.zeros(0, int)
         self.diag_pos = np.searchsorted(uniq, np.arange(ndof) * (ndof + 1))
         self._band_layout(row_of.astype(np.int64), self.indices.astype(np.int64))
+        # The factorisation reads only the band's upper triangle: the other entries are sent to
+        # the dump slot, and the kernel skips them (about 40 % of a Hessian's work).
+        in_band = np.zeros(self.nnz + 1, bool)
+        in_band[self.band_sel] = True
+        self.pos_upper = np.where(in_band[pos], pos, self.nnz).astype(np.int32)
         # Graph Laplacian of the grid links, for harmonic extension of fixed-node data into
         # the free region (start guesses) and the Poisson "sag" field.
         links = model._links
@@ -490,11 +497,20 @@ class DrapeSolver:
         hb = pen.stiffness_n_m * (act[:, None, None] * grad_d[:, :, None] * grad_d[:, None, :])
         return e, g.ravel(), hb
 
-    def _kern(self, plan: _MaskPlan, x: np.ndarray, order: int, spring_scale: float | None = None):
+    def _kern(
+        self,
+        plan: _MaskPlan,
+        x: np.ndarray,
+        order: int,
+        spring_scale: float | None = None,
+        full: bool = False,
+    ):
         """The compiled Eq. 2 over the plan's terms: ``(energy parts, grad, data, clamp)``.
 
         ``grad`` is over all DOFs ``(3 n,)`` (order >= 1); ``data`` and ``clamp`` are the CSR
-        data of the free Hessian and of the compressed-spring clamp, ``(nnz,)`` (order 2).
+        data of the free Hessian and of the compressed-spring clamp, ``(nnz,)`` (order 2):
+        the whole symmetric matrix with ``full``, else only the entries the banded
+        factorisation reads (the others zero).
         """
         m = self.model
         mat = m.material
@@ -515,7 +531,7 @@ class DrapeSolver:
             self._shear_c,
             self._bend_c,
             order,
-            plan.pos,
+            plan.pos if full else plan.pos_upper,
             grad,
             data,
             clamp,
@@ -573,9 +589,12 @@ class DrapeSolver:
             e, gf = e + ec, gf + gc
         return e, gf
 
-    def _evaluate2(self, plan: _MaskPlan, x: np.ndarray):
-        """Energy, free gradient ``(3 nf,)``, exact Hessian CSR data, spring-clamp CSR data."""
-        parts, g, data, clamp = self._kern(plan, x, 2)
+    def _evaluate2(self, plan: _MaskPlan, x: np.ndarray, full: bool = False):
+        """Energy, free gradient ``(3 nf,)``, exact Hessian CSR data, spring-clamp CSR data.
+
+        Only the entries the factorisation reads, unless ``full`` (see :meth:`_kern`).
+        """
+        parts, g, data, clamp = self._kern(plan, x, 2, full=full)
         e = sum(parts)
         gf = g[plan.free_dofs]
         if self.options.contact is not None:

@@ -29,7 +29,7 @@ def test_kernel_matches_the_reference_model(amp):
     plan = solver._plan(fixed.reshape(-1))
     xf = x.reshape(-1, 3)
     parts_ref, g_ref, blocks = model._evaluate(xf, plan.terms, order=3)
-    parts, g, data, clamp = solver._kern(plan, xf, 2)
+    parts, g, data, clamp = solver._kern(plan, xf, 2, full=True)
     assert np.allclose(parts, parts_ref, rtol=1e-12, atol=1e-15)
     assert np.allclose(g, g_ref, rtol=1e-12, atol=1e-12 * np.abs(g_ref).max())
     vals = np.concatenate([b.ravel() for b in blocks[:3]])
@@ -40,6 +40,11 @@ def test_kernel_matches_the_reference_model(amp):
     clamp_ref = np.bincount(plan.pos[: fix.size], weights=fix, minlength=plan.nnz + 1)
     assert np.abs(clamp_ref).max() > 0  # some link is compressed: the clamp is exercised
     assert np.allclose(clamp, clamp_ref[: plan.nnz], rtol=1e-11, atol=1e-12 * scale)
+    # what the solver factorises: only the band's upper triangle, and exactly that of the whole
+    _, _, data_u, clamp_u = solver._kern(plan, xf, 2)
+    assert np.array_equal(data_u[plan.band_sel], data[plan.band_sel])
+    assert np.array_equal(clamp_u[plan.band_sel], clamp[plan.band_sel])
+    assert np.count_nonzero(data_u) < 0.6 * np.count_nonzero(data)
     # energy only and gradient only agree with the full evaluation
     assert solver._kern(plan, xf, 0)[0] == pytest.approx(parts, rel=1e-14)
     assert np.array_equal(solver._kern(plan, xf, 1)[1], g)

@@ -198,7 +198,7 @@ def test_solver_assembly_and_banded_factor_match_the_model_hessian():
     solver = DrapeSolver(model)
     x = solver.initial_guess(fixed, targets)
     plan = solver._plan(fixed.reshape(-1))
-    _, g, data, _ = solver._evaluate2(plan, x.reshape(-1, 3))
+    _, g, data, _ = solver._evaluate2(plan, x.reshape(-1, 3), full=True)
     h_free = solver._csr(plan, data).toarray()
     h_model = model.hessian(x).toarray()[np.ix_(plan.free_dofs, plan.free_dofs)]
     assert np.allclose(h_free, h_model, rtol=1e-12, atol=1e-9 * np.abs(h_model).max())
