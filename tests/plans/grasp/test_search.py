@@ -105,10 +105,17 @@ def test_classify():
     assert classify([(1, a), (1, a), (1, b), (2, b)]) == ["grasp", "hold", "reposition", "regrasp"]
 
 
-def test_parallel_workers_give_a_plan(small):
+def test_parallel_workers_give_the_same_plan_as_one(small):
+    # A stage's solves depend only on its own call order, not on which worker ran which
+    # stage, so spreading the simulations over workers changes nothing but the time.
     with Evaluator(small, workers=2) as ev:
-        ours = plan_robot(small, 1, ev, time_limit_s=30.0)
-    assert math.isfinite(ours.path.cost)
+        two = plan_robot(small, 1, ev, time_limit_s=30.0)
+    with Evaluator(small, workers=1) as ev:
+        one = plan_robot(small, 1, ev, time_limit_s=30.0)
+    assert math.isfinite(two.path.cost)
+    assert two.path.cost == one.path.cost
+    assert [(n.gp, n.yz) for n in two.path.nodes] == [(n.gp, n.yz) for n in one.path.nodes]
+    assert two.solves == one.solves
 
 
 def test_time_limit_must_be_positive(small):
