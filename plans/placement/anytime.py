@@ -124,8 +124,12 @@ class SearchResult:
 Sampler = Callable[[np.random.Generator, list[np.ndarray]], list[tuple[Placement, Score | None]]]
 
 
-def layer1_sampler(layer1: Layer1, feasible: FeasibleSet, n_keep: int = 2) -> Sampler:
-    """Our sampler: promising samples from the capability map (layer 1)."""
+def layer1_sampler(layer1: Layer1, feasible: FeasibleSet, n_keep: int = 1) -> Sampler:
+    """Our sampler: promising samples from the capability map (layer 1).
+
+    One sample per call by default: the first evaluation starts after half the layer-1
+    work, and the next sample is made while the workers evaluate it.
+    """
 
     def sample(rng: np.random.Generator, avoid: list[np.ndarray]):
         return layer1.promising(feasible, rng, n_keep=n_keep, avoid=avoid)

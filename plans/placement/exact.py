@@ -258,14 +258,16 @@ class ExactEvaluator:
             if task.continuous:
                 t = targets[0]
                 q0 = self.start_guess(t.T_base_target @ invert(t.T_flange_tcp), solved_poses)
-                res = solve_path(ik, targets, q0, task.speed_mps, max_failures=budget)
-                # A failed stroke is retried before it counts, with the roller turned half a
-                # turn about the pressing direction (another branch of the arm). Retrying the
-                # same frames from another start was measured to rescue nothing.
-                retries = []
+                # Each attempt at a stroke stops at its first failed waypoint: the stroke is
+                # retried or counted failed then, and the rest of it would only cost time.
+                res = solve_path(ik, targets, q0, task.speed_mps, max_failures=1)
+                # A failed stroke is retried before it counts: with TCPs assigned for this
+                # placement (the map tells which orientations it reaches), then with the
+                # roller turned half a turn about the pressing direction (another branch of
+                # the arm). Retrying the same frames from another start rescued nothing.
+                retries = [(2, lambda k=k: self.guided_targets(placement, k), None)]
                 if task.alternatives is not None:
                     retries.append((1, lambda k=k: self.targets(placement, k, True), None))
-                retries.append((2, lambda k=k: self.guided_targets(placement, k), None))
                 for variant, make, avoid in retries:
                     if res.success:
                         break
@@ -275,7 +277,7 @@ class ExactEvaluator:
                     t = tg[0]
                     T_f = t.T_base_target @ invert(t.T_flange_tcp)
                     q1 = self.start_guess(T_f, other_than=avoid)
-                    res2 = solve_path(self._ik(placement, k), tg, q1, task.speed_mps, budget)
+                    res2 = solve_path(self._ik(placement, k), tg, q1, task.speed_mps, 1)
                     if res2.success or _solved(res2) > _solved(res):
                         res, targets = res2, tg
                         variants[-1] = variant

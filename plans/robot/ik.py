@@ -334,25 +334,33 @@ class ConstrainedIk:
         ctx = self._context(q_prev, twist, transition_time_s)
         q = np.clip(np.asarray(q_guess, dtype=float).reshape(N_JOINTS), self._lo, self._hi)
         iterations = restarts = 0
+        # Whether every stage ended done (solver margins imply the exact bounds) and the
+        # collision was covered by one of them or checked: then the final check can only
+        # confirm, and is skipped.
+        proven, collision_checked = True, self.field is None
         for k, active in enumerate(_stages(self.sequence)):
             if Constraint.COLLISION in active and self.field is None:
                 active = active - {Constraint.COLLISION}
             if k == 2 and not self._collides(q):
+                collision_checked = True
                 break  # sequence 3 only re-solves with collision when there is one
             q_stage, it, rs, done = self._solve_stage(target, q, ctx, active, first=(k == 0))
             iterations += it
             restarts += rs
+            proven &= done
+            collision_checked |= done and Constraint.COLLISION in active
             # ``done`` holds with the solver's margins, so it implies the exact bounds.
             if done or not self._violations(q_stage, target, ctx, active):
                 q = q_stage
                 continue
+            proven = False
             # A later stage that loses the pose (e.g. the transition box of Eq. 9 excludes
             # it) is reported from the previous stage's pose-meeting configuration, so the
             # failure names the added constraint rather than the pose.
             if k == 0 or not self._pose_met(q, target) or self._pose_met(q_stage, target):
                 q = q_stage
             break
-        return self._result(target, q, ctx, iterations, restarts)
+        return self._result(target, q, ctx, iterations, restarts, proven and collision_checked)
 
     def _pose_met(self, q: np.ndarray, target: IkTarget) -> bool:
         pose = {Constraint.POSITION, Constraint.ORIENTATION, Constraint.TOLERANCE_CONE}
@@ -412,15 +420,18 @@ class ConstrainedIk:
     ) -> tuple[np.ndarray, int, int, bool]:
         """Run the solver from ``q0``, then from restarts until the stage is done.
 
-        The first stage alternates restarts near ``q0`` with uniform ones over the bounds;
-        later stages refine an existing solution and restart only near it, so they keep
-        continuity. Local restarts also break symmetric saddles that stall any local method.
+        The first stage of a cold solve alternates restarts near ``q0`` with uniform ones over
+        the bounds; a waypoint that follows another (continuity active) and later stages
+        refine an existing solution and restart only near it, a few times: a uniform restart
+        lands on another branch, which the continuity constraint rejects anyway. Local
+        restarts also break symmetric saddles that stall any local method.
         """
         s = self.settings
         lo, hi = self._bounds(ctx, active)
         best_q, best_rank = None, (3, np.inf)
         iterations = 0
-        restarts = s.max_restarts if first else min(s.max_restarts, 3)
+        cold = first and ctx.q_prev is None
+        restarts = s.max_restarts if cold else min(s.max_restarts, 3)
         q_start = q = np.clip(q0, lo, hi)
         flags = _Flags(
             singularity=Constraint.SINGULARITY in active and s.min_manipulability > 0.0,
@@ -433,7 +444,7 @@ class ConstrainedIk:
             max_step=_MAX_STEP if ctx.q_prev is None else _MAX_STEP_WARM,
         )
         for attempt in range(restarts + 1):
-            if attempt > 0 and first and attempt % 2 == 1:
+            if attempt > 0 and cold and attempt % 2 == 1:
                 q = self.rng.uniform(lo, hi)
             elif attempt > 0:
                 q = np.clip(q_start + self.rng.normal(0.0, 0.25, N_JOINTS), lo, hi)
@@ -738,7 +749,7 @@ class ConstrainedIk:
             j = int(np.argmax(excess))
             out.append(Violation(Constraint.JOINT_LIMITS, float(excess[j]), f"joint {j + 1}"))
         T, J = self.robot.kinematics(q, target.T_flange_tcp)
-        self._kin_last = (q.tobytes(), T, J)
+        self._kin_last = (q.tobytes() + target.T_flange_tcp.tobytes(), T, J)
         Tt = target.T_base_target
         R = T[:3, :3]
         perr = float(np.linalg.norm(T[:3, 3] - Tt[:3, 3]))
@@ -840,11 +851,19 @@ class ConstrainedIk:
         return tuple(out)
 
     def _result(
-        self, target: IkTarget, q: np.ndarray, ctx: _Context, iterations: int, restarts: int
+        self,
+        target: IkTarget,
+        q: np.ndarray,
+        ctx: _Context,
+        iterations: int,
+        restarts: int,
+        proven: bool = False,
     ) -> IkResult:
-        violations = self._violations(q, target, ctx, None)
-        key, T, J = self._kin_last
-        if key != q.tobytes():
+        violations = () if proven else self._violations(q, target, ctx, None)
+        hit = self.__dict__.get("_kin_last")
+        if hit is not None and hit[0] == q.tobytes() + target.T_flange_tcp.tobytes():
+            T, J = hit[1], hit[2]
+        else:
             T, J = self.robot.kinematics(q, target.T_flange_tcp)
         Tt = target.T_base_target
         if target.cone_rad is None:
