@@ -182,3 +182,18 @@ def test_dilated_edge_voxels_join_the_map(robot, cmap):
     # Voxels no sample reached but next to reached ones carry their neighbours' summaries.
     assert np.any(cmap.reachable & (cmap.count == 0))
     assert np.all(cmap.manipulability[cmap.reachable] > 0.0)
+
+
+def test_shell_margin_measures_the_wrist_depth(robot, cmap):
+    b = cmap.bounds
+    d_min, d_max = b.shell_m
+    down = np.array([[0.0, 0.0, -1.0]])
+    for d in (d_min + 0.05, 0.5 * (d_min + d_max), d_max - 0.02):
+        p = b.shoulder[None] + [[d, 0.0, 0.0]] + b.wrist_offset_m * down
+        T = np.eye(4)
+        T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+        T[:3, 3] = p[0]
+        expect = min(d - d_min, d_max - d)
+        assert np.isclose(b.shell_margin(p, down)[0], expect)
+        assert np.isclose(cmap.shell_margin(T[None])[0], expect)
+    assert np.isinf(dataclasses.replace(cmap, bounds=None).shell_margin(np.eye(4)[None])[0])
