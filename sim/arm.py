@@ -256,8 +256,9 @@ class Arm:
 
         A sleeping body is skipped by the dynamics and the solver until something wakes it:
         a contact with an awake body (Bullet wakes the whole island) or one of our commands.
-        Bullet does not wake a body for new motor targets or external forces, so every command
-        that changes what the motors do comes through here. Only an arm holding a position
+        Bullet wakes a body neither for new motor targets nor for external forces (both
+        checked: a sleeping arm ignores them), so every command that changes what the motors
+        do comes through here, and force-spike faults call :meth:`wake`. Only an arm holding a position
         may sleep; one following a trajectory or under impedance control never does (its
         torques change every step).
         """
