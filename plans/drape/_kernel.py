@@ -8,7 +8,11 @@ few hundred terms; here one call costs about what the arithmetic costs.
 
 Block entries are addressed as in the solver's ``_MaskPlan.pos``: for each term (links, then
 hinges, then corners) its ``(3 k) x (3 k)`` block in particle-major DOF order, row-major, maps
-to a CSR slot, or to the dump slot ``nnz`` (the last) when it touches a fixed DOF. Entries
+to a CSR slot, or to the dump slot ``nnz`` (the last) when it touches a fixed DOF.
+
+Arithmetic follows numpy's error model (a zero-length link gives inf or nan, not an
+exception), as the reference does: a caller passing a degenerate state, such as two particles
+pinched into one by a gripper, sees the same non-finite energy either way. Entries
 mapped to the dump slot are skipped, so a caller that needs only the upper triangle of the
 (reordered) matrix, as the banded Cholesky does, maps the others there and saves their work.
 """
@@ -29,7 +33,7 @@ _BU_HINGE = np.array([-1.0, 1.0, 0.0])
 _BV_HINGE = np.array([0.0, -1.0, 1.0])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _add(total, comp, value):
     """Neumaier's compensated addition: ``(total, compensation)`` after adding ``value``."""
     t = total + value
@@ -40,7 +44,7 @@ def _add(total, comp, value):
     return t, comp
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _shear(c, k, b):
     """Eq. 4 shear energy of a corner in ``c`` with ``k = scale a exp(-b pi / 2)``."""
     c = min(max(c, -_COS_LIMIT), _COS_LIMIT)
@@ -57,7 +61,7 @@ def _shear(c, k, b):
     return e, d1, d2
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _exp_capped(z, cap, e_cap):
     """``exp(z)`` and its two derivatives, continued linearly above ``cap`` (``e_cap = e^cap``)."""
     if z > cap:
@@ -66,7 +70,7 @@ def _exp_capped(z, cap, e_cap):
     return ez, ez, ez
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _bend(c, q):
     """Smoothed Eq. 5 bending energy of a hinge in ``c``; ``q`` from :func:`bend_constants`."""
     rho2, delta, a1, b1, a2, b2, cap1, cap2, ecap1, ecap2, offset = (
@@ -116,7 +120,7 @@ def bend_constants(rho, delta, a1, b1, a2, b2, phi_max) -> np.ndarray:
     )
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _angle_term(x, p0, p1, p2, bu, bv, e_of_c, params, w, order, grad, pos, base, data, a):
     """One three-particle term: add its gradient and Hessian; return its energy.
 
@@ -183,7 +187,7 @@ def _angle_term(x, p0, p1, p2, bu, bv, e_of_c, params, w, order, grad, pos, base
     return e
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def evaluate(
     x,
     links,

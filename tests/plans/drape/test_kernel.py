@@ -59,3 +59,18 @@ def test_solver_gradient_and_breakdown_cover_the_whole_ply():
     got = solver._breakdown(None, x.reshape(-1, 3))
     for name in ("spring_j", "shear_j", "bending_j", "gravity_j"):
         assert getattr(got, name) == pytest.approx(getattr(ref, name), rel=1e-12, abs=1e-18)
+
+
+def test_a_pinched_state_gives_the_reference_non_finite_values_not_an_exception():
+    model = PlyModel(3, 3, 0.02, Material())
+    x = model.rest_positions()
+    x[0, 1] = x[0, 0]  # two particles pinched into one: a zero-length link
+    fixed = np.zeros(model.shape, bool)
+    fixed[0, 0] = True
+    solver = DrapeSolver(model)
+    plan = solver._plan(fixed.reshape(-1))
+    xf = x.reshape(-1, 3)
+    with np.errstate(all="ignore"):
+        ref = sum(model._evaluate(xf, plan.terms, order=0)[0])
+        got = sum(solver._kern(plan, xf, 0)[0])
+    assert not np.isfinite(ref) and not np.isfinite(got)
