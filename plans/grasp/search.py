@@ -94,14 +94,17 @@ class _Worker:
         self.unconverged = 0
 
     def _warm(self, robot, stage: int, gp: int | None) -> SolveResult | None:
-        # Only states of the same stage: a stage's solves then depend on nothing but the order
-        # of its own calls, which is fixed, and not on which worker ran the other stages, so
-        # a plan is the same for any number of workers.
-        for key in ((robot, stage, gp), (robot, stage, None)):
-            state = self.cache.get(key)
-            if state is not None:
-                return state
-        return None
+        """The last state solved for the same grasp point in the same stage, if any.
+
+        Never another grasp point's or another stage's: a node's evaluations then depend on
+        nothing but its own calls, so a plan is the same for any number of workers, brute
+        force and our search price a node identically, and mirror-image grasp points of a
+        symmetric mold get mirror-image states. Starting a grasp point from its neighbour's
+        state saved no Newton steps (the held nodes jump a link), and a ply hanging from a
+        grasp can settle in more than one equilibrium, so the neighbour's history leaked
+        into the costs: on mold B two mirror-image chains differed by 1.2 %.
+        """
+        return self.cache.get((robot, stage, gp))
 
     def _eval(self, robot, stage: int, holds) -> tuple[StageEval, SolveResult]:
         """Solve and price, warm-started from the last state of the same grasp.
@@ -129,19 +132,26 @@ class _Worker:
         self.memo[key] = (out[0], replace(state, predictor=None))
         return out
 
-    def probe(self, robot: int, stage: int, gps: list[int], heights: list[float]) -> list[Probe]:
+    def probe(
+        self, robot: int, stage: int, gps: list[int], heights: list[float]
+    ) -> tuple[list[Probe], int, int]:
+        """PrioritizeNodes for one stage: each grasp point at each height, the better kept.
+
+        Returns the probes and the solves (and unconverged ones among them) they took.
+        """
+        s0, u0 = self.solves, self.unconverged
         out = []
-        for k, gp in enumerate(gps):
+        for gp in gps:
             best: Probe | None = None
-            # Snake through the heights: the next grasp point starts at the height the last
-            # one ended at, where its nodes already nearly are, so its solve starts close.
-            for z in heights if k % 2 == 0 else heights[::-1]:
+            # The first height starts cold, the next ones from the one below (same mask, so
+            # with the predictor); see _warm for why not from another grasp point's state.
+            for z in heights:
                 yz = self.p.heuristic_start(robot, stage, gp, z)
                 ev, _ = self._eval(robot, stage, [(gp, yz)])
                 if best is None or ev.cost < best.cost:
                     best = Probe(gp, yz, ev.cost)
             out.append(best)
-        return out
+        return out, self.solves - s0, self.unconverged - u0
 
     def search(self, robot: int, stage: int, gp: int, start: YZ) -> NodeResult:
         """Location assignment: gradient-guided descent over the Y/Z lattice from ``start``.
@@ -384,12 +394,15 @@ class RobotSearch:
     evaluated: dict[int, dict[int, NodeResult]] = field(default_factory=dict, repr=False)
 
 
-def _probe_all(problem, ev: Evaluator, robot: int) -> dict[int, list[Probe]]:
+def _probe_all(problem, ev: Evaluator, robot: int) -> tuple[dict[int, list[Probe]], int, int]:
+    """PrioritizeNodes over all stages: ``(probes per stage, solves, unconverged solves)``."""
     s = problem.settings
-    heights = [s.max_height_m / 3.0, 2.0 * s.max_height_m / 3.0]  # PrioritizeNodes
+    heights = [f * s.max_height_m for f in s.probe_fractions]
     stages = list(range(1, problem.n_stages + 1))
     calls = [(st, "probe", (robot, st, problem.nodes_of(robot, st), heights)) for st in stages]
-    return dict(zip(stages, ev.map(calls), strict=True))
+    out = ev.map(calls)
+    probes = {st: r[0] for st, r in zip(stages, out, strict=True)}
+    return probes, sum(r[1] for r in out), sum(r[2] for r in out)
 
 
 def _solves(results) -> tuple[int, int]:
@@ -414,11 +427,10 @@ def plan_robot(
         raise JobError(f"time limit must be positive; got {time_limit_s:g} s")
     t0 = time.perf_counter()
     stages = list(range(1, problem.n_stages + 1))
-    probes = _probe_all(problem, evaluator, robot)
+    probes, n_probe_solves, n_probe_unconv = _probe_all(problem, evaluator, robot)
     queue = {s: sorted(probes[s], key=lambda pr: pr.cost) for s in stages}
     heuristic = {s: {pr.gp: pr for pr in probes[s]} for s in stages}
     nodes_total = sum(len(probes[s]) for s in stages)
-    n_probe_solves = 2 * nodes_total
 
     def search_calls(picks: dict[int, Probe]):
         return [(s, "search", (robot, s, pr.gp, pr.yz)) for s, pr in picks.items()]
@@ -456,6 +468,7 @@ def plan_robot(
         a, b = _solves(results)
         solves, unconv = solves + a, unconv + b
         improved_any = False
+        extend: set[int] = set()
         for s, res in zip(active, results, strict=True):
             evaluated[s][res.gp] = res
             new = best_path(problem, evaluated)  # UpdatePath
@@ -466,6 +479,14 @@ def plan_robot(
                 history.append((time.perf_counter() - t0, path.cost))
             else:
                 flags[s] = False
+                if _chain_may_pay(problem, robot, path, s, res):
+                    # Cheaper than the path's node here, but the regrasps to and from it
+                    # cost more: it can only pay off as a chain held over several stages,
+                    # so its neighbours try the same grasp point next (UpdateOrder).
+                    extend |= {s - 1, s + 1}
+        for st in extend:
+            if st in flags and queue[st]:
+                flags[st] = True
         _update_order(problem, queue, heuristic, evaluated, path)
         if improved_any:
             idle_rounds = 0
@@ -477,7 +498,7 @@ def plan_robot(
         nodes_total=nodes_total,
         nodes_evaluated=sum(len(v) for v in evaluated.values()),
         solves=solves + n_probe_solves,
-        unconverged=unconv,
+        unconverged=unconv + n_probe_unconv,
         time_s=time.perf_counter() - t0,
         stop_reason=stop,
         history=history,
@@ -582,9 +603,41 @@ def _update_order(problem, queue, heuristic, evaluated, path: Path) -> None:
             if t in through:
                 near = through[t] <= path.cost * (1.0 + _HOLD_MARGIN) + 1e-12
                 held |= {n.gp for n, ok in zip(layers[t], near, strict=True) if ok}
+                # and chains in the making: nodes cheaper than the path's own in that stage
+                here = _node_cost(path, t)
+                held |= {n.gp for n in layers[t] if n.cost < here - 1e-12}
         hold = np.array([pr.gp not in held for pr in queue[s]])
         order = np.lexsort((score, hold))
         queue[s] = [queue[s][k] for k in order]
+
+
+def _chain_may_pay(problem, robot: int, path: Path, s: int, res: NodeResult) -> bool:
+    """Whether holding ``res``'s grasp point over the stages around ``s`` could beat the path.
+
+    Its saving over the path's node at ``s``, were it repeated over every stage the grasp
+    point is available in a row, must exceed the regrasps that putting it in costs.
+    """
+    saving = _node_cost(path, s) - res.cost
+    if saving <= 1e-12:
+        return False
+    by_stage = {n.stage: n for n in path.nodes}
+    run = 0
+    for step in (-1, 1):
+        t = s + step
+        while t in by_stage and res.gp in problem.nodes_of(robot, t):
+            run += 1
+            t += step
+    extra = 0.0
+    for t in (s - 1, s + 1):
+        if t in by_stage:
+            extra += problem.transition_cost(by_stage[t].location, res.location)
+            extra -= problem.transition_cost(by_stage[t].location, by_stage[s].location)
+    return saving * (run + 1) > extra
+
+
+def _node_cost(path: Path, stage: int) -> float:
+    """Cost of the path's node in ``stage``."""
+    return next(n.cost for n in path.nodes if n.stage == stage)
 
 
 def _transitions(problem, nodes: list[NodeResult], locs: list[np.ndarray]) -> np.ndarray:
@@ -603,7 +656,7 @@ def brute_force(problem: GraspProblem, robot: int, evaluator: Evaluator) -> Robo
     """
     t0 = time.perf_counter()
     stages = list(range(1, problem.n_stages + 1))
-    probes = _probe_all(problem, evaluator, robot)
+    probes, n_probe_solves, n_probe_unconv = _probe_all(problem, evaluator, robot)
     calls = [(s, "search", (robot, s, pr.gp, pr.yz)) for s in stages for pr in probes[s]]
     results = evaluator.map(calls)
     evaluated: dict[int, dict[int, NodeResult]] = {s: {} for s in stages}
@@ -619,8 +672,8 @@ def brute_force(problem: GraspProblem, robot: int, evaluator: Evaluator) -> Robo
         initial_cost=path.cost,
         nodes_total=n,
         nodes_evaluated=n,
-        solves=solves + 2 * n,
-        unconverged=unconv,
+        solves=solves + n_probe_solves,
+        unconverged=unconv + n_probe_unconv,
         time_s=time.perf_counter() - t0,
         stop_reason="all nodes evaluated",
         probes=probes,
