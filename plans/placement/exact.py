@@ -103,6 +103,7 @@ class ExactEvaluator:
             max_restarts=6,
         )
         self.cmap = cmap
+        self.retry_alternative_guided = True
         self.robot = Iiwa14(payload=tool.payload)
         self.spheres = placement_spheres(self.robot, tool)
         self.seed = seed
@@ -169,7 +170,9 @@ class ExactEvaluator:
             for T, tcp in zip(T_wp, tcps, strict=True)
         ]
 
-    def guided_targets(self, placement: Placement, path: int) -> list[IkTarget] | None:
+    def guided_targets(
+        self, placement: Placement, path: int, alternative: bool = False
+    ) -> list[IkTarget] | None:
         """The path's IK targets with TCPs assigned for this placement, or None.
 
         The task's TCP assignment is placement-free (the flange as near vertical as it can
@@ -177,12 +180,16 @@ class ExactEvaluator:
         the same shortest path over the TCP candidates and cone tilts also pays for every
         orientation the capability map rejects from this base, so it keeps the flange upright
         where it can and turns it towards reachable orientations where it must. None when
-        there is no map, no candidates, or the assignment would not change.
+        there is no map, no candidates, or the assignment would not change. ``alternative``
+        assigns them for the task's alternative frames (the roller turned half a turn).
         """
         task = self.task
         if self.cmap is None or task.tcp_candidates is None or task.cone_tilts is None:
             return None
-        T_wp = task.T_mold_waypoints[path]
+        if alternative and task.alternatives is None:
+            return None
+        T_wp = (task.alternatives[0] if alternative else task.T_mold_waypoints)[path]
+        T_own = (task.alternatives[1] if alternative else task.T_flange_tcp)[path]
         T_c, tilts = task.tcp_candidates, task.cone_tilts
         n, m = len(T_wp), len(T_c) * len(tilts)
         T_f = flange_poses(T_wp, T_c, tilts).reshape(n * m, 4, 4)
@@ -195,7 +202,7 @@ class ExactEvaluator:
             T_wp, T_c, tilts, field=self.field, tool_spheres=task.tool_spheres,
             clearance_m=task.clearance_m, node_penalty=penalty,
         )
-        if np.allclose(a.T_flange_tcp, task.T_flange_tcp[path]):
+        if np.allclose(a.T_flange_tcp, T_own):
             return None
         T_rw = placement.T_robot_world
         return [
@@ -268,6 +275,10 @@ class ExactEvaluator:
                 retries = [(2, lambda k=k: self.guided_targets(placement, k), None)]
                 if task.alternatives is not None:
                     retries.append((1, lambda k=k: self.targets(placement, k, True), None))
+                    if self.retry_alternative_guided:
+                        retries.append(
+                            (3, lambda k=k: self.guided_targets(placement, k, True), None)
+                        )
                 for variant, make, avoid in retries:
                     if res.success:
                         break

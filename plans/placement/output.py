@@ -50,7 +50,8 @@ def save_joint_paths(cell: CellPlacement, path: str | Path) -> None:
         arrays[f"{r.name}_T_world_robot"] = r.evaluation.placement.T_world_robot
         arrays[f"{r.name}_waypoint_stages"] = r.task.waypoint_stages
         # 1 where a stroke was solved with the roller turned half a turn (task alternatives),
-        # 2 where with TCPs assigned for the placement; the TCPs used are saved per path.
+        # 2 (3) where with TCPs assigned for the placement (on the turned frames); the TCPs
+        # used are saved per path.
         arrays[f"{r.name}_variants"] = np.array(r.evaluation.variants, dtype=np.int8)
         for k, T in enumerate(r.evaluation.T_flange_tcp):
             arrays[f"{r.name}_tcp_{k}"] = np.asarray(T)

@@ -121,7 +121,8 @@ class Evaluation:
         max_torque_ratio: largest |tau| / tau_max over solved waypoints (gravity and force).
         time_s: wall time of the evaluation (s).
         variants: per path, 0 if solved with the task's frames and TCPs, 1 with its
-            alternatives (roller turned half a turn), 2 with TCPs assigned for this placement.
+            alternatives (roller turned half a turn), 2 with TCPs assigned for this placement,
+            3 with TCPs assigned for this placement on the alternative frames.
         T_flange_tcp: per path, the TCP used at each waypoint, (n_k, 4, 4) (empty tuple if
             not recorded).
     """

@@ -17,7 +17,7 @@ def _recheck(ev, evaluation):
     pl = evaluation.placement
     n = 0
     for k, Q in enumerate(evaluation.q):
-        targets = ev.targets(pl, k, alternative=evaluation.variants[k] == 1)
+        targets = ev.targets(pl, k, alternative=evaluation.variants[k] in (1, 3))
         if evaluation.T_flange_tcp:  # the TCPs actually used (variant 2: assigned anew)
             tcps = evaluation.T_flange_tcp[k]
             targets = [type(t)(t.T_base_target, c, t.cone_rad) for t, c in zip(targets, tcps)]
