@@ -258,8 +258,8 @@ class Arm:
         a contact with an awake body (Bullet wakes the whole island) or one of our commands.
         Bullet wakes a body neither for new motor targets nor for external forces (both
         checked: a sleeping arm ignores them), so every command that changes what the motors
-        do comes through here, and force-spike faults call :meth:`wake`. Only an arm holding a position
-        may sleep; one following a trajectory or under impedance control never does (its
+        do comes through here, and force-spike faults call :meth:`wake`. Only an arm holding a
+        position may sleep; one following a trajectory or under impedance control never does (its
         torques change every step).
         """
         if not self.sleep_at_rest:

@@ -118,17 +118,10 @@ def measure(
 def run(args: argparse.Namespace) -> int:
     """Print the capability-map figures as a table or JSON."""
     from rich.console import Console
-    from rich.progress import Progress
 
-    # Progress goes to stderr so that --json output stays clean.
-    with Progress(console=Console(stderr=True), transient=True) as bar:
-        tasks: dict[str, int] = {}
+    from cell.commands._common import stage_progress
 
-        def report(stage: str, frac: float) -> None:
-            if stage not in tasks:
-                tasks[stage] = bar.add_task(stage, total=1.0)
-            bar.update(tasks[stage], completed=frac)
-
+    with stage_progress() as report:
         out = measure(int(args.samples), int(args.recall_n), args.queries, args.seed, report)
     if args.json:
         print(json.dumps(out))

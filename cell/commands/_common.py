@@ -1,11 +1,11 @@
-"""Shared pieces of the subcommands: job selection and all-or-nothing output folders."""
+"""Shared pieces of the subcommands: job selection, all-or-nothing output folders, progress."""
 
 from __future__ import annotations
 
 import argparse
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -54,3 +54,23 @@ def staged_output(out: str | Path) -> Iterator[Path]:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
+
+
+@contextmanager
+def stage_progress() -> Iterator[Callable[[str, float], None]]:
+    """Yield ``report(stage, fraction)`` drawing one progress bar per stage on stderr.
+
+    On stderr, so that ``--json`` output on stdout stays clean; the bars vanish when done.
+    """
+    from rich.console import Console
+    from rich.progress import Progress
+
+    with Progress(console=Console(stderr=True), transient=True) as bar:
+        tasks: dict[str, int] = {}
+
+        def report(stage: str, frac: float) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=1.0)
+            bar.update(tasks[stage], completed=frac)
+
+        yield report

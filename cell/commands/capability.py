@@ -31,9 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run_build(args: argparse.Namespace) -> int:
     """Build (or find) the map and report its size and build time."""
-    from rich.console import Console
-    from rich.progress import Progress
-
+    from cell.commands._common import stage_progress
     from plans.robot.capability import CapabilityMap, build_capability_map, default_cache_path
     from plans.robot.model import Iiwa14
 
@@ -47,14 +45,7 @@ def run_build(args: argparse.Namespace) -> int:
     if path.exists() and not args.force:
         cmap = CapabilityMap.load(path)
     else:
-        with Progress(console=Console(stderr=True), transient=True) as bar:
-            tasks: dict[str, int] = {}
-
-            def report(stage: str, frac: float) -> None:
-                if stage not in tasks:
-                    tasks[stage] = bar.add_task(stage, total=1.0)
-                bar.update(tasks[stage], completed=frac)
-
+        with stage_progress() as report:
             cmap = build_capability_map(
                 Iiwa14(), n_samples=int(args.samples), seed=args.seed, progress=report
             )

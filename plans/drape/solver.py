@@ -562,7 +562,7 @@ class DrapeSolver:
         )
         return parts, grad
 
-    def _breakdown(self, plan: _MaskPlan, x: np.ndarray) -> EnergyBreakdown:
+    def _breakdown(self, x: np.ndarray) -> EnergyBreakdown:
         return EnergyBreakdown(*self._whole(x, 0)[0])
 
     def gradient(self, x: np.ndarray) -> np.ndarray:
@@ -800,7 +800,7 @@ class DrapeSolver:
             if converged and lu is not None:
                 predictor = (g.copy(), lu)
         pos = x.reshape(*self.model.shape, 3)
-        bd = self._breakdown(plan, x)
+        bd = self._breakdown(x)
         if opts.contact is not None and plan.nf:
             bd = EnergyBreakdown(
                 bd.spring_j, bd.shear_j, bd.bending_j, bd.gravity_j, self._contact(plan, x, 0)[0]

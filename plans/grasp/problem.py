@@ -267,14 +267,22 @@ class GraspProblem:
             targets[a], targets[b] = pa, pb
         return self.solver.solve(fixed, targets, warm=warm)
 
+    def _signed_energy(self, state: SolveResult) -> float:
+        """``U`` before its absolute value, J.
+
+        The deformation energy plus the free particles' lift above their draped heights (m g h).
+        """
+        b = state.breakdown
+        free = ~state.fixed
+        dz = (state.positions[..., 2] - self.nodes[..., 2]) * free
+        return b.spring_j + b.shear_j + b.bending_j + float(dz.sum()) * self.particle_weight_n
+
     def price(self, robot: int | None, stage: int, state: SolveResult) -> StageEval:
         """The stage term of Eq. 3 for a solved state."""
         s = self.settings
         x = state.positions
-        b = state.breakdown
         free = ~state.fixed
-        lift = float(((x[..., 2] - self.nodes[..., 2]) * free).sum()) * self.particle_weight_n
-        energy = abs(b.spring_j + b.shear_j + b.bending_j + lift)
+        energy = abs(self._signed_energy(state))
         tested = self.tested_mask(robot, stage) & free
         if tested.any():
             d = self.field.distance(x[tested])
@@ -299,11 +307,8 @@ class GraspProblem:
         evaluation instead of two or four extra solves per lattice step.
         """
         s = self.settings
-        b = state.breakdown
         x = state.positions
-        free = ~state.fixed
-        lift = float(((x[..., 2] - self.nodes[..., 2]) * free).sum()) * self.particle_weight_n
-        sign = 1.0 if b.spring_j + b.shear_j + b.bending_j + lift >= 0.0 else -1.0
+        sign = 1.0 if self._signed_energy(state) >= 0.0 else -1.0
         g = self.solver.gradient(x)
         g[..., 2] -= self.particle_weight_n  # a held particle's own weight is not in U
         out = np.zeros((len(holds), 2))

@@ -124,8 +124,7 @@ class _Worker:
         self.solves += 1
         self.unconverged += not state.converged
         if state.converged:
-            self.cache[(robot, stage, gp)] = state
-            self.cache[(robot, stage, None)] = state
+            self.cache[(robot, stage, gp)] = state  # gp is None for both grippers together
         out = self.p.price(robot, stage, state), state
         # The memo keeps states without their factorised Hessians (a few hundred kB each);
         # only the latest state per grasp point, in the warm-start cache, needs one.

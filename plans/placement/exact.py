@@ -25,7 +25,6 @@ from plans.robot.ik import (
 )
 from plans.robot.model import N_JOINTS, Iiwa14, manipulability_single
 from plans.robot.se3 import invert
-from plans.robot.tcp_assignment import assign_tcps, flange_poses
 from plans.robot.spheres import (
     DistanceField,
     SphereModel,
@@ -33,6 +32,7 @@ from plans.robot.spheres import (
     arm_spheres,
     tool_sphere_set,
 )
+from plans.robot.tcp_assignment import assign_tcps, flange_poses
 
 _SEED_TABLE = 6000
 _SALT_TABLE = 0x7AB1E

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from plans.errors import LayupError
-from plans.placement.tasks import Task
 from plans.placement.exact import SHELL_MARGIN_M
+from plans.placement.tasks import Task
 from plans.placement.types import Placement
 from plans.robot.capability import CapabilityMap
 
@@ -126,8 +126,10 @@ class Score:
     assigned_violations: int = 0
 
     def key(self) -> tuple[float, ...]:
-        """Sort key: fewest violations (any TCP, then assigned), most reachability, then
-        most manipulability."""
+        """Sort key, best first.
+
+        Fewest violations (any TCP, then assigned), most reachability, then most manipulability.
+        """
         return (
             self.violations,
             self.assigned_violations,

@@ -749,7 +749,10 @@ def _pool(
         out |= on & _shifted(C, d, False)
     keep = target[..., None]
     beta = np.stack(
-        [np.where(keep, np.clip(lo, 0.0, np.pi), 0.0), np.where(keep, np.clip(hi, 0.0, np.pi), 0.0)],
+        [
+            np.where(keep, np.clip(lo, 0.0, np.pi), 0.0),
+            np.where(keep, np.clip(hi, 0.0, np.pi), 0.0),
+        ],
         axis=-1,
     ).reshape(-1, 3, 2)
     return A.reshape(-1, 3, 3), beta, out.reshape(cells.shape), manipulability, speed, force

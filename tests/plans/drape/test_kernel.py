@@ -56,7 +56,7 @@ def test_solver_gradient_and_breakdown_cover_the_whole_ply():
     solver = DrapeSolver(model)
     assert np.allclose(solver.gradient(x), model.gradient(x), rtol=1e-12, atol=1e-12)
     ref = model.energy_breakdown(x)
-    got = solver._breakdown(None, x.reshape(-1, 3))
+    got = solver._breakdown(x.reshape(-1, 3))
     for name in ("spring_j", "shear_j", "bending_j", "gravity_j"):
         assert getattr(got, name) == pytest.approx(getattr(ref, name), rel=1e-12, abs=1e-18)
 

@@ -20,7 +20,10 @@ def _recheck(ev, evaluation):
         targets = ev.targets(pl, k, alternative=evaluation.variants[k] in (1, 3))
         if evaluation.T_flange_tcp:  # the TCPs actually used (variant 2: assigned anew)
             tcps = evaluation.T_flange_tcp[k]
-            targets = [type(t)(t.T_base_target, c, t.cone_rad) for t, c in zip(targets, tcps)]
+            targets = [
+                type(t)(t.T_base_target, c, t.cone_rad)
+                for t, c in zip(targets, tcps, strict=False)
+            ]
         ik = ev._ik(pl, k)
         twists, dts = path_twists(targets, ev.task.speed_mps)
         assert not np.isnan(Q).any()

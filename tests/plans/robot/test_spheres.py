@@ -50,7 +50,7 @@ def test_distance_gradient_falls_back_to_differencing_the_field():
 
 
 def test_wrist_spheres_follow_the_flange_pose_whatever_the_configuration():
-    from plans.robot.spheres import wrist_spheres, with_wrist
+    from plans.robot.spheres import with_wrist, wrist_spheres
 
     robot = Iiwa14()
     w = wrist_spheres(robot)
