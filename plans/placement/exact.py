@@ -22,6 +22,7 @@ from plans.robot.ik import (
     path_twists,
     pinv_apply,
     solve_path,
+    unjamming_flips,
 )
 from plans.robot.model import N_JOINTS, Iiwa14, manipulability_single
 from plans.robot.se3 import invert
@@ -205,10 +206,32 @@ class ExactEvaluator:
         if np.allclose(a.T_flange_tcp, T_own):
             return None
         T_rw = placement.T_robot_world
+        # The IK aims at the tilt the assignment found reachable: the cone's centre may lie
+        # outside the arm's reach where a tilted orientation of the same TCP does not.
         return [
-            IkTarget(T_rw @ T, tcp, task.cone_rad)
-            for T, tcp in zip(T_wp, a.T_flange_tcp, strict=True)
+            IkTarget(T_rw @ T, tcp, task.cone_rad, float(tilt))
+            for T, tcp, tilt in zip(T_wp, a.T_flange_tcp, a.tilt_rad, strict=True)
         ]
+
+    def _unjam(self, placement: Placement, k: int, targets: list[IkTarget], res):
+        """Retry a stroke that failed with a joint on a limit from a flipped start.
+
+        Joints 1, 3, 5 and 7 turn 340-350 deg: a stroke whose roll or swing drifts into one
+        of their limits has nowhere to go on that branch, while the same first waypoint with
+        that joint half a turn away (a shoulder, elbow or wrist flip of the solved start) has
+        room for the whole stroke. At most two flips; the attempt that solves most is kept.
+        """
+        if res.success or not res.results or not res.results[0].success:
+            return res
+        lim = self.robot.limits
+        flips = unjamming_flips(res.results[-1].q, res.results[0].q, lim.q_min, lim.q_max)
+        for q1 in flips[:2]:
+            res2 = solve_path(self._ik(placement, k), targets, q1, self.task.speed_mps, 1)
+            if res2.success:
+                return res2
+            if _solved(res2) > _solved(res):
+                res = res2
+        return res
 
     def evaluate(
         self,
@@ -268,6 +291,7 @@ class ExactEvaluator:
                 # Each attempt at a stroke stops at its first failed waypoint: the stroke is
                 # retried or counted failed then, and the rest of it would only cost time.
                 res = solve_path(ik, targets, q0, task.speed_mps, max_failures=1)
+                res = self._unjam(placement, k, targets, res)
                 # A failed stroke is retried before it counts: with TCPs assigned for this
                 # placement (the map tells which orientations it reaches), then with the
                 # roller turned half a turn about the pressing direction (another branch of
@@ -286,9 +310,10 @@ class ExactEvaluator:
                     if tg is None:
                         continue
                     t = tg[0]
-                    T_f = t.T_base_target @ invert(t.T_flange_tcp)
+                    T_f = t.T_base_aim @ invert(t.T_flange_tcp)
                     q1 = self.start_guess(T_f, other_than=avoid)
                     res2 = solve_path(self._ik(placement, k), tg, q1, task.speed_mps, 1)
+                    res2 = self._unjam(placement, k, tg, res2)
                     if res2.success or _solved(res2) > _solved(res):
                         res, targets = res2, tg
                         variants[-1] = variant

@@ -25,7 +25,7 @@ from plans.robot.model import (
     manipulability_gradient,
     manipulability_single,
 )
-from plans.robot.se3 import angle_between, log3, skew
+from plans.robot.se3 import angle_between, log3, rot_y, skew
 from plans.robot.spheres import DistanceField, SphereModel
 
 
@@ -67,6 +67,71 @@ def _stages(sequence: ConstraintSequence) -> list[frozenset[Constraint]]:
 
 _EYE3 = np.eye(3)
 
+# The iiwa's three discrete self-motions that keep the flange pose: at the shoulder, elbow and
+# wrist, R_z(a) R_y(b) R_z(c) = R_z(a + pi) R_y(-b) R_z(c + pi) for the joint triple
+# (first, middle, last) of each. Joint spheres lie on the link axes, so a flipped
+# configuration also has the same clearances; only joint values change.
+_FLIPS = ((0, 1, 2), (2, 3, 4), (4, 5, 6))
+# A joint closer than this to a limit counts as jammed there (rad).
+_JAMMED_RAD = 1e-3
+
+
+def equivalent_configurations(
+    q: np.ndarray, q_min: np.ndarray, q_max: np.ndarray
+) -> list[np.ndarray]:
+    """Other configurations (7,) with the same flange pose as ``q``, within the limits.
+
+    Compositions of the shoulder, elbow and wrist flips (each turns the outer joints of a
+    triple by half a turn and mirrors the middle one), wrapped to (-pi, pi]; the identity is
+    left out. A joint that a local solver drove into its limit (joints 1, 3, 5, 7 turn 340-350
+    deg of a full turn) leaves it in one of these.
+    """
+    q = np.asarray(q, dtype=float).reshape(N_JOINTS)
+    out: list[np.ndarray] = []
+    for mask in range(1, 8):
+        x = q.copy()
+        for bit, (a, b, c) in enumerate(_FLIPS):
+            if mask >> bit & 1:
+                x[a] += np.pi
+                x[b] = -x[b]
+                x[c] += np.pi
+        x = (x + np.pi) % (2.0 * np.pi) - np.pi
+        # Exactly -pi or +pi, the representation within the limits (there are none at pi).
+        if np.all(x >= q_min) and np.all(x <= q_max):
+            out.append(x)
+    return out
+
+
+def jammed_joints(q: np.ndarray, q_min: np.ndarray, q_max: np.ndarray) -> np.ndarray:
+    """Per joint (7,): -1 at the lower limit, +1 at the upper, 0 free (within 1 mrad)."""
+    q = np.asarray(q, dtype=float).reshape(N_JOINTS)
+    return np.where(q <= q_min + _JAMMED_RAD, -1, np.where(q >= q_max - _JAMMED_RAD, 1, 0))
+
+
+def unjamming_flips(
+    q_jam: np.ndarray, q_start: np.ndarray, q_min: np.ndarray, q_max: np.ndarray
+) -> list[np.ndarray]:
+    """Flips of ``q_start`` that give every joint jammed in ``q_jam`` room in its direction.
+
+    ``q_jam`` is where a solve ended with joints on a limit (the same joints may have been
+    moving there since ``q_start``, e.g. along a stroke). Returned best first: most room left
+    for the jammed joints, measured from ``q_start``. Empty when no joint that a flip turns
+    is jammed.
+    """
+    side = jammed_joints(q_jam, q_min, q_max)
+    turned = np.array([1, 0, 1, 0, 1, 0, 1], dtype=bool)
+    jam = (side != 0) & turned
+    if not jam.any():
+        return []
+    ranked = []
+    for x in equivalent_configurations(q_start, q_min, q_max):
+        room = np.where(side > 0, q_max - x, x - q_min)[jam]
+        before = np.where(side > 0, q_max - q_start, q_start - q_min)[jam]
+        if np.all(room > before + 0.5):
+            ranked.append((float(room.min()), x))
+    ranked.sort(key=lambda r: -r[0])
+    return [x for _, x in ranked]
+
 
 def _rigid(name: str, T: np.ndarray) -> np.ndarray:
     T = np.array(T, dtype=float)
@@ -92,24 +157,39 @@ class IkTarget:
         cone_rad: None for a full 6-D pose; otherwise the roller's 1-axis tolerance (Eq. 8):
             the TCP y axis must equal the waypoint's y axis and the TCP z axis may deviate from
             the waypoint's z axis by at most ``cone_rad``.
+        aim_tilt_rad: where in the cone the solver aims first: the waypoint frame turned by
+            this about its y axis (e.g. the tilt a TCP assignment chose); |tilt| <= cone_rad.
+            It changes the start of the search only, never the constraint.
     """
 
     T_base_target: np.ndarray
     T_flange_tcp: np.ndarray = field(default_factory=lambda: np.eye(4))
     cone_rad: float | None = None
+    aim_tilt_rad: float = 0.0
 
     _M_target_base: pin.SE3 = field(init=False, repr=False, compare=False)
+
+    @property
+    def T_base_aim(self) -> np.ndarray:
+        """The waypoint frame turned by ``aim_tilt_rad`` (4, 4): where the search aims first."""
+        return self._centre.T_base_target if self.aim_tilt_rad != 0.0 else self.T_base_target
 
     @property
     def _centre(self) -> IkTarget:
         """The same waypoint without tolerance: the TCP frame on the waypoint frame."""
         c = self.__dict__.get("_centre_target")
+        if c is None and self.aim_tilt_rad != 0.0:
+            T = self.T_base_target.copy()
+            T[:3, :3] = T[:3, :3] @ rot_y(self.aim_tilt_rad)
+            c = IkTarget(T, self.T_flange_tcp, None)
+            object.__setattr__(self, "_centre_target", c)  # derived data, not state
         if c is None:
             # The same, already checked frames: skip the checks of a fresh target.
             c = object.__new__(IkTarget)
             object.__setattr__(c, "T_base_target", self.T_base_target)
             object.__setattr__(c, "T_flange_tcp", self.T_flange_tcp)
             object.__setattr__(c, "cone_rad", None)
+            object.__setattr__(c, "aim_tilt_rad", 0.0)
             object.__setattr__(c, "_M_target_base", self._M_target_base)
             object.__setattr__(self, "_centre_target", c)  # derived data, not state
         return c
@@ -121,6 +201,10 @@ class IkTarget:
         object.__setattr__(self, "_M_target_base", pin.SE3(T[:3, :3], T[:3, 3]).inverse())
         if self.cone_rad is not None and not 0.0 <= self.cone_rad < np.pi / 2:
             raise LayupError(f"cone_rad must lie in [0, pi/2), got {self.cone_rad}")
+        tilt = float(self.aim_tilt_rad)
+        object.__setattr__(self, "aim_tilt_rad", tilt)
+        if tilt != 0.0 and (self.cone_rad is None or not abs(tilt) <= self.cone_rad + 1e-12):
+            raise LayupError(f"aim_tilt_rad {tilt} needs a cone of at least that much")
 
 
 @dataclass(frozen=True)
@@ -424,7 +508,9 @@ class ConstrainedIk:
         the bounds; a waypoint that follows another (continuity active) and later stages
         refine an existing solution and restart only near it, a few times: a uniform restart
         lands on another branch, which the continuity constraint rejects anyway. Local
-        restarts also break symmetric saddles that stall any local method.
+        restarts also break symmetric saddles that stall any local method. A cold attempt
+        that ends with joint 1, 3, 5 or 7 on a limit restarts first from the flips of its
+        configuration that turn that joint away (:func:`unjamming_flips`).
         """
         s = self.settings
         lo, hi = self._bounds(ctx, active)
@@ -443,8 +529,12 @@ class ConstrainedIk:
             # the solver on the same branch.
             max_step=_MAX_STEP if ctx.q_prev is None else _MAX_STEP_WARM,
         )
+        flips: list[np.ndarray] = []
+        flipped = False
         for attempt in range(restarts + 1):
-            if attempt > 0 and cold and attempt % 2 == 1:
+            if attempt > 0 and flips:
+                q = np.clip(flips.pop(0), lo, hi)
+            elif attempt > 0 and cold and attempt % 2 == 1:
                 q = self.rng.uniform(lo, hi)
             elif attempt > 0:
                 q = np.clip(q_start + self.rng.normal(0.0, 0.25, N_JOINTS), lo, hi)
@@ -461,6 +551,12 @@ class ConstrainedIk:
                 best_q, best_rank = q, rank
             if done:
                 return q, iterations, attempt, True
+            if cold and not flipped:
+                # A joint of 340-350 deg range that the descent drove into a limit stays
+                # there under local restarts; the same flange pose with that joint half a
+                # turn away (a shoulder, elbow or wrist flip) is the next start instead.
+                flips = unjamming_flips(q, q, lo, hi)[:2]
+                flipped = bool(flips)
         return best_q, iterations, restarts, False
 
     def _lm(

@@ -385,3 +385,52 @@ def test_roller_path_over_a_cylinder_with_tcp_assignment(roller_robot, roller, s
     res = solve_path(ik, targets, q0, speed_mps=0.04)
     assert res.success, res.results[res.first_failure].violations
     assert all(spheres.clearance(q, mold, T_mold_base).min() >= -1e-9 for q in res.q)
+
+
+def test_equivalent_configurations_keep_the_flange_pose_within_limits(robot):
+    from plans.robot.ik import equivalent_configurations
+
+    lim = robot.limits
+    for q in robot.random_configurations(np.random.default_rng(3), 4):
+        others = equivalent_configurations(q, lim.q_min, lim.q_max)
+        assert others
+        for x in others:
+            assert lim.contains(x)
+            assert np.abs(robot.fk(x) - robot.fk(q)).max() < 1e-9
+            assert np.abs(x - q).max() > 1.0
+
+
+def test_unjamming_flips_turn_the_jammed_joint_away_from_its_limit(robot):
+    from plans.robot.ik import unjamming_flips
+
+    lim = robot.limits
+    q = np.array([-2.1, 1.7, 1.4, 1.1, -1.57, 1.5, lim.q_max[6]])
+    flips = unjamming_flips(q, q, lim.q_min, lim.q_max)
+    assert flips and all(lim.q_max[6] - x[6] > 2.5 for x in flips)
+    assert unjamming_flips(Q_ROLL, Q_ROLL, lim.q_min, lim.q_max) == []
+
+
+def test_a_cold_solve_jammed_on_joint_7_restarts_from_the_wrist_flip():
+    L = JointLimits.iiwa14()
+    q_max = np.array(L.q_max)
+    q_max[6] = np.deg2rad(100.0)
+    robot = Iiwa14(limits=JointLimits(-q_max, q_max, L.qd_max, L.tau_max))
+    target = IkTarget(robot.fk(np.array([0.3, 0.8, 0.2, -1.2, 0.4, 0.9, -1.0])))
+    # The wrist-flipped family would need joint 7 at 123 deg: the descent jams at 100.
+    guess = np.array([0.3, 0.8, 0.2, -1.2, 0.4 - np.pi, -0.9, 1.6])
+    jammed = ConstrainedIk(robot, IkSettings(max_restarts=0)).solve(target, guess)
+    assert not jammed.success and jammed.q[6] == pytest.approx(q_max[6])
+    res = ConstrainedIk(robot, IkSettings(max_restarts=1)).solve(target, guess)
+    assert res.success and res.restarts == 1
+
+
+def test_aim_tilt_turns_the_first_aim_within_the_cone_only(roller):
+    T = make_transform(np.eye(3), np.array([0.5, 0.0, 0.3]))
+    t = IkTarget(T, roller.tcp(0.0), CONE, aim_tilt_rad=0.5 * CONE)
+    assert angle_between(t.T_base_aim[:3, 2], T[:3, 2]) == pytest.approx(0.5 * CONE)
+    np.testing.assert_allclose(t.T_base_aim[:3, 1], T[:3, 1], atol=1e-12)
+    np.testing.assert_array_equal(IkTarget(T, roller.tcp(0.0), CONE).T_base_aim, T)
+    with pytest.raises(LayupError):
+        IkTarget(T, roller.tcp(0.0), CONE, aim_tilt_rad=2.0 * CONE)
+    with pytest.raises(LayupError):
+        IkTarget(T, aim_tilt_rad=0.1)
