@@ -13,8 +13,8 @@ import pinocchio as pin
 import pybullet as pb
 
 from plans.robot.model import Iiwa14
-from sim._impedance import impedance_torques as _compiled_law
-from sim.urdf import FINGER_LINKS, ROLLER_LINK, TCP_LINK, ToolSpec, arm_urdf
+from sim._impedance import control_torques as _compiled_control
+from sim.urdf import FINGER_LINKS, FLANGE_LINK, ROLLER_LINK, TCP_LINK, ToolSpec, arm_urdf
 
 N_JOINTS = 7
 #: KUKA LBR iiwa 14 R820 datasheet joint speeds, deg/s (the URDF's 10 rad/s is a placeholder).
@@ -35,14 +35,15 @@ NULL_STIFFNESS_NM_RAD = 5.0
 SLEEP_THRESHOLD_RAD2_S2 = 1e-6
 #: The roller's elastomer cover: contact stiffness and damping, N/m and N s/m. A rigid contact
 #: chatters at the physics rate under torque control (impulses alternate 0 / 2F every step);
-#: a compliant cover, as real drape rollers have, makes the contact force continuous.
-ROLLER_CONTACT_STIFFNESS_N_M = 4.0e4
-ROLLER_CONTACT_DAMPING_NS_M = 400.0
+#: a compliant cover, as real drape rollers have, makes the contact force continuous. The
+#: roller touches through one contact sphere; these are the cover's values over its width
+#: (earlier three spheres of 4e4 N/m and 400 N s/m each).
+ROLLER_CONTACT_STIFFNESS_N_M = 1.2e5
+ROLLER_CONTACT_DAMPING_NS_M = 1200.0
 
 
 #: Regularisation of J J^T in the nullspace projector.
 _JJT_REG_VALUE = 1e-6
-_ZEROS7 = [0.0] * N_JOINTS
 
 
 @dataclass(frozen=True)
@@ -114,8 +115,7 @@ class Arm:
         else:
             self.contact_links, payload_tool, self.T_flange_tcp = (), None, np.eye(4)
         self.model = Iiwa14(payload=payload_tool.payload if payload_tool else None)
-        self._pin_model = self.model.pinocchio_model
-        self._pin_data = self._pin_model.createData()
+        self._dynamics: tuple[np.ndarray, ...] | None = None
         self.joints = list(range(N_JOINTS))
         # Datasheet speeds bound the motors, not the URDF's 10 rad/s placeholder.
         speeds = np.radians(IIWA14_MAX_SPEED_DEG_S) if max_speed_rad_s is None else max_speed_rad_s
@@ -125,7 +125,7 @@ class Arm:
             )
         if tool.kind == "roller":
             # The roller spins freely on its axle, so the mold resists it only by rolling
-            # friction; the fixed contact spheres stand in for it with almost no sliding friction.
+            # friction; the fixed contact sphere stands in for it with almost no sliding friction.
             pb.changeDynamics(self.body, self.contact_links[0], lateralFriction=0.02,
                               contactStiffness=ROLLER_CONTACT_STIFFNESS_N_M,
                               contactDamping=ROLLER_CONTACT_DAMPING_NS_M,
@@ -243,6 +243,8 @@ class Arm:
         )
         self._force_ff_n = np.array([0.0, 0.0, float(imp.contact_force_n)])
         self._damping6 = np.concatenate([self._damping_n_s_m, [ROT_DAMPING_NMS_RAD] * 3])
+        self._gains = np.array([self.dt_s, ROT_STIFFNESS_NM_RAD, NULL_STIFFNESS_NM_RAD,
+                                NULL_DAMPING_NMS_RAD, _JJT_REG_VALUE])  # fmt: skip
         self._hold_T = self.model.kinematics(q, self.T_flange_tcp)[0]
         self._hold_q = q
 
@@ -318,25 +320,50 @@ class Arm:
             if self.impedance is None:
                 self._position_hold(last)
 
+    def dynamics_parameters(self) -> tuple[np.ndarray, ...]:
+        """The emulated arm's own model for :func:`sim._impedance.arm_terms` (built once).
+
+        Joint placements, masses, centres and inertias come from the URDF the simulator
+        loaded (the tool's links merged into the last joint's body, as Bullet moves them), so
+        the gravity and Coriolis torques are the simulator's inverse dynamics (to 1e-13 N m)
+        and the mass matrix is the emulated arm's. The TCP is the planner's (flange pose times
+        ``T_flange_tcp``), the frame trajectories and held poses are given in. Gravity is the
+        world's (0, 0, -9.81) m/s^2 in the base frame.
+        """
+        if self._dynamics is None:
+            m = pin.buildModelFromUrdf(arm_urdf(self.tool))
+            joints = range(1, N_JOINTS + 1)
+            if any(m.joints[i].shortname() != "JointModelRZ" for i in joints):
+                raise ValueError("the emulated arm's joints must all turn about their z axes")
+            flange = m.frames[m.getFrameId(FLANGE_LINK)]
+            if flange.parentJoint != N_JOINTS:
+                raise ValueError("the flange must be fixed to the last joint")
+            self._dynamics = (
+                np.array([m.jointPlacements[i].homogeneous for i in joints]),
+                np.array([m.inertias[i].mass for i in joints]),
+                np.array([m.inertias[i].lever for i in joints]),
+                np.array([m.inertias[i].inertia for i in joints]),
+                flange.placement.homogeneous @ self.T_flange_tcp,
+                self.T_world_robot[:3, :3].T @ np.array([0.0, 0.0, -9.81]),
+            )
+        return self._dynamics
+
     def _impedance_torques(self, T_d: np.ndarray, q_null: np.ndarray) -> None:
         """One step of the impedance law (:func:`impedance_law`, compiled).
 
-        ``T_d`` is in the robot's base frame, where the planner's model gives the TCP's pose
-        and Jacobian in one call.
+        ``T_d`` is in the robot's base frame. The TCP pose and Jacobian, the mass matrix and
+        the gravity and Coriolis torques (the simulator's own model,
+        :meth:`dynamics_parameters`) and the law are one compiled call
+        (:func:`sim._impedance.control_torques`): as separate calls (the planner's
+        kinematics, pinocchio's mass matrix, PyBullet's inverse dynamics) their Python
+        overhead cost 28 us a step, against 11 us now.
         """
         s = pb.getJointStates(self.body, self.joints, physicsClientId=self.client)
         q = np.array([x[0] for x in s])
         qd = np.array([x[1] for x in s])
-        T, J = self.model.kinematics(q, self.T_flange_tcp)
-        M = pin.crba(self._pin_model, self._pin_data, q)
-        # Gravity and Coriolis of the arm and its tool, from the simulator's own model.
-        bias = np.array(pb.calculateInverseDynamics(
-            self.body, q.tolist(), qd.tolist(), _ZEROS7, physicsClientId=self.client
-        ))  # fmt: skip
-        tau = _compiled_law(
-            q, qd, T, J, M, T_d, q_null, self._stiffness_n_m, self._damping6, self._force_ff_n,
-            bias, self.max_torque_nm, self.dt_s, ROT_STIFFNESS_NM_RAD, NULL_STIFFNESS_NM_RAD,
-            NULL_DAMPING_NMS_RAD, _JJT_REG_VALUE,
+        tau = _compiled_control(
+            q, qd, *self.dynamics_parameters(), T_d, q_null, self._stiffness_n_m,
+            self._damping6, self._force_ff_n, self.max_torque_nm, self._gains,
         )  # fmt: skip
         self._torque_cmd = tau
         pb.setJointMotorControlArray(
@@ -418,8 +445,8 @@ def impedance_law(
     ``-D qd`` is unstable once ``dt D / M`` exceeds 2 on some mode, and the wrist's roll (the
     roller spinning about its TCP's z, 0.0014 kg m^2) reaches 4.7 with the rotational and
     nullspace damping: it rang at 500 Hz and the contact force alternated by +-1.7 N from one
-    step to the next. ``M_upper`` (upper triangle read) is the planner model's mass matrix,
-    its tool a point mass: close enough for a damping that cannot overshoot.
+    step to the next. ``M_upper`` (upper triangle read) is the joint-space mass matrix (the
+    emulated arm's, see :meth:`Arm.dynamics_parameters`).
     """
     M = np.triu(M_upper) + np.triu(M_upper, 1).T
     R_d = T_d[:3, :3]

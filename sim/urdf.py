@@ -100,13 +100,15 @@ def _tool_xml(tool: ToolSpec) -> str:
             f'<origin xyz="0 0 0" rpy="1.5707963 0 0"/>'
             f'<geometry><cylinder radius="{r.radius_m:g}" length="{r.width_m:g}"/></geometry>'
         )
-        # Contact through a row of spheres on the axle: sphere-triangle contact is exact and
-        # smooth, where a cylinder's margin and GJK contact on a faceted mold jitter by newtons.
-        half = 0.5 * r.width_m - 0.005
-        balls = "".join(
-            f'<collision><origin xyz="0 {y:g} 0" rpy="0 0 0"/>'
+        # Contact through one sphere of the roller's radius at the middle of the axle:
+        # sphere-triangle contact is exact and smooth, where a cylinder's margin and GJK
+        # contact on a faceted mold jitter by newtons. Every triangle inside a sphere's
+        # bounding box is tested each step (some 55 on the 1 cm contact mesh), so a row of
+        # three cost three times as much for the same summed force (the cover's stiffness
+        # is scaled to match, sim.arm.ROLLER_CONTACT_STIFFNESS_N_M).
+        balls = (
+            f'<collision><origin xyz="0 0 0" rpy="0 0 0"/>'
             f'<geometry><sphere radius="{r.radius_m:g}"/></geometry></collision>'
-            for y in (-half, 0.0, half)
         )
         parts.append(
             f'<link name="{ROLLER_LINK}">{_inertial(0.2 * r.mass_kg)}'

@@ -34,6 +34,12 @@ log = logging.getLogger(__name__)
 TABLE_HALF_EXTENTS_M = (1.2, 1.2, 0.02)
 #: Largest mold render mesh handed to PyBullet, vertices.
 MAX_RENDER_VERTICES = 60_000
+#: Bullet's contact breaking threshold, m (its default is 2 cm): how far from touching a
+#: contact point stays in its manifold, and how far every body's broad-phase box is padded.
+#: With the roller's one contact sphere on the 1 cm contact mesh the rolling force's std
+#: (100 Hz samples, `layup bench sim`) was 1.2 N at 2 cm and 0.7 N at 1 mm; the roller moves
+#: 0.03 mm a step, so 1 mm loses no contact. Bullet keeps it per process, not per client.
+CONTACT_BREAKING_THRESHOLD_M = 0.001
 #: A folded arm pose clear of the mold, rad.
 Q_PARK = np.array([0.0, 0.35, 0.0, -1.7, 0.0, 1.1, 0.0])
 
@@ -143,6 +149,8 @@ class World:
         c = self.client
         pb.setGravity(0, 0, -9.81, physicsClientId=c)
         pb.setTimeStep(self.dt_s, physicsClientId=c)
+        pb.setPhysicsEngineParameter(contactBreakingThreshold=CONTACT_BREAKING_THRESHOLD_M,
+                                     physicsClientId=c)  # fmt: skip
         self._worker: RenderWorker | None = None
         if opt.render_worker:
             self._worker = RenderWorker(layers=opt.render_layers)

@@ -61,3 +61,40 @@ def test_implicit_damping_cannot_overshoot_the_light_wrist():
                            np.full(7, 1e3), dt, null_damping=0.0)  # fmt: skip
     qd_after = qd[6] + dt * tau[6] / m
     assert 0 < qd_after < 1
+
+
+def test_arm_terms_are_the_simulators_own_model():
+    # Pose, Jacobian, mass matrix and gravity + Coriolis of the compiled controller against
+    # pinocchio on the emulated arm's URDF and PyBullet's inverse dynamics of the loaded arm.
+    import pybullet as pb
+
+    from sim._impedance import arm_terms
+    from sim.urdf import FLANGE_LINK, ToolSpec, arm_urdf
+
+    tool = ToolSpec("roller")
+    T_world_robot = np.eye(4)
+    T_world_robot[:3, :3] = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    client = pb.connect(pb.DIRECT)
+    try:
+        pb.setGravity(0, 0, -9.81, physicsClientId=client)
+        arm = sa.Arm(client, "a", T_world_robot, tool, sa.IIWA14_MAX_TORQUE_NM, np.zeros(7))
+        params = arm.dynamics_parameters()
+        m = pin.buildModelFromUrdf(arm_urdf(tool))
+        d = m.createData()
+        rng = np.random.default_rng(5)
+        for _ in range(5):
+            q, qd = rng.uniform(-2.0, 2.0, 7), rng.uniform(-2.0, 2.0, 7)
+            T, J, M, bias = arm_terms(q, qd, *params)
+            T_ref, J_ref = arm.model.kinematics(q, arm.T_flange_tcp)
+            np.testing.assert_allclose(T, T_ref, atol=1e-12)
+            np.testing.assert_allclose(J, J_ref, atol=1e-12)
+            M_ref = pin.crba(m, d, q)
+            np.testing.assert_allclose(M, np.triu(M_ref) + np.triu(M_ref, 1).T, atol=1e-12)
+            pin_bias = pin.rnea(m, d, q, qd, np.zeros(7))
+            np.testing.assert_allclose(bias, pin_bias, atol=1e-10)
+            sim_bias = pb.calculateInverseDynamics(arm.body, q.tolist(), qd.tolist(),
+                                                   [0.0] * 7, physicsClientId=client)  # fmt: skip
+            np.testing.assert_allclose(bias, sim_bias, atol=1e-10)
+        assert m.frames[m.getFrameId(FLANGE_LINK)].parentJoint == 7
+    finally:
+        pb.disconnect(physicsClientId=client)
