@@ -79,6 +79,12 @@ class EmulatedPly:
         accept_force_n: Largest residual force on a particle accepted from an unfinished update,
             N; above it the update solves on with a full Newton budget. 0.05 N stretches a link
             by some 25 um at the default 2000 N/m: invisible, where a failed start is metres.
+        gtol_rel: An update has converged when no free particle feels more than this many
+            particle weights (the planner's default is 1e-4). At 1 % of its weight a particle
+            is where the planner's tolerance puts it to within a micrometre (measured over the
+            updates of `layup bench sim` on mold D), and an update needs 2-3 Newton steps
+            where the planner's tolerance spent the whole warm budget of 8 (about 10 ms less
+            per update).
     """
 
     def __init__(
@@ -95,6 +101,7 @@ class EmulatedPly:
         reach_m: float = 0.025,
         max_iter: int = 8,
         accept_force_n: float = 0.05,
+        gtol_rel: float = 1e-2,
     ) -> None:
         self.draped = np.array(draped_mold, dtype=float)
         rows, cols, _ = self.draped.shape
@@ -102,7 +109,9 @@ class EmulatedPly:
         self.material = self.mismatch.apply(material or Material())
         self.model = PlyModel(rows, cols, link_m, self.material)
         contact = ContactPenalty(distance) if distance is not None else None
-        self.solver = DrapeSolver(self.model, SolveOptions(max_iter=max_iter, contact=contact))
+        self.solver = DrapeSolver(
+            self.model, SolveOptions(max_iter=max_iter, gtol_rel=gtol_rel, contact=contact)
+        )
         self.tack_force_n = float(tack_force_n) / self.mismatch.tack_scale
         self.tack_band_m, self.reach_m = float(tack_band_m), float(reach_m)
         self.accept_force_n = float(accept_force_n)
