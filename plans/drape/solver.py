@@ -196,7 +196,7 @@ class _BandedFactor:
 class _MaskPlan:
     """Everything about one fixed mask that does not change between solves."""
 
-    def __init__(self, model: PlyModel, fixed: np.ndarray) -> None:
+    def __init__(self, model: PlyModel, fixed: np.ndarray, lap: sp.csr_matrix) -> None:
         n = model.n
         self.fixed = fixed.copy()
         self.free_idx = np.flatnonzero(~fixed)
@@ -240,14 +240,8 @@ class _MaskPlan:
         in_band = np.zeros(self.nnz + 1, bool)
         in_band[self.band_sel] = True
         self.pos_upper = np.where(in_band[pos], pos, self.nnz).astype(np.int32)
-        # Graph Laplacian of the grid links, for harmonic extension of fixed-node data into
-        # the free region (start guesses) and the Poisson "sag" field.
-        links = model._links
-        lap = sp.coo_matrix(
-            (np.ones(2 * len(links)), (links.ravel(), links[:, ::-1].ravel())), shape=(n, n)
-        ).tocsr()
-        lap = sp.diags(np.asarray(lap.sum(axis=1)).ravel()) - lap
-        lap = lap.tocsr()
+        # The grid's graph Laplacian ``lap`` gives the harmonic extension of fixed-node data
+        # into the free region (start guesses) and the Poisson "sag" field.
         self.lap_fc = lap[self.free_idx][:, self.fixed_idx]
         if nf and self.fixed_idx.size:
             self.lap_ff = spla.splu(lap[self.free_idx][:, self.free_idx].tocsc())
@@ -303,6 +297,15 @@ class _MaskPlan:
         return self.lap_ff.solve(-(self.lap_fc @ values_fixed))
 
 
+def _grid_laplacian(model: PlyModel) -> sp.csr_matrix:
+    """Graph Laplacian of the ply's links, ``(n, n)``."""
+    n, links = model.n, model._links
+    adj = sp.coo_matrix(
+        (np.ones(2 * len(links)), (links.ravel(), links[:, ::-1].ravel())), shape=(n, n)
+    ).tocsr()
+    return (sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj).tocsr()
+
+
 class DrapeSolver:
     """Minimises Eq. 2 of a :class:`PlyModel` for given fixed particles.
 
@@ -325,6 +328,7 @@ class DrapeSolver:
         self.model = model
         self.options = options if options is not None else SolveOptions()
         self._plans: OrderedDict[bytes, _MaskPlan] = OrderedDict()
+        self._lap = _grid_laplacian(model)
         self._k_scale = 1.0
         mat = model.material
         self._shear_c = _kernel.shear_constants(model._shear_scale, mat.shear_a, mat.shear_b)
@@ -342,7 +346,7 @@ class DrapeSolver:
         key = np.packbits(fixed).tobytes()
         plan = self._plans.get(key)
         if plan is None:
-            plan = _MaskPlan(self.model, fixed)
+            plan = _MaskPlan(self.model, fixed, self._lap)
             self._plans[key] = plan
             if len(self._plans) > self.options.mask_cache:
                 self._plans.popitem(last=False)
