@@ -297,6 +297,10 @@ class _MaskPlan:
         return self.lap_ff.solve(-(self.lap_fc @ values_fixed))
 
 
+_SADDLE_STEP = 1e-3  # a modified Newton step this many links long, with the exact Hessian
+# indefinite, means a saddle (see DrapeSolver._escape)
+
+
 def _grid_laplacian(model: PlyModel) -> sp.csr_matrix:
     """Graph Laplacian of the ply's links, ``(n, n)``."""
     n, links = model.n, model._links
@@ -707,16 +711,40 @@ class DrapeSolver:
         it, converged, message = 0, False, ""
         e, g, data, clamp = self._evaluate2(plan, x)
         lu = None
+        used_exact = False  # whether the last step's matrix was the exact Hessian (so PD)
         while True:
             gnorm = float(np.abs(g).max())
             if gnorm <= gtol:
+                if not used_exact and plan.factor(data) is None:
+                    # Stationary, but the exact Hessian is not positive definite: perhaps a
+                    # saddle (say, a ply stood up on a held edge, which symmetry keeps there).
+                    esc = self._escape(plan, x, e, g, data, max_step)
+                    if esc is not None:
+                        x, e = esc
+                        it += 1
+                        e, g, data, clamp = self._evaluate2(plan, x)
+                        state["exact"] = True
+                        continue
                 converged, message = True, "force tolerance met"
                 break
             if it >= limit:
                 message = f"not converged after {it} Newton steps (max force {gnorm:.3g} N)"
                 break
             p, lu = self._newton_direction(plan, data, clamp, g, state)
+            used_exact = state["exact"]
             step_len = float(np.sqrt((p.reshape(-1, 3) ** 2).sum(axis=1)).max())
+            if not used_exact and step_len < _SADDLE_STEP * self.model.link_m:
+                # The exact Hessian is indefinite and the modified Newton step all but
+                # vanishes: a saddle, which the modified step approaches and only leaves at an
+                # exponentially slow drift (dozens of steps). Leave it along the negative
+                # curvature instead.
+                esc = self._escape(plan, x, e, g, data, max_step)
+                if esc is not None:
+                    x, e = esc
+                    it += 1
+                    e, g, data, clamp = self._evaluate2(plan, x)
+                    state["exact"] = True
+                    continue
             if step_len > max_step:
                 p *= max_step / step_len
             slope = float(g @ p)
@@ -757,6 +785,50 @@ class DrapeSolver:
                     continue
             e, g, data, clamp = self._evaluate2(plan, x)
         return x, it, converged, message, gnorm, g, lu
+
+    def _escape(self, plan: _MaskPlan, x: np.ndarray, e: float, g: np.ndarray, data, max_step):
+        """A step from near a saddle along a direction of negative curvature of the energy.
+
+        The direction comes from inverse iteration with the exact Hessian shifted until it
+        factorises (the shift then sits just above minus its lowest eigenvalue, so that
+        eigenvalue's vector dominates after a few solves); the curvature along it is checked
+        with a directional difference of the gradient. The step length is found by halving
+        from ``max_step`` until the energy falls. Returns ``(x, energy)`` or None when no
+        negative curvature or no decrease was found.
+        """
+        scale = float(np.abs(data[plan.diag_pos]).mean()) or 1.0
+        tau, fac = 1e-6 * scale, None
+        for _ in range(40):
+            fac = plan.factor(data, tau)
+            if fac is not None:
+                break
+            tau *= 4.0
+        if fac is None:
+            return None
+        v = np.random.default_rng(0).standard_normal(3 * plan.nf)  # fixed: reproducible
+        for _ in range(4):
+            v = fac.solve(v)
+            v /= np.linalg.norm(v)
+        eps = 1e-6 * self.model.link_m
+        xe = x.copy()
+        xe[plan.free_idx] += eps * v.reshape(-1, 3)
+        gv = self._kern(plan, xe, 1)[1][plan.free_dofs]
+        if self.options.contact is not None:
+            gv = gv + self._contact(plan, xe, 1)[1]
+        if float(v @ (gv - g)) / eps >= 0.0:
+            return None
+        if float(g @ v) > 0.0:
+            v = -v
+        d = v.reshape(-1, 3)
+        alpha = max_step / float(np.sqrt((d**2).sum(axis=1)).max())
+        x_trial = x.copy()
+        for _ in range(20):
+            x_trial[plan.free_idx] = x[plan.free_idx] + alpha * d
+            e_trial = self._energy0(plan, x_trial)
+            if e_trial < e:
+                return x_trial, e_trial
+            alpha *= 0.5
+        return None
 
     def _solve(self, fixed, targets, warm, max_iter) -> SolveResult:
         t0 = time.perf_counter()

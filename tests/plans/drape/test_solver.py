@@ -208,3 +208,20 @@ def test_solver_assembly_and_banded_factor_match_the_model_hessian():
     assert fac is not None
     b = np.random.default_rng(0).normal(size=g.size)
     assert np.allclose((h_model + shift * np.eye(g.size)) @ fac.solve(b), b, atol=1e-8)
+
+
+def test_a_ply_stood_up_on_a_held_edge_falls_over_instead_of_stalling_at_the_saddle():
+    # Held along one edge and stood straight up, the ply is an inverted pendulum: its weight
+    # compresses the links, and the upright state is a stationary point with negative
+    # curvature (a saddle). Newton with the compressed springs clamped is blind to that
+    # curvature and, by symmetry, would settle on it; the solver must leave it and hang down.
+    model = PlyModel(6, 4, 0.02)
+    fixed = np.zeros(model.shape, bool)
+    fixed[0] = True
+    rest = model.rest_positions()
+    upright = np.stack([rest[..., 0], np.zeros(model.shape), rest[..., 1]], axis=-1)
+    res = DrapeSolver(model).solve(fixed, upright, warm=upright)
+    assert res.converged, res.message
+    top = res.positions[-1, :, 2]
+    assert (top < -0.5 * (model.rows - 1) * model.link_m).all()
+    assert res.energy_j < model.energy(upright)
