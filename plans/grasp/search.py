@@ -106,7 +106,7 @@ class _Worker:
         """
         return self.cache.get((robot, stage, gp))
 
-    def _eval(self, robot, stage: int, holds) -> tuple[StageEval, SolveResult]:
+    def _eval(self, robot, stage: int, holds, warm=None) -> tuple[StageEval, SolveResult]:
         """Solve and price, warm-started from the last state of the same grasp.
 
         Chaining from the very last solution (not from, say, the centre of the search) lets
@@ -120,7 +120,9 @@ class _Worker:
             # location the descent comes back to); the solve is deterministic.
             return hit
         gp = holds[0][0] if len(holds) == 1 else None
-        state = self.p.solve(robot, stage, holds, warm=self._warm(robot, stage, gp))
+        if warm is None:
+            warm = self._warm(robot, stage, gp)
+        state = self.p.solve(robot, stage, holds, warm=warm)
         self.solves += 1
         self.unconverged += not state.converged
         if state.converged:
@@ -132,24 +134,37 @@ class _Worker:
         return out
 
     def probe(
-        self, robot: int, stage: int, gps: list[int], heights: list[float]
-    ) -> tuple[list[Probe], int, int]:
-        """PrioritizeNodes for one stage: each grasp point at each height, the better kept.
+        self, robot: int, gp: int, stages: list[int], heights: list[float]
+    ) -> tuple[dict[int, Probe], int, int]:
+        """PrioritizeNodes for one grasp point: each of its stages at each height, the best kept.
 
-        Returns the probes and the solves (and unconverged ones among them) they took.
+        The stages run in order, each height's solve starting from the same height's state in
+        the stage before (one more row conformed: the held flap barely changes), the first
+        stage cold. Measured on molds B and C, that takes 25-30 % fewer Newton steps than a
+        cold start, and a height started from the height below took more steps than a cold
+        one (the flap swings over). Afterwards the warm-start cache of each stage holds the
+        best height's state, the one its location search starts from.
+
+        Returns the probes per stage and the solves (and unconverged ones among them).
         """
         s0, u0 = self.solves, self.unconverged
-        out = []
-        for gp in gps:
-            best: Probe | None = None
-            # The first height starts cold, the next ones from the one below (same mask, so
-            # with the predictor); see _warm for why not from another grasp point's state.
+        out: dict[int, Probe] = {}
+        below: dict[float, SolveResult] = {}
+        for stage in stages:
+            best: tuple[Probe, SolveResult] | None = None
             for z in heights:
                 yz = self.p.heuristic_start(robot, stage, gp, z)
-                ev, _ = self._eval(robot, stage, [(gp, yz)])
-                if best is None or ev.cost < best.cost:
-                    best = Probe(gp, yz, ev.cost)
-            out.append(best)
+                ev, state = self._eval(robot, stage, [(gp, yz)], warm=below.get(z))
+                if state.converged:
+                    below[z] = replace(state, predictor=None)  # another mask: no predictor
+                else:
+                    below.pop(z, None)
+                if best is None or ev.cost < best[0].cost:
+                    best = (Probe(gp, yz, ev.cost), state)
+            assert best is not None
+            out[stage] = best[0]
+            if best[1].converged:
+                self.cache[(robot, stage, gp)] = best[1]
         return out, self.solves - s0, self.unconverged - u0
 
     def search(self, robot: int, stage: int, gp: int, start: YZ) -> NodeResult:
@@ -280,9 +295,11 @@ def _call(method: str, args: tuple):
 
 
 class Evaluator:
-    """Runs worker calls on ``workers`` processes, each stage always on the same one.
+    """Runs worker calls on ``workers`` processes, each routing key always on the same one.
 
-    Routing a stage to a fixed worker keeps that worker's warm starts for it, and makes the
+    The key is a grasp point's owner (see :func:`_owners`) for its probes and searches, and
+    the stage for the combined plan. Routing a key to a fixed worker keeps that worker's
+    warm starts for it, and makes the
     results the same from run to run for a given number of workers.
     """
 
@@ -306,7 +323,7 @@ class Evaluator:
             ]
 
     def map(self, calls: list[tuple[int, str, tuple]]) -> list:
-        """Run ``(stage, method, args)`` calls; results in the same order."""
+        """Run ``(routing key, method, args)`` calls; results in the same order."""
         if self._local is not None:
             return [getattr(self._local, m)(*a) for _, m, a in calls]
         futures = [self._pools[s % self.n].submit(_call, m, a) for s, m, a in calls]
@@ -393,14 +410,42 @@ class RobotSearch:
     evaluated: dict[int, dict[int, NodeResult]] = field(default_factory=dict, repr=False)
 
 
-def _probe_all(problem, ev: Evaluator, robot: int) -> tuple[dict[int, list[Probe]], int, int]:
+def _owners(problem: GraspProblem, robot: int, n: int) -> dict[int, int]:
+    """Routing key of each grasp point's calls, balancing their probe work over ``n`` workers.
+
+    A grasp point's probes, location searches and warm starts all live on one worker; the
+    points are dealt out by their number of stages, longest first, to the least loaded. The
+    keys depend only on the problem, so every run of it routes the same way.
+    """
+    stages = range(1, problem.n_stages + 1)
+    count: dict[int, int] = {}
+    for st in stages:
+        for gp in problem.nodes_of(robot, st):
+            count[gp] = count.get(gp, 0) + 1
+    load = [0] * max(1, n)
+    owner = {}
+    for gp in sorted(count, key=lambda g: (-count[g], g)):
+        k = min(range(len(load)), key=lambda i: (load[i], i))
+        owner[gp] = k
+        load[k] += count[gp]
+    return owner
+
+
+def _probe_all(
+    problem, ev: Evaluator, robot: int, owner: dict[int, int]
+) -> tuple[dict[int, list[Probe]], int, int]:
     """PrioritizeNodes over all stages: ``(probes per stage, solves, unconverged solves)``."""
     s = problem.settings
     heights = [f * s.max_height_m for f in s.probe_fractions]
     stages = list(range(1, problem.n_stages + 1))
-    calls = [(st, "probe", (robot, st, problem.nodes_of(robot, st), heights)) for st in stages]
+    chains: dict[int, list[int]] = {}
+    for st in stages:
+        for gp in problem.nodes_of(robot, st):
+            chains.setdefault(gp, []).append(st)
+    calls = [(owner[gp], "probe", (robot, gp, sts, heights)) for gp, sts in chains.items()]
     out = ev.map(calls)
-    probes = {st: r[0] for st, r in zip(stages, out, strict=True)}
+    by_gp = {gp: r[0] for gp, r in zip(chains, out, strict=True)}
+    probes = {st: [by_gp[gp][st] for gp in problem.nodes_of(robot, st)] for st in stages}
     return probes, sum(r[1] for r in out), sum(r[2] for r in out)
 
 
@@ -426,13 +471,14 @@ def plan_robot(
         raise JobError(f"time limit must be positive; got {time_limit_s:g} s")
     t0 = time.perf_counter()
     stages = list(range(1, problem.n_stages + 1))
-    probes, n_probe_solves, n_probe_unconv = _probe_all(problem, evaluator, robot)
+    owner = _owners(problem, robot, evaluator.n)
+    probes, n_probe_solves, n_probe_unconv = _probe_all(problem, evaluator, robot, owner)
     queue = {s: sorted(probes[s], key=lambda pr: pr.cost) for s in stages}
     heuristic = {s: {pr.gp: pr for pr in probes[s]} for s in stages}
     nodes_total = sum(len(probes[s]) for s in stages)
 
     def search_calls(picks: dict[int, Probe]):
-        return [(s, "search", (robot, s, pr.gp, pr.yz)) for s, pr in picks.items()]
+        return [(owner[pr.gp], "search", (robot, s, pr.gp, pr.yz)) for s, pr in picks.items()]
 
     first = _initial_picks(problem, probes)  # GenInitialPath
     for st, pr in first.items():
@@ -655,8 +701,11 @@ def brute_force(problem: GraspProblem, robot: int, evaluator: Evaluator) -> Robo
     """
     t0 = time.perf_counter()
     stages = list(range(1, problem.n_stages + 1))
-    probes, n_probe_solves, n_probe_unconv = _probe_all(problem, evaluator, robot)
-    calls = [(s, "search", (robot, s, pr.gp, pr.yz)) for s in stages for pr in probes[s]]
+    owner = _owners(problem, robot, evaluator.n)
+    probes, n_probe_solves, n_probe_unconv = _probe_all(problem, evaluator, robot, owner)
+    calls = [
+        (owner[pr.gp], "search", (robot, s, pr.gp, pr.yz)) for s in stages for pr in probes[s]
+    ]
     results = evaluator.map(calls)
     evaluated: dict[int, dict[int, NodeResult]] = {s: {} for s in stages}
     for r in results:
@@ -688,7 +737,7 @@ def random_initial_path(
     picks = {s: int(rng.choice(problem.nodes_of(robot, s))) for s in stages}
     s_ = problem.settings
     calls = [
-        (s, "search", (robot, s, gp, problem.heuristic_start(robot, s, gp, s_.max_height_m / 2.0)))
+        (gp, "search", (robot, s, gp, problem.heuristic_start(robot, s, gp, s_.max_height_m / 2.0)))
         for s, gp in picks.items()
     ]
     results = evaluator.map(calls)

@@ -9,6 +9,7 @@ from plans.grasp.plan import classify, plan_grasps
 from plans.grasp.problem import GraspProblem, GraspSettings
 from plans.grasp.search import (
     Evaluator,
+    _owners,
     best_path,
     brute_force,
     path_cost,
@@ -106,8 +107,8 @@ def test_classify():
 
 
 def test_parallel_workers_give_the_same_plan_as_one(small):
-    # A stage's solves depend only on its own call order, not on which worker ran which
-    # stage, so spreading the simulations over workers changes nothing but the time.
+    # A grasp point's solves depend only on its own call order, not on which worker ran it,
+    # so spreading the simulations over workers changes nothing but the time.
     with Evaluator(small, workers=2) as ev:
         two = plan_robot(small, 1, ev, time_limit_s=30.0)
     with Evaluator(small, workers=1) as ev:
@@ -174,3 +175,17 @@ def test_energy_gradient_matches_finite_differences_of_solves(small):
         fd.append(unit * (up.energy_j - dn.energy_j) / (2 * h))
     assert np.abs(grad).max() > 0
     assert np.allclose(grad, fd, rtol=2e-3, atol=1e-4 * np.abs(grad).max())
+
+
+def test_grasp_points_are_dealt_to_workers_by_their_probe_work(small):
+    stages = range(1, small.n_stages + 1)
+    count = {}
+    for st in stages:
+        for gp in small.nodes_of(0, st):
+            count[gp] = count.get(gp, 0) + 1
+    owner = _owners(small, 0, 2)
+    assert set(owner) == set(count) and set(owner.values()) == {0, 1}
+    load = [sum(c for gp, c in count.items() if owner[gp] == k) for k in (0, 1)]
+    assert abs(load[0] - load[1]) <= max(count.values())  # greedy: within one chain
+    assert _owners(small, 0, 2) == owner  # a function of the problem alone
+    assert set(_owners(small, 0, 1).values()) == {0}
