@@ -101,32 +101,25 @@ def measure_mold(
     fp = mold.footprint
     feasible = FeasibleSet((fp.u_min, fp.u_max, fp.v_min, fp.v_max))
     roller = placement_roller()
-    layer1 = Layer1(task, cmap)
+    layer1 = Layer1(task, cmap, field=field)
     rng = np.random.default_rng([seed, ord(name)])
     out: dict = {"mold": name, "waypoints": task.n_waypoints, "paths": len(result.paths)}
     out["prep_s"] = prep_s
 
-    # Ours, layer 1: promising samples as Layer1.promising(n_keep=1) makes them, with the
-    # random generation and the maximisation of reachability (local search, full-score
-    # ranking) timed apart.
-    gen_s = ls_s = 0.0
+    # Ours, layer 1: promising samples as the anytime loop gets them (Layer1.promising with
+    # n_keep=1), with the random generation and the maximisation of reachability (local
+    # search, full-score ranking with the arm screen) timed apart.
+    timings: dict[str, float] = {}
     promising: list = []
     avoid: list = []
     while len(promising) < samples:
-        t = time.perf_counter()
-        V = feasible.sample(rng, 96)
-        scores = layer1.score_vectors(V)
-        order = sorted(range(len(V)), key=lambda i: scores[i].key())[:2]
-        gen_s += time.perf_counter() - t
-        t = time.perf_counter()
-        found = [layer1.local_search(V[k].copy(), feasible, scores[k])[0] for k in order]
-        fine = layer1.fine.score_vectors(np.array(found))
-        k = min(range(len(found)), key=lambda i: fine[i].key())
-        ls_s += time.perf_counter() - t
-        avoid.append(found[k])
-        promising.append((Placement.from_vector(found[k]), fine[k]))
-    gen_s /= samples
-    ls_s /= samples
+        got = layer1.promising(feasible, rng, n_keep=1, avoid=avoid, timings=timings)
+        if not got:
+            continue
+        avoid.append(got[0][0].as_vector())
+        promising.append(got[0])
+    gen_s = timings.get("generate_s", 0.0) / samples
+    ls_s = timings.get("maximise_s", 0.0) / samples
 
     def evaluate_all(items, sequence, use_map=True):
         # Ours may re-assign a failed stroke's TCPs with the map; baseline 1 has no map.

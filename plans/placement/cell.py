@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import time
 from collections import Counter
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,7 +18,7 @@ from scipy.spatial import cKDTree
 
 from plans.errors import InfeasibleError, LayupError
 from plans.placement.anytime import SearchResult, anytime_search, layer1_sampler
-from plans.placement.exact import ExactEvaluator, placement_spheres
+from plans.placement.exact import IK_CLEARANCE_M, ExactEvaluator, placement_spheres
 from plans.placement.layer1 import FeasibleSet, Layer1
 from plans.placement.tasks import (
     Task,
@@ -36,7 +37,32 @@ from plans.robot.tools import Gripper
 # the mold's centre: the draping arm sweeps the front corners, where a grasping arm standing
 # level with it would reach across its path.
 SIDES = {"drape": -np.pi / 2, "grasp1": np.deg2rad(145.0), "grasp2": np.deg2rad(35.0)}
+# The same layout turned about the x axis: draping robot behind (+y), grasping robots in
+# front, each still on the side of the half it holds. For a mold whose drape paths face +y
+# (mold F's vertical face), where a draping arm in front would reach over the whole mold.
+SIDES_MIRRORED = {name: -bearing for name, bearing in SIDES.items()}
 SECTOR_HALF_WIDTH = np.deg2rad(30.0)
+
+
+def choose_sides(
+    task: Task, cmap: CapabilityMap, field, box, seed: int = 0
+) -> dict[str, float]:
+    """The layout (:data:`SIDES` or :data:`SIDES_MIRRORED`) for the draping robot's task.
+
+    The mirrored layout is taken only when its sector's best layer-1 sample has fewer
+    waypoints out of reach or blocked by the arm (:func:`plans.placement.layer1.arm_clear`)
+    than the default's: on mold F a draping arm in front reaches the vertical face at the
+    back only through the mold. Layer 1 alone decides, in a few tenths of a second.
+    """
+    layer1 = Layer1(task, cmap, field=field)
+    best = None
+    for sides in (SIDES, SIDES_MIRRORED):
+        feasible = FeasibleSet(box, sector=(sides["drape"], SECTOR_HALF_WIDTH))
+        got = layer1.promising(feasible, np.random.default_rng([seed, 7]), n_keep=1)
+        key = got[0][1].key()[:2] if got else (math.inf, math.inf)
+        if best is None or key < best[0]:
+            best = (key, sides)
+    return best[1]
 
 
 @dataclass(frozen=True)
@@ -80,12 +106,16 @@ class CellPlacement:
             minimised over stages.
         min_base_distance_m: smallest distance between two base centres (m).
         prep_s: time to build the tasks (TCP assignment, cone orientations) (s).
+        dropped_locations: per grasping robot, the locations of the height band (no grasp
+            plan) left out because the open jaw cannot approach them without touching the
+            mold from any orientation of its cone.
     """
 
     robots: tuple[RobotPlacement, ...]
     min_arm_clearance_m: float
     min_base_distance_m: float
     prep_s: float
+    dropped_locations: dict[str, int] = dataclasses.field(default_factory=dict)
 
     def robot(self, name: str) -> RobotPlacement:
         """The placement of the robot called ``name``."""
@@ -105,6 +135,7 @@ class CellPlacement:
             "min_arm_clearance_m": round(self.min_arm_clearance_m, 4),
             "min_base_distance_m": round(self.min_base_distance_m, 4),
             "prep_s": round(self.prep_s, 3),
+            "dropped_locations": dict(self.dropped_locations),
         }
 
 
@@ -120,6 +151,37 @@ def infeasible_message(name: str, search: SearchResult, task: Task, limit_s: flo
         f"{name}: no verified placement in {search.samples_tried} samples ({limit_s:g} s); "
         f"failing constraints: {cons}; best sample solved {best.solved}/{task.n_waypoints} "
         f"waypoints, failed at {where}"
+    )
+
+
+def unreachable_grasp_message(
+    name: str, task: Task, locs, bad: np.ndarray, field, shown: int = 4
+) -> str:
+    """One line naming grasp locations that no approach orientation reaches without collision."""
+    cc = task.cone_clearance
+    cone = np.rad2deg(task.cone_rad)
+    parts = []
+    for i in bad[:shown]:
+        loc = locs[i]
+        p = loc.position
+        gap = float(np.asarray(field.distance(p[None]))[0])
+        stage = (
+            f"stage {loc.stages[0]}" if loc.stages[0] == loc.stages[1]
+            else f"stages {loc.stages[0]}-{loc.stages[1]}"
+        )
+        gp = f", grasp point {loc.grasp_point}" if loc.grasp_point >= 0 else ""
+        parts.append(
+            f"location {i + 1} ({stage}{gp}, at ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) m, "
+            f"{gap * 1e3:.0f} mm from the mold): the {cc.part[i]} comes "
+            f"{(IK_CLEARANCE_M - cc.best_m[i]) * 1e3:.1f} mm too close even at its best tilt "
+            f"({np.rad2deg(cc.tilt_rad[i]):+.0f} deg)"
+        )
+    more = f"; and {len(bad) - shown} more" if len(bad) > shown else ""
+    return (
+        f"{name}: collision constraint fails at {len(bad)} of {task.n_waypoints} grasp "
+        f"locations wherever the robot stands (gripper and wrist within "
+        f"{IK_CLEARANCE_M * 1e3:g} mm of the mold at every orientation of the +-{cone:g} deg "
+        f"approach cone): " + "; ".join(parts) + more
     )
 
 
@@ -283,11 +345,32 @@ def place_cell(
     box = (fp.u_min, fp.u_max, fp.v_min, fp.v_max)
     roller, gripper = placement_roller(), Gripper()
     tasks = {"drape": drape_task(result.paths, field, roller, speed_mps, force_n)}
+    dropped: dict[str, int] = {}
+    unreachable: list[str] = []
     for r, name in ((0, "grasp1"), (1, "grasp2")):
         locs = grasp_locations(result, r, grasp_plan)
-        tasks[name] = grasp_task(locs, name, field, gripper)
+        task = grasp_task(locs, name, field, gripper)
+        bad = task.cone_clearance.impossible(IK_CLEARANCE_M)
+        if len(bad) and grasp_plan is not None:
+            # A planned location the gripper cannot reach without touching the mold fails
+            # wherever the robot stands: say which, now, rather than after a search.
+            unreachable.append(unreachable_grasp_message(name, task, locs, bad, field))
+            continue
+        if len(bad):
+            # Without a plan the locations are the band the grasp planner may choose from;
+            # those the open jaw cannot approach are no choice for it either.
+            keep = np.setdiff1d(np.arange(len(locs)), bad)
+            if not len(keep):
+                raise InfeasibleError(unreachable_grasp_message(name, task, locs, bad, field))
+            locs = [locs[i] for i in keep]
+            task = grasp_task(locs, name, field, gripper)
+        dropped[name] = int(len(bad))
+        tasks[name] = task
+    if unreachable:
+        raise InfeasibleError(" | ".join(unreachable))
     for t in tasks.values():
         check_capacity(t, cmap)
+    sides = choose_sides(tasks["drape"], cmap, field, box, seed)
     prep_s = time.perf_counter() - t0
     collide = ArmCollision(arm_clearance_m)
     placed: list[RobotPlacement] = []
@@ -298,7 +381,7 @@ def place_cell(
         tool = roller if name == "drape" else gripper
         feasible = FeasibleSet(
             box,
-            sector=(SIDES[name], SECTOR_HALF_WIDTH),
+            sector=(sides[name], SECTOR_HALF_WIDTH),
             keepout=tuple((p.evaluation.placement.x_m, p.evaluation.placement.y_m) for p in placed),
             keepout_m=keepout_m,
         )
@@ -315,7 +398,7 @@ def place_cell(
 
         search = anytime_search(
             evaluator,
-            layer1_sampler(Layer1(task, cmap), feasible),
+            layer1_sampler(Layer1(task, cmap, field=field), feasible),
             time_limit_s,
             seed=seed + 101 * k,
             workers=workers,
@@ -339,4 +422,4 @@ def place_cell(
     base = min(
         float(np.linalg.norm(xy[i] - xy[j])) for i in range(3) for j in range(i + 1, 3)
     )
-    return CellPlacement(tuple(placed), clear, base, prep_s)
+    return CellPlacement(tuple(placed), clear, base, prep_s, dropped)

@@ -44,6 +44,8 @@ _UNREACHED_COST = 1e3
 # edge (joint 4 near a limit, where the next waypoint may already be out of reach).
 _EDGE_COST = 10.0
 SHELL_MARGIN_M = 0.03
+# Clearance layer 2 requires of every non-contact sphere (the TCP assignment keeps 5 mm).
+IK_CLEARANCE_M = 0.003
 
 
 def _solved(res) -> int:
@@ -100,7 +102,7 @@ class ExactEvaluator:
         self.settings = settings or IkSettings(
             contact_force_n=task.force_n,
             min_manipulability=0.01,
-            clearance_m=0.003,
+            clearance_m=IK_CLEARANCE_M,
             max_restarts=6,
         )
         self.cmap = cmap

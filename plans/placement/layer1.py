@@ -8,6 +8,7 @@ solves IK; layer 2 decides.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -118,24 +119,109 @@ class Score:
         manipulability: mean manipulability of the voxels of the accepted orientations.
         assigned_violations: waypoints none of whose cone orientations about the assigned
             TCP the map accepts (layer 2's first attempt).
+        arm_blocked: of the waypoints the map accepts, those where the upper arm or forearm
+            runs into the mold at every accepted orientation and every elbow swivel
+            (:func:`arm_clear`; scaled to all waypoints; 0 when not screened).
     """
 
     violations: int
     reachability: float
     manipulability: float
     assigned_violations: int = 0
+    arm_blocked: int = 0
 
     def key(self) -> tuple[float, ...]:
         """Sort key, best first.
 
-        Fewest violations (any TCP, then assigned), most reachability, then most manipulability.
+        Fewest waypoints out of reach or blocked by the arm, then fewest violations (any TCP,
+        then assigned), most reachability, then most manipulability.
         """
         return (
+            self.violations + self.arm_blocked,
             self.violations,
             self.assigned_violations,
             -round(self.reachability, 3),
             -self.manipulability,
         )
+
+
+# The arm screen: elbow swivels tried per flange pose, points per upper arm and forearm, and
+# how far into the mold a sphere may reach before the pose counts as blocked (the proxy's
+# links are straight segments between shoulder, elbow and wrist centre; the real spheres sit
+# on the link frames, a few millimetres off them).
+_SWIVELS = 8
+_ARM_SLACK_M = 0.01
+_ARM_POINTS = (
+    (0.0, 0.25, 0.5, 0.75, 1.0),  # shoulder -> elbow, link 2-3 radius
+    (0.3, 0.6),  # elbow -> wrist centre, link 4-5 radius (the wrist end is screened already)
+)
+_ARM_RADII_M = (0.080, 0.075)
+_ARM_WAYPOINTS = 64
+_ARM_OPTIONS = 6
+
+
+def arm_clear(
+    cmap: CapabilityMap, field, T_world_robot: np.ndarray, T_base_flange: np.ndarray
+) -> np.ndarray:
+    """Whether some elbow swivel keeps the upper arm and forearm off the mold, per pose (n,).
+
+    The iiwa's shoulder and wrist centre are fixed by the base and the flange pose; the elbow
+    lies on the circle of points ``upper_m`` from the shoulder and ``fore_m`` from the wrist,
+    with the upper arm within joint 2's range of the base z axis. A pose passes if at one of
+    ``_SWIVELS`` elbow positions on that circle the links' spheres reach at most
+    ``_ARM_SLACK_M`` into the mold's distance field. A necessary test for layer 2's collision
+    constraint up to that slack (joints 3 and 5 may forbid the swivel that passes), which on a
+    tall mold (F) rejects bases beside it that reach its far side only through it.
+
+    Args:
+        cmap: the capability map (its :class:`ArmBounds` give the arm's geometry).
+        field: the mold's distance field (mold frame = world frame).
+        T_world_robot: base pose of each query (n, 4, 4).
+        T_base_flange: flange pose of each query in its base frame (n, 4, 4).
+    """
+    b = cmap.bounds
+    n = len(T_base_flange)
+    if b is None or field is None or n == 0:
+        return np.ones(n, dtype=bool)
+    S = np.asarray(b.shoulder, dtype=float)
+    W = T_base_flange[:, :3, 3] - b.wrist_offset_m * T_base_flange[:, :3, 2]
+    v = W - S
+    d = np.linalg.norm(v, axis=1)
+    u = v / np.maximum(d, 1e-9)[:, None]
+    a, f = b.upper_m, b.fore_m
+    dd = np.clip(d, abs(a - f) + 1e-9, a + f)
+    x = (a * a - f * f + dd * dd) / (2.0 * dd)
+    rho = np.sqrt(np.maximum(a * a - x * x, 0.0))
+    # A basis of the plane normal to u.
+    ref = np.where(np.abs(u[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
+    e1 = np.cross(u, ref)
+    e1 /= np.linalg.norm(e1, axis=1)[:, None]
+    e2 = np.cross(u, e1)
+    psi = np.linspace(0.0, 2.0 * np.pi, _SWIVELS, endpoint=False)
+    C = S + u * x[:, None]
+    E = (
+        C[:, None]
+        + rho[:, None, None]
+        * (np.cos(psi)[None, :, None] * e1[:, None] + np.sin(psi)[None, :, None] * e2[:, None])
+    )  # (n, s, 3)
+    upper = E - S
+    cos_q2 = upper[..., 2] / a
+    swing_ok = cos_q2 >= math.cos(b.q2_max_rad) - 1e-6  # (n, s)
+    pts, rad = [], []
+    for (fractions, r), (P0, P1) in zip(
+        zip(_ARM_POINTS, _ARM_RADII_M, strict=True),
+        ((np.broadcast_to(S, E.shape), E), (E, np.broadcast_to(W[:, None], E.shape))),
+        strict=True,
+    ):
+        for t in fractions:
+            pts.append(P0 + t * (P1 - P0))
+            rad.append(r)
+    P = np.stack(pts, axis=2)  # (n, s, k, 3) in the base frame
+    R, p = T_world_robot[:, :3, :3], T_world_robot[:, :3, 3]
+    P_w = np.einsum("nij,nskj->nski", R, P) + p[:, None, None]
+    dist = np.asarray(field.distance(P_w.reshape(-1, 3)), dtype=float).reshape(P.shape[:3])
+    clear = np.all(dist - np.array(rad) >= -_ARM_SLACK_M, axis=2) & swing_ok
+    return clear.any(axis=1)
 
 
 class Layer1:
@@ -156,9 +242,11 @@ class Layer1:
         max_waypoints: int = 48,
         max_options: int = 6,
         max_any: int = 12,
+        field=None,
     ) -> None:
         self.task = task
         self.cmap = cmap
+        self.field = field
         N = task.n_waypoints
         stride = max(1, math.ceil(N / max(1, max_waypoints)))
         self.waypoints = np.arange(0, N, stride)
@@ -187,19 +275,27 @@ class Layer1:
         if max_waypoints < N or max_options < 12:
             # Built now, not on the first ranking: it would otherwise count in the time to
             # the first placement.
-            self._fine = Layer1(task, cmap, max_waypoints=10**9, max_options=12, max_any=12)
+            self._fine = Layer1(
+                task, cmap, max_waypoints=10**9, max_options=12, max_any=12, field=field
+            )
 
     @property
     def fine(self) -> Layer1:
         """The same scorer over every waypoint and more cone orientations (for final ranks)."""
         if self._fine is None:
             self._fine = Layer1(
-                self.task, self.cmap, max_waypoints=10**9, max_options=12, max_any=12
+                self.task, self.cmap, max_waypoints=10**9, max_options=12, max_any=12,
+                field=self.field,
             )
         return self._fine
 
-    def score_vectors(self, V: np.ndarray) -> list[Score]:
-        """Scores of placement vectors (n, 4), one batched map query."""
+    def score_vectors(self, V: np.ndarray, arm: bool = False) -> list[Score]:
+        """Scores of placement vectors (n, 4), one batched map query.
+
+        ``arm`` also screens the upper arm and forearm against the mold (:func:`arm_clear`,
+        needs the field) over an even subset of the waypoints: a few milliseconds per
+        placement, so it is kept for the final ranking of the locally searched samples.
+        """
         V = np.atleast_2d(V)
         w, o = self._valid.shape
         n = len(V)
@@ -231,6 +327,9 @@ class Layer1:
         a = self._n_assigned
         n_valid = max(int(self._valid[:, :a].sum()), 1)
         scale = self._n_waypoints / w  # violations count over the subset, scaled to all
+        blocked = np.zeros(n)
+        if arm and self.field is not None:
+            blocked = self._arm_blocked(V, ok)
         out = []
         for k in range(n):
             acc_k = ok[k, :, :a]
@@ -243,9 +342,31 @@ class Layer1:
                     float(deep[k, :, :a].sum()) / n_valid,
                     manip,
                     int(round((w - int(reached_assigned.sum())) * scale)),
+                    int(round(blocked[k])),
                 )
             )
         return out
+
+    def _arm_blocked(self, V: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """Waypoints (scaled to all) whose every screened accepted option is arm-blocked, (n,)."""
+        n, w, o = ok.shape
+        stride = max(1, math.ceil(w / _ARM_WAYPOINTS))
+        rows = np.arange(0, w, stride)
+        sub = ok[:, rows]  # (n, r, o)
+        # The first few accepted options of each waypoint, spread over the option list.
+        rank = np.cumsum(sub, axis=2)
+        pick = sub & (rank <= _ARM_OPTIONS)
+        kk, rr, oo = np.nonzero(pick)
+        if not len(kk):
+            return np.zeros(n)
+        T_wr = np.stack([Placement.from_vector(v).T_world_robot for v in V])
+        T_rw = _robot_world(V)
+        T_f = T_rw[kk] @ self._options[rows[rr], oo]
+        clear = arm_clear(self.cmap, self.field, T_wr[kk], T_f)
+        free = np.zeros(sub.shape[:2], dtype=bool)
+        np.logical_or.at(free, (kk, rr), clear)
+        reached = sub.any(axis=2)
+        return (reached & ~free).sum(axis=1) * (self._n_waypoints / len(rows))
 
     def local_search(
         self,
@@ -288,6 +409,7 @@ class Layer1:
         n_samples: int = 96,
         n_keep: int = 4,
         avoid: list[np.ndarray] | None = None,
+        timings: dict[str, float] | None = None,
     ) -> list[tuple[Placement, Score]]:
         """Draw samples, refine the best by local search, return the best few (best first).
 
@@ -297,17 +419,23 @@ class Layer1:
             n_samples: random samples drawn.
             n_keep: how many of the best go through local search and are returned.
             avoid: placement vectors already handed out; near duplicates are skipped.
+            timings: if given, ``generate_s`` (random samples and their scores) and
+                ``maximise_s`` (local search and final ranking) are added to it (s).
         """
+        t0 = time.perf_counter()
         V = feasible.sample(rng, n_samples)
         scores = self.score_vectors(V)
         order = sorted(range(len(V)), key=lambda i: scores[i].key())
+        t1 = time.perf_counter()
+        if timings is not None:
+            timings["generate_s"] = timings.get("generate_s", 0.0) + t1 - t0
         found: list[np.ndarray] = []
         taken = list(avoid or [])
         # Twice as many as asked go through the local search on the quick score; the full
         # score over every waypoint then ranks them and keeps the best.
-        for i in order:
-            if len(found) >= 2 * n_keep:
-                break
+        rest = list(order)
+        while rest and len(found) < 2 * n_keep:
+            i = rest.pop(0)
             v, _ = self.local_search(V[i].copy(), feasible, scores[i])
             if any(_near(v, u) for u in taken):
                 continue
@@ -315,8 +443,22 @@ class Layer1:
             found.append(v)
         if not found:
             return []
-        fine = self.fine.score_vectors(np.array(found))
+        fine = self.fine.score_vectors(np.array(found), arm=True)
+        # Where the arm screen blocks every refined sample (a base beside a tall mold, which
+        # the map alone rates highly), a few more of the random samples are refined.
+        extra = 0
+        while rest and extra < 3 * n_keep and min(sc.key() for sc in fine)[0] > 0:
+            i = rest.pop(0)
+            extra += 1
+            v, _ = self.local_search(V[i].copy(), feasible, scores[i])
+            if any(_near(v, u) for u in taken):
+                continue
+            taken.append(v)
+            found.append(v)
+            fine.extend(self.fine.score_vectors(v[None], arm=True))
         ranked = sorted(zip(found, fine, strict=True), key=lambda vs: vs[1].key())[:n_keep]
+        if timings is not None:
+            timings["maximise_s"] = timings.get("maximise_s", 0.0) + time.perf_counter() - t1
         return [(Placement.from_vector(v), s) for v, s in ranked]
 
 

@@ -68,6 +68,8 @@ class Task:
         T_mold_flange_any: optionally, per waypoint, flange poses over a spread of all TCP
             candidates (both frame variants) and the cone's edges and centre, (N, m', 4, 4),
             with ``any_valid`` (N, m'): what that re-assignment may reach, for layer 1.
+        cone_clearance: optionally (grasp tasks), the best clearance of tool and wrist to
+            the mold over each waypoint's whole approach cone (:func:`cone_clearance`).
     """
 
     name: str
@@ -88,6 +90,7 @@ class Task:
     clearance_m: float = 0.0
     T_mold_flange_any: np.ndarray | None = None
     any_valid: np.ndarray | None = None
+    cone_clearance: ConeClearance | None = None
 
     def __post_init__(self) -> None:
         if len(self.T_mold_waypoints) != len(self.T_flange_tcp) or not self.T_mold_waypoints:
@@ -145,6 +148,68 @@ def cone_options(
         need = np.where(tool_spheres.contact, 0.0, clearance_m)
         valid = ~np.any(d - tool_spheres.radii < need, axis=2)
     return T_f, valid
+
+
+@dataclass(frozen=True)
+class ConeClearance:
+    """The best clearance (m) of tool and wrist to the mold over each waypoint's cone.
+
+    Tool and wrist (links 6-7) move rigidly with the flange, so a waypoint whose every cone
+    orientation brings one of their spheres within the IK's clearance fails wherever the
+    robot stands: it needs no search to rule out.
+
+    Attributes:
+        best_m: per waypoint, the clearance at its best orientation (N,) (m).
+        tilt_rad: that orientation's tilt within the cone (N,) (rad).
+        part: per waypoint, what limits it there (``finger``, ``gripper body``, ``wrist``).
+        tilts: how many orientations were checked over the cone.
+        slack_m: how much more a clearance between two checked tilts can be (Lipschitz bound
+            of the sphere motion over half a tilt step) (m).
+    """
+
+    best_m: np.ndarray
+    tilt_rad: np.ndarray
+    part: tuple[str, ...]
+    tilts: int
+    slack_m: float
+
+    def impossible(self, clearance_m: float) -> np.ndarray:
+        """Indices of waypoints no orientation of the cone clears by ``clearance_m``."""
+        return np.flatnonzero(self.best_m + self.slack_m < clearance_m)
+
+
+def cone_clearance(
+    T_mold_wp: np.ndarray,
+    T_flange_tcp: np.ndarray,
+    cone_rad: float,
+    field: DistanceField,
+    tool_spheres,
+    parts: tuple[str, ...],
+    n_tilts: int = 101,
+) -> ConeClearance:
+    """Best tool-and-wrist clearance over the whole 1-axis cone of each waypoint (n, 4, 4).
+
+    ``parts`` names what each sphere of ``tool_spheres`` belongs to.
+    """
+    tilts = np.linspace(-cone_rad, cone_rad, max(2, n_tilts))
+    T_f = flange_poses(T_mold_wp, T_flange_tcp[None], tilts).reshape(len(T_mold_wp), -1, 4, 4)
+    c = np.einsum("ntij,sj->ntsi", T_f[..., :3, :3], tool_spheres.centers_flange)
+    c = c + T_f[..., None, :3, 3]
+    d = np.asarray(field.distance(c.reshape(-1, 3)), dtype=float).reshape(c.shape[:3])
+    d = d - tool_spheres.radii
+    worst = d.min(axis=2)  # (n, t)
+    k = worst.argmax(axis=1)
+    n = np.arange(len(T_mold_wp))
+    limiting = d[n, k].argmin(axis=1)
+    # A sphere moves at most |centre - TCP| per radian of tilt about the TCP's y axis.
+    lever = float(np.linalg.norm(tool_spheres.centers_flange - T_flange_tcp[:3, 3], axis=1).max())
+    return ConeClearance(
+        best_m=worst[n, k],
+        tilt_rad=tilts[k],
+        part=tuple(parts[j] for j in limiting),
+        tilts=len(tilts),
+        slack_m=0.5 * lever * float(tilts[1] - tilts[0]),
+    )
 
 
 def drape_task(
@@ -267,12 +332,14 @@ class GraspLocation:
         edge_dir: unit direction of the ply edge at the grasp point (3,).
         out_dir: unit horizontal direction out of the ply, perpendicular to the edge (3,).
         stages: first and last stage during which it may be held beside the draping arm.
+        grasp_point: index of the expert grasp point it holds (-1 if unknown).
     """
 
     position: np.ndarray
     edge_dir: np.ndarray
     out_dir: np.ndarray
     stages: tuple[int, int] = (1, 1)
+    grasp_point: int = -1
 
 
 def _edge_frame(nodes: np.ndarray, gp) -> tuple[np.ndarray, np.ndarray]:
@@ -329,7 +396,7 @@ def grasp_locations(
                 ex, ey = _edge_frame(nodes, gp)
                 p = np.asarray(s["location_m"], dtype=float).reshape(3)
                 st = int(s.get("stage", 1))
-                out.append(GraspLocation(p, ex, ey, (st, st)))
+                out.append(GraspLocation(p, ex, ey, (st, st), int(s["grasp_point"])))
         except (KeyError, IndexError, TypeError, ValueError) as exc:
             raise LayupError(
                 f"grasp plan has no usable robots_plan[{robot}].stages[k].location_m: {exc!r}"
@@ -345,7 +412,7 @@ def grasp_locations(
             for h in heights_m:
                 for o in outward_m:
                     p = np.asarray(gp.position, dtype=float) + np.array([0.0, 0.0, h]) + o * ey
-                    out.append(GraspLocation(p, ex, ey, (1, last)))
+                    out.append(GraspLocation(p, ex, ey, (1, last), gps.index(gp)))
     if not out:
         raise LayupError(f"no grasp locations for {ROBOT_NAMES[robot + 1]}")
     return out
@@ -392,6 +459,12 @@ def grasp_task(
         T_wp.append(T)
     T_wp = np.array(T_wp)
     spheres = with_wrist(gripper.spheres(), Iiwa14(payload=gripper.payload))
+    n_tool = len(gripper.spheres().radii)
+    parts = tuple(
+        ("gripper body" if j < 2 else "finger of the open jaw") if j < n_tool else "wrist"
+        for j in range(len(spheres.radii))
+    )
+    reach = cone_clearance(T_wp, T_tcp, cone_rad, field, spheres, parts)
     opts, valid = cone_options(T_wp, T_tcp[None], tilts, field, spheres, clearance_m)
     if neighbourhood_m > 0.0:
         g = neighbourhood_m * np.array([-1.0, 0.0, 1.0])
@@ -418,13 +491,16 @@ def grasp_task(
         path_stage=(0,),
         continuous=False,
         waypoint_stages=np.array([loc.stages for loc in locations], dtype=int).reshape(-1, 2),
+        cone_clearance=reach,
     )
 
 
 __all__ = [
     "ROBOT_NAMES",
+    "ConeClearance",
     "GraspLocation",
     "Task",
+    "cone_clearance",
     "cone_options",
     "drape_task",
     "grasp_locations",

@@ -95,3 +95,41 @@ def test_cell_files_are_written(cell, mold_d, tmp_path):
         Q = z["drape_path_0"]
         assert Q.shape == (len(cell.robot("drape").task.T_mold_waypoints[0]), 7)
     assert (tmp_path / "l.png").stat().st_size > 10_000
+
+
+def test_a_planned_grasp_location_on_the_mold_is_reported_before_any_search(mold_d, cmap):
+    import time
+
+    job, mold, result = mold_d
+    gps = result.expert.grasp_points
+    # Each robot's first grasp point, planned right on the draped surface: the open jaw's
+    # lower finger would have to be inside the mold.
+    plan = {"robots_plan": [
+        {"stages": [{"stage": 1, "grasp_point": gps.index(gp),
+                     "location_m": [float(v) for v in gp.position]}]}
+        for r in (0, 1) for gp in [next(g for g in gps if g.robot == r)]
+    ]}
+    t = time.perf_counter()
+    with pytest.raises(InfeasibleError) as info:
+        place_cell(mold, result, cmap, time_limit_s=30.0, grasp_plan=plan)
+    assert time.perf_counter() - t < 10.0
+    msg = str(info.value)
+    assert msg.startswith("grasp1: collision constraint fails at 1 of 1 grasp locations")
+    assert "grasp2: collision constraint fails" in msg
+    assert "location 1 (stage 1, grasp point" in msg and "finger of the open jaw" in msg
+
+
+def test_grasp_cone_clearance_finds_the_best_tilt_and_what_limits_it(field_d, mold_d):
+    from plans.placement.tasks import GraspLocation, grasp_task
+
+    _, mold, _ = mold_d
+    top = np.array([0.0, 0.0, float(mold.height(np.zeros((1, 2)))[0])])
+    out = np.array([0.0, -1.0, 0.0])
+    edge = np.array([1.0, 0.0, 0.0])
+    locs = [GraspLocation(top + [0.0, 0.0, 0.0], edge, out),
+            GraspLocation(top + [0.0, 0.0, 0.15], edge, out)]
+    cc = grasp_task(locs, "grasp1", field_d).cone_clearance
+    assert cc.best_m[0] < 0.0 and cc.part[0] == "finger of the open jaw"
+    assert cc.best_m[1] > 0.05
+    assert list(cc.impossible(0.003)) == [0]
+    assert cc.tilts >= 50 and 0.0 < cc.slack_m < 0.002

@@ -68,3 +68,23 @@ def test_promising_samples_are_reproducible_with_a_seed(cmap, small_task, box_d)
     assert [p for p, _ in a] != [p for p, _ in c]
     keys = [s.key() for _, s in a]
     assert keys == sorted(keys)
+
+
+def test_the_arm_screen_blocks_a_ball_between_shoulder_and_wrist(cmap):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "robot"))
+    from robot_test_fields import Ball
+
+    from plans.placement.layer1 import arm_clear
+
+    # Flange 0.6 m ahead of the shoulder, pointing down; a ball round the middle of the
+    # shoulder-wrist line is in the way of every elbow swivel, one beside it of none.
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = [0.6, 0.0, 0.36 - 0.126]
+    T_w = np.eye(4)[None]
+    assert arm_clear(cmap, None, T_w, T[None]).all()
+    assert arm_clear(cmap, Ball([3.0, 0.0, 0.36], 0.2), T_w, T[None]).all()
+    assert not arm_clear(cmap, Ball([0.3, 0.0, 0.36], 0.2), T_w, T[None]).any()
