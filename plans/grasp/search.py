@@ -139,11 +139,12 @@ class _Worker:
         """PrioritizeNodes for one grasp point: each of its stages at each height, the best kept.
 
         The stages run in order, each height's solve starting from the same height's state in
-        the stage before (one more row conformed: the held flap barely changes), the first
-        stage cold. Measured on molds B and C, that takes 25-30 % fewer Newton steps than a
-        cold start, and a height started from the height below took more steps than a cold
-        one (the flap swings over). Afterwards the warm-start cache of each stage holds the
-        best height's state, the one its location search starts from.
+        the stage before (one more row conformed: the held flap barely changes). Measured on
+        molds B and C, that takes 25-30 % fewer Newton steps than a cold start, which in turn
+        took fewer than starting from the height below. In the first stage the lowest height
+        starts cold and the others from the height below (there, 2-15 % fewer steps in all
+        than cold starts on molds A, B and D). Afterwards the warm-start cache of each stage
+        holds the best height's state, the one its location search starts from.
 
         Returns the probes per stage and the solves (and unconverged ones among them).
         """
@@ -458,7 +459,7 @@ def plan_robot(
     robot: int,
     evaluator: Evaluator,
     time_limit_s: float = 60.0,
-    patience: int = 3,
+    patience: int = 2,
 ) -> RobotSearch:
     """Our approach for one robot: PrioritizeNodes, GenInitialPath, then Algorithm 1.
 
@@ -466,6 +467,10 @@ def plan_robot(
     stage whose node did not lower the path's cost has its boolean cleared. When all are
     clear they are set again; the loop stops on the time limit, when every node has been
     evaluated, or after ``patience`` rounds of all stages without an improvement.
+
+    Measured on molds A-E (both robots): with a patience of 2 the cost is within 0.53 % of
+    brute force (mold C; 0 % on the others), with 3 it matches everywhere but evaluates
+    14-94 % more nodes (mold C: 97 instead of 50); with 1 it misses by 1.5-4.3 %.
     """
     if not time_limit_s > 0:
         raise JobError(f"time limit must be positive; got {time_limit_s:g} s")
