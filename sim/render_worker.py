@@ -3,16 +3,23 @@
 Holds a ``SceneRenderer`` in the child and forwards scene set-up and frame requests over a
 pipe; results come back in request order. The child also applies the sensor noise the world
 asks for (seeded per frame, so the picture is the same as rendered in the loop); no clock:
-the world decides what to render and when.
+the world decides what to render and when. Depth images travel through memory-mapped frame
+slots (files in ``/dev/shm``), not the pipe: a 424x240 frame is 400 kB, and pushed through a
+64 kB pipe it cost the parent 6 ms of waiting per frame and kept the child blocked in
+``write`` until the parent read it.
 """
 
 from __future__ import annotations
 
 import ast
+import itertools
+import mmap
 import os
 import subprocess
 import sys
+import tempfile
 import time
+import weakref
 from collections import deque
 from multiprocessing.connection import Connection, Pipe
 from typing import Any
@@ -30,6 +37,7 @@ def _serve(
 
     renderer = SceneRenderer(near_m, far_m, arm_triangles, layers)
     last_faces = None
+    slots: dict[str, mmap.mmap] = {}
     try:
         while True:
             msg = conn.recv()
@@ -38,7 +46,7 @@ def _serve(
             if msg[0] == "call":
                 getattr(renderer, msg[1])(*msg[2])
                 continue
-            _, key, k, T, arm_q, ply, noise, seed = msg
+            _, key, k, T, arm_q, ply, noise, seed, slot = msg
             t0, c0 = time.perf_counter(), time.process_time()
             for name, q in arm_q.items():
                 renderer.sync_arm(name, q)
@@ -49,16 +57,73 @@ def _serve(
             depth = renderer.depth(k, T)
             if noise is not None:
                 depth = apply_noise(depth, noise, np.random.default_rng(seed))
-            conn.send((key, depth.astype(np.float32), time.perf_counter() - t0,
-                       time.process_time() - c0))  # fmt: skip
+            depth = depth.astype(np.float32)
+            mm = slots.get(slot)
+            if mm is None:
+                mm = slots[slot] = _map(slot, depth.nbytes)
+            np.frombuffer(mm, np.float32, depth.size)[:] = depth.ravel()
+            conn.send((key, time.perf_counter() - t0, time.process_time() - c0))
     except (EOFError, KeyboardInterrupt):
         pass
     finally:
+        for mm in slots.values():
+            mm.close()
         renderer.close()
 
 
+def _map(path: str, nbytes: int) -> mmap.mmap:
+    """Map a frame slot file of at least ``nbytes`` (read and write)."""
+    fd = os.open(path, os.O_RDWR)
+    try:
+        return mmap.mmap(fd, nbytes)
+    finally:
+        os.close(fd)
+
+
+def _slot_dir() -> str:
+    """Where frame slots live: shared memory if the system has it, else the temp folder."""
+    return "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else (
+        tempfile.gettempdir()
+    )
+
+
+class _Slot:
+    """One memory-mapped depth image the child renders into and the parent copies out."""
+
+    _ids = itertools.count()
+
+    def __init__(self, shape: tuple[int, int]) -> None:
+        self.shape = shape
+        nbytes = 4 * shape[0] * shape[1]
+        fd, self.path = tempfile.mkstemp(prefix=f"layup-frame-{os.getpid()}-{next(self._ids)}-",
+                                         dir=_slot_dir())  # fmt: skip
+        try:
+            os.ftruncate(fd, nbytes)
+            self.mm = mmap.mmap(fd, nbytes)
+        finally:
+            os.close(fd)
+        # The file goes with the slot, even when nobody closes the worker.
+        self._unlink = weakref.finalize(self, _unlink, self.path)
+
+    def read(self) -> np.ndarray:
+        """A copy of the image in the slot."""
+        n = self.shape[0] * self.shape[1]
+        return np.frombuffer(self.mm, np.float32, n).reshape(self.shape).copy()
+
+    def close(self) -> None:
+        self.mm.close()
+        self._unlink()
+
+
+def _unlink(path: str) -> None:
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+
+
 class RenderWorker:
-    """The child process and its pipe.
+    """The child process, its pipe and the frame slots.
 
     Args:
         near_m, far_m, arm_triangles, layers: As for :class:`sim.render.SceneRenderer`.
@@ -81,8 +146,10 @@ class RenderWorker:
             env={**os.environ, SCRATCH_ENV: str(scratch_dir())},
         )  # fmt: skip
         child.close()
-        self._pending: deque[Any] = deque()
+        self._pending: deque[tuple[Any, _Slot]] = deque()
         self._done: dict[Any, np.ndarray] = {}
+        self._slots: list[_Slot] = []
+        self._free: dict[tuple[int, int], list[_Slot]] = {}
         #: Time the child spent on the frames collected so far (render and noise), s.
         self.render_time_s = 0.0
         #: The child's processor time on those frames, s (less than the wall time when
@@ -110,13 +177,22 @@ class RenderWorker:
         With ``noise`` the frame comes back measured (``sim.camera.apply_noise`` with a
         generator seeded by ``seed``), else it is the true depth.
         """
-        self._conn.send(("frame", key, k, np.asarray(T_world_camera), arm_q, ply, noise, seed))
-        self._pending.append(key)
+        shape = (int(k.height), int(k.width))
+        free = self._free.setdefault(shape, [])
+        if free:
+            slot = free.pop()
+        else:
+            slot = _Slot(shape)
+            self._slots.append(slot)
+        self._conn.send(("frame", key, k, np.asarray(T_world_camera), arm_q, ply, noise, seed,
+                         slot.path))  # fmt: skip
+        self._pending.append((key, slot))
 
     def _collect(self) -> Any:
-        key, depth, seconds, cpu_seconds = self._conn.recv()
-        self._pending.popleft()
-        self._done[key] = depth
+        key, seconds, cpu_seconds = self._conn.recv()
+        _, slot = self._pending.popleft()
+        self._done[key] = slot.read()
+        self._free[slot.shape].append(slot)
         self.render_time_s += seconds
         self.render_cpu_s += cpu_seconds
         self.frames += 1
@@ -130,7 +206,7 @@ class RenderWorker:
     def result(self, key: Any) -> np.ndarray:
         """The depth of frame ``key``, waiting for it if needed (kept until discarded)."""
         while key not in self._done:
-            if key not in self._pending:
+            if all(key != k for k, _ in self._pending):
                 raise KeyError(f"frame {key!r} was never requested")
             self._collect()
         return self._done[key].copy()  # a frame may be read more than once
@@ -157,6 +233,10 @@ class RenderWorker:
                 self._proc.kill()
             self._proc.wait()
         self._conn.close()
+        for slot in self._slots:
+            slot.close()
+        self._slots.clear()
+        self._free.clear()
 
 
 class WorkerScene:
@@ -186,6 +266,19 @@ class WorkerScene:
         self.worker.close()
 
 
+def _batch_priority() -> None:
+    """Run as a batch task: same share of the processor, but waking up (a frame request)
+    does not preempt the physics loop that sent it. As a normal task the child took the
+    parent's processor on every request whenever the machine had no idle one, and the
+    parent's send of a few kilobytes then waited the 4 ms a frame renders for.
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    except (AttributeError, OSError):  # not Linux
+        pass
+
+
 if __name__ == "__main__":
+    _batch_priority()
     _serve(Connection(int(sys.argv[1])), float(sys.argv[2]), float(sys.argv[3]),
            ast.literal_eval(sys.argv[4]), ast.literal_eval(sys.argv[5]))  # fmt: skip

@@ -411,3 +411,30 @@ def test_layered_rendering_gives_the_same_picture(k):
     finally:
         for r in renderers:
             r.close()
+
+
+def test_render_worker_frames_travel_through_slots_it_removes():
+    import os
+
+    from sim.camera import Pinhole
+    from sim.render_worker import RenderWorker
+
+    worker = RenderWorker()
+    try:
+        worker.call("add_static_box", "table", np.array([1.0, 1.0, 0.02]), np.eye(4))
+        k = Pinhole(64, 48, 50.0, 50.0, 31.5, 23.5)
+        T = np.eye(4)
+        T[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looking down
+        T[2, 3] = 1.0
+        for i in range(3):
+            worker.request(("c", i), k, T, {}, None)
+        frames = [worker.result(("c", i)) for i in range(3)]
+        paths = [s.path for s in worker._slots]
+        assert all(os.path.exists(p) for p in paths) and len(paths) <= 3
+        for d in frames:
+            assert d.shape == (48, 64) and d.dtype == np.float32
+            np.testing.assert_allclose(d[24, 32], 0.98, atol=1e-3)  # table top 2 cm below z=1
+    finally:
+        worker.close()
+        worker.close()  # idempotent
+    assert not any(os.path.exists(p) for p in paths)
