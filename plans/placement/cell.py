@@ -146,11 +146,12 @@ def infeasible_message(name: str, search: SearchResult, task: Task, limit_s: flo
     counts = Counter(f.constraint for e in search.evaluations for f in e.failures)
     best = search.best
     where = "; ".join(str(f) for f in best.failures[:3]) if best else ""
-    cons = ", ".join(f"{c} x{n}" for c, n in counts.most_common())
+    cons = ", ".join(f"{c} x{n}" for c, n in counts.most_common()) or "none in layer 2"
+    tail = f", failed at {where}" if where else ""
     return (
         f"{name}: no verified placement in {search.samples_tried} samples ({limit_s:g} s); "
         f"failing constraints: {cons}; best sample solved {best.solved}/{task.n_waypoints} "
-        f"waypoints, failed at {where}"
+        f"waypoints{tail}"
     )
 
 
@@ -182,6 +183,22 @@ def unreachable_grasp_message(
         f"locations wherever the robot stands (gripper and wrist within "
         f"{IK_CLEARANCE_M * 1e3:g} mm of the mold at every orientation of the +-{cone:g} deg "
         f"approach cone): " + "; ".join(parts) + more
+    )
+
+
+def arm_rejection_message(
+    name: str, rejected: list[tuple[int, float]], placed, clearance_m: float
+) -> str:
+    """One line for verified samples turned down for coming too close to an arm placed earlier."""
+    stages = Counter(st for st, _ in rejected)
+    st, n = stages.most_common(1)[0]
+    best = max(c for s, c in rejected if s == st)
+    others = ", ".join(p.name for p in placed)
+    return (
+        f"{name}: {len(rejected)} samples solved every waypoint but failed the arm-arm "
+        f"clearance to the {others} arm (needs {clearance_m * 1e3:.0f} mm); first failing "
+        f"stage most often {st} ({n} samples), where the best of them kept "
+        + (f"{best * 1e3:.0f} mm" if best >= 0 else f"no clearance ({-best * 1e3:.0f} mm overlap)")
     )
 
 
@@ -279,6 +296,8 @@ class ArmCollision:
         clear = np.ones(len(ca), dtype=bool)
         worst = math.inf
         ok = True
+        # The first stage that failed and its deciding clearance (m), for reports.
+        self.last_failure = None
         for st in stages:
             used = (sa[:, 0] <= st) & (sa[:, 1] >= st)
             if not used.any():
@@ -289,12 +308,15 @@ class ArmCollision:
             good = c >= self.clearance_m
             clear &= good | ~used
             if exhaustive:
-                worst = min(worst, float(c[used].min()))
-                ok &= bool(good[used].all())
+                decided = float(c[used].min())
+                passed = bool(good[used].all())
             else:
-                best = float(c[used].max())
-                worst = min(worst, best)
-                ok &= bool(good[used].any())
+                decided = float(c[used].max())
+                passed = bool(good[used].any())
+            worst = min(worst, decided)
+            if not passed and self.last_failure is None:
+                self.last_failure = (int(st), decided)
+            ok &= passed
         return ok, clear, worst
 
 
@@ -388,13 +410,19 @@ def place_cell(
         evaluator = ExactEvaluator(task, tool, field, seed=seed + k, cmap=cmap)
 
         exhaustive = grasp_plan is not None
+        rejected: list[tuple[int, float]] = []
 
-        def accept(ev: Evaluation, task=task, tool=tool, exhaustive=exhaustive) -> bool:
+        def accept(
+            ev: Evaluation, task=task, tool=tool, exhaustive=exhaustive, rejected=rejected
+        ) -> bool:
             if not arms:
                 return True
             Q, st = _configs(ev, task)
             c, r = collide.world_spheres(tool, ev.placement.T_world_robot, Q)
-            return collide.usable((c, r, st), arms, exhaustive)[0]
+            ok = collide.usable((c, r, st), arms, exhaustive)[0]
+            if not ok and collide.last_failure is not None:
+                rejected.append(collide.last_failure)
+            return ok
 
         search = anytime_search(
             evaluator,
@@ -405,7 +433,10 @@ def place_cell(
             accept=accept,
         )
         if not search.accepted:
-            raise InfeasibleError(infeasible_message(name, search, task, time_limit_s))
+            msg = infeasible_message(name, search, task, time_limit_s)
+            if rejected:
+                msg = arm_rejection_message(name, rejected, placed, arm_clearance_m) + "; " + msg
+            raise InfeasibleError(msg)
         ev = search.best
         Q, st = _configs(ev, task)
         c, r = collide.world_spheres(tool, ev.placement.T_world_robot, Q)

@@ -133,3 +133,16 @@ def test_grasp_cone_clearance_finds_the_best_tilt_and_what_limits_it(field_d, mo
     assert cc.best_m[1] > 0.05
     assert list(cc.impossible(0.003)) == [0]
     assert cc.tilts >= 50 and 0.0 < cc.slack_m < 0.002
+
+
+def test_arm_rejections_name_the_stage_and_the_clearance():
+    from types import SimpleNamespace
+
+    from plans.placement.cell import arm_rejection_message
+
+    placed = [SimpleNamespace(name="drape")]
+    msg = arm_rejection_message("grasp1", [(3, 0.019), (3, 0.012), (5, -0.08)], placed, 0.02)
+    assert msg.startswith("grasp1: 3 samples solved every waypoint but failed the arm-arm")
+    assert "most often 3 (2 samples)" in msg and "kept 19 mm" in msg and "(needs 20 mm)" in msg
+    msg = arm_rejection_message("grasp2", [(5, -0.08)], placed, 0.02)
+    assert "no clearance (80 mm overlap)" in msg
