@@ -714,30 +714,24 @@ class DrapeSolver:
         used_exact = False  # whether the last step's matrix was the exact Hessian (so PD)
         while True:
             gnorm = float(np.abs(g).max())
-            if gnorm <= gtol:
-                if not used_exact and plan.factor(data) is None:
-                    # Stationary, but the exact Hessian is not positive definite: perhaps a
-                    # saddle (say, a ply stood up on a held edge, which symmetry keeps there).
-                    esc = self._escape(plan, x, e, g, data, max_step)
-                    if esc is not None:
-                        x, e = esc
-                        it += 1
-                        e, g, data, clamp = self._evaluate2(plan, x)
-                        state["exact"] = True
-                        continue
-                converged, message = True, "force tolerance met"
-                break
-            if it >= limit:
+            stationary = gnorm <= gtol
+            if stationary:
+                # Not a minimum unless the exact Hessian is positive definite: a saddle can be
+                # stationary too (a ply stood up on a held edge, which symmetry keeps there).
+                saddle = not used_exact and plan.factor(data) is None
+            elif it >= limit:
                 message = f"not converged after {it} Newton steps (max force {gnorm:.3g} N)"
                 break
-            p, lu = self._newton_direction(plan, data, clamp, g, state)
-            used_exact = state["exact"]
-            step_len = float(np.sqrt((p.reshape(-1, 3) ** 2).sum(axis=1)).max())
-            if not used_exact and step_len < _SADDLE_STEP * self.model.link_m:
-                # The exact Hessian is indefinite and the modified Newton step all but
-                # vanishes: a saddle, which the modified step approaches and only leaves at an
-                # exponentially slow drift (dozens of steps). Leave it along the negative
-                # curvature instead.
+            else:
+                p, lu = self._newton_direction(plan, data, clamp, g, state)
+                used_exact = state["exact"]
+                step_len = float(np.sqrt((p.reshape(-1, 3) ** 2).sum(axis=1)).max())
+                # The exact Hessian is indefinite and the modified step all but vanishes: a
+                # saddle, which the modified step approaches and only leaves at an
+                # exponentially slow drift (dozens of steps).
+                saddle = not used_exact and step_len < _SADDLE_STEP * self.model.link_m
+            if saddle:
+                # Leave it along the negative curvature instead.
                 esc = self._escape(plan, x, e, g, data, max_step)
                 if esc is not None:
                     x, e = esc
@@ -745,6 +739,9 @@ class DrapeSolver:
                     e, g, data, clamp = self._evaluate2(plan, x)
                     state["exact"] = True
                     continue
+            if stationary:
+                converged, message = True, "force tolerance met"
+                break
             if step_len > max_step:
                 p *= max_step / step_len
             slope = float(g @ p)
