@@ -104,6 +104,7 @@ class EmulatedPly:
         gtol_rel: float = 1e-2,
     ) -> None:
         self.draped = np.array(draped_mold, dtype=float)
+        self._draped_flat = self.draped.reshape(-1, 3)
         rows, cols, _ = self.draped.shape
         self.mismatch = mismatch or MaterialMismatch()
         self.material = self.mismatch.apply(material or Material())
@@ -137,8 +138,11 @@ class EmulatedPly:
         """Tack the nodes under a roller pressing hard enough; return how many were added."""
         if roller.normal_force_n < self.tack_force_n:
             return 0
-        T_axle_mold = np.linalg.inv(roller.T_world_axle) @ T_world_mold
-        p = self.draped.reshape(-1, 3) @ T_axle_mold[:3, :3].T + T_axle_mold[:3, 3]
+        # The axle frame's inverse as a rigid transform (R^T, -R^T t): no general inverse.
+        R, t = roller.T_world_axle[:3, :3], roller.T_world_axle[:3, 3]
+        R_axle_mold = R.T @ T_world_mold[:3, :3]
+        t_axle_mold = R.T @ (T_world_mold[:3, 3] - t)
+        p = self._draped_flat @ R_axle_mold.T + t_axle_mold
         radial = np.hypot(p[:, 0], p[:, 2])
         under = (np.abs(p[:, 1]) <= 0.5 * roller.width_m) & (
             radial <= roller.radius_m + self.tack_band_m

@@ -442,27 +442,33 @@ class World:
 
     # -- tools and the ply -----------------------------------------------------------------
 
-    def roller_state(self, arm: Arm) -> RollerState:
-        """The roller's axle pose, size and the normal force the mold exerts on it."""
+    def roller_state(self, arm: Arm, normal_force_n: float | None = None) -> RollerState:
+        """The roller's axle pose, size and the normal force the mold exerts on it.
+
+        ``normal_force_n`` is that force when the caller has just read it.
+        """
         ls = pb.getLinkState(arm.body, arm.link_names[ROLLER_LINK], computeForwardKinematics=True,
                              physicsClientId=self.client)  # fmt: skip
         T = np.eye(4)
         T[:3, :3] = np.array(pb.getMatrixFromQuaternion(ls[5])).reshape(3, 3)
         T[:3, 3] = ls[4]
-        normal = arm.tool_normal_force_n(self.mold_body)
+        if normal_force_n is None:
+            normal_force_n = arm.tool_normal_force_n(self.mold_body)
         r = arm.tool.roller
-        return RollerState(T, r.radius_m, r.width_m, normal)
+        return RollerState(T, r.radius_m, r.width_m, normal_force_n)
 
     def roller_force_n(self, arm_name: str) -> float:
         """Summed normal force between an arm's tool and the mold in the last step, N."""
         with self.lock:
             return self.arms[arm_name].tool_normal_force_n(self.mold_body)
 
-    def _tcp_poses(self) -> dict[str, np.ndarray]:
+    def _tcp_poses(self, names: object) -> dict[str, np.ndarray]:
+        """World TCP poses of the arms carrying the grippers ``names`` (if mounted)."""
         poses = {}
-        for g in self.grippers.values():
-            if g.mounted_on in self.arms:
-                poses[g.name] = self.arms[g.mounted_on].T_world_tcp()
+        for name in names:
+            g = self.grippers.get(name)
+            if g is not None and g.mounted_on in self.arms:
+                poses[name] = self.arms[g.mounted_on].T_world_tcp()
         return poses
 
     def _update_ply(self) -> None:
@@ -470,9 +476,12 @@ class World:
         t0 = time.perf_counter()
         for arm in self.arms.values():
             if arm.tool.kind == "roller":
-                ply.tack_under(self.roller_state(arm), self.T_world_mold)
-        poses = self._tcp_poses()
-        attached = {n: p for n, p in poses.items() if n in ply.holds or n in ply.stuck}
+                # The force first: a roller pressing too lightly tacks nothing, whatever its pose.
+                force = arm.tool_normal_force_n(self.mold_body)
+                if force >= ply.tack_force_n:
+                    ply.tack_under(self.roller_state(arm, force), self.T_world_mold)
+        # Only grippers the ply hangs from bound it (the others' poses cost link-state reads).
+        attached = self._tcp_poses([*ply.holds, *ply.stuck])
         # A quasi-static ply whose boundary conditions did not change is still in equilibrium.
         key = ply.tacked.tobytes() + b"".join(
             np.round(attached[n], 6).tobytes() + n.encode() for n in sorted(attached)
