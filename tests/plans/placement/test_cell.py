@@ -146,3 +146,26 @@ def test_arm_rejections_name_the_stage_and_the_clearance():
     assert "most often 3 (2 samples)" in msg and "kept 19 mm" in msg and "(needs 20 mm)" in msg
     msg = arm_rejection_message("grasp2", [(5, -0.08)], placed, 0.02)
     assert "no clearance (80 mm overlap)" in msg
+
+
+def test_sides_stay_in_front_for_mold_d_and_turn_for_paths_only_reachable_from_behind(
+    small_task, field_d, box_d, cmap
+):
+    import dataclasses
+
+    from plans.placement.cell import SIDES, SIDES_MIRRORED, choose_sides
+
+    assert choose_sides(small_task, cmap, field_d, box_d) is SIDES
+    # The same strokes moved 0.6 m behind the mold: a base in front cannot reach them.
+    far = dataclasses.replace(
+        small_task,
+        T_mold_flange_options=small_task.T_mold_flange_options + _shift(0.6),
+        T_mold_flange_any=small_task.T_mold_flange_any + _shift(0.6),
+    )
+    assert choose_sides(far, cmap, None, box_d) is SIDES_MIRRORED
+
+
+def _shift(dy):
+    T = np.zeros((4, 4))
+    T[1, 3] = dy
+    return T
