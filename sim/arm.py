@@ -354,9 +354,10 @@ class Arm:
         ``T_d`` is in the robot's base frame. The TCP pose and Jacobian, the mass matrix and
         the gravity and Coriolis torques (the simulator's own model,
         :meth:`dynamics_parameters`) and the law are one compiled call
-        (:func:`sim._impedance.control_torques`): as separate calls (the planner's
-        kinematics, pinocchio's mass matrix, PyBullet's inverse dynamics) their Python
-        overhead cost 28 us a step, against 11 us now.
+        (:func:`sim._impedance.control_torques`, about 6 us): as separate calls (the
+        planner's kinematics, pinocchio's mass matrix, PyBullet's inverse dynamics) a step
+        cost about 18 us, now 13 us, of which reading the joint state is 5 us and sending
+        the torques 1.5 us.
         """
         s = pb.getJointStates(self.body, self.joints, physicsClientId=self.client)
         q = np.array([x[0] for x in s])
