@@ -328,6 +328,97 @@ def evaluate(
     return e_spring + c_spring, e_shear + c_shear, e_bend + c_bend, e_grav
 
 
+@njit(cache=True)
+def _rank(nbr, row, count, b):
+    """Position of particle ``b`` among the sorted neighbours ``nbr[row, :count]``."""
+    for k in range(count):
+        if nbr[row, k] == b:
+            return k
+    return -1
+
+
+@njit(cache=True)
+def hessian_pattern(reds, nf):
+    """CSR pattern of the free-free Hessian and each term block entry's slot in its data.
+
+    Args:
+        reds: Per term type (links, hinges, corners), its particles as free indices
+            ``(terms, k)``, -1 for a fixed particle.
+        nf: Number of free particles.
+
+    Returns:
+        ``(indptr, indices, pos, diag_block_pos, pindptr, pindices)``: the CSR arrays over the
+        ``3 nf`` free DOFs (every pair of particles sharing a term is a dense 3x3 block; rows,
+        and columns within a row, ascending), the slot of every entry of every term block (in
+        order of ``reds``, each ``(3 k) x (3 k)`` in particle-major DOF order, row-major;
+        ``nnz`` when it touches a fixed DOF), the slots of each free particle's diagonal 3x3
+        block, and the particle graph's CSR arrays.
+    """
+    cap = 32  # a grid particle shares terms with itself and 12 others
+    nbr = np.full((nf, cap), -1, np.int64)
+    deg = np.zeros(nf, np.int64)
+    for red in reds:
+        for t in range(red.shape[0]):
+            for m in range(red.shape[1]):
+                a = red[t, m]
+                if a < 0:
+                    continue
+                for n in range(red.shape[1]):
+                    b = red[t, n]
+                    if b < 0 or _rank(nbr, a, deg[a], b) >= 0:
+                        continue
+                    if deg[a] == cap:
+                        raise ValueError("a particle shares terms with too many others")
+                    # insert b keeping the row sorted
+                    k = deg[a]
+                    while k > 0 and nbr[a, k - 1] > b:
+                        nbr[a, k] = nbr[a, k - 1]
+                        k -= 1
+                    nbr[a, k] = b
+                    deg[a] += 1
+    pindptr = np.zeros(nf + 1, np.int32)
+    for a in range(nf):
+        pindptr[a + 1] = pindptr[a] + deg[a]
+    pindices = np.empty(pindptr[nf], np.int32)
+    for a in range(nf):
+        for k in range(deg[a]):
+            pindices[pindptr[a] + k] = nbr[a, k]
+    indptr = np.zeros(3 * nf + 1, np.int32)
+    for a in range(nf):
+        for i in range(3):
+            indptr[3 * a + i + 1] = indptr[3 * a + i] + 3 * deg[a]
+    nnz = indptr[3 * nf]
+    indices = np.empty(nnz, np.int32)
+    diag = np.empty(9 * nf, np.int64)
+    for a in range(nf):
+        for k in range(deg[a]):
+            b = nbr[a, k]
+            for i in range(3):
+                for j in range(3):
+                    slot = indptr[3 * a + i] + 3 * k + j
+                    indices[slot] = 3 * b + j
+                    if b == a:
+                        diag[9 * a + 3 * i + j] = slot
+    total = 0
+    for red in reds:
+        total += red.shape[0] * 9 * red.shape[1] * red.shape[1]
+    pos = np.empty(total, np.int32)
+    o = 0
+    for red in reds:
+        kk = red.shape[1]
+        for t in range(red.shape[0]):
+            for m in range(kk):
+                a = red[t, m]
+                for i in range(3):
+                    for n in range(kk):
+                        b = red[t, n]
+                        k = -1 if a < 0 or b < 0 else _rank(nbr, a, deg[a], b)
+                        for j in range(3):
+                            pos[o] = nnz if k < 0 else indptr[3 * a + i] + 3 * k + j
+                            o += 1
+    return indptr, indices, pos, diag, pindptr, pindices
+
+
 def warm_up() -> None:
     """Load (or compile, the first time on a machine) the kernel now, not on the first solve.
 
@@ -336,6 +427,7 @@ def warm_up() -> None:
     """
     x = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
     tri = np.array([[0, 1, 2]])
+    hessian_pattern((np.array([[0, 1]]), tri, np.array([[-1, 1, 2]])), 3)
     pos = np.zeros(36 + 81 + 81, dtype=np.int32)
     out = np.zeros(9)
     evaluate(

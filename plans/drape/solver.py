@@ -205,41 +205,13 @@ class _MaskPlan:
         self.nf = nf
         self.free_dofs = (3 * self.free_idx[:, None] + np.arange(3)).ravel()
         self.terms = _Terms(model, ~fixed)
-        dof_map = np.full(3 * n, -1, dtype=np.int64)
-        dof_map[self.free_dofs] = np.arange(3 * nf)
-        ndof = 3 * nf
-        # CSR pattern of the free-free Hessian and, for every entry of every term block, its
-        # slot in the CSR data (or a dump slot past the end for entries touching fixed DOFs).
-        lins, valid = [], []
-        for dofs in (self.terms.link_dofs, self.terms.hinge_dofs, self.terms.corner_dofs):
-            red = dof_map[dofs]
-            k = red.shape[1]
-            r = np.repeat(red, k, axis=1).ravel()
-            c = np.tile(red, (1, k)).ravel()
-            ok = (r >= 0) & (c >= 0)
-            lins.append(np.where(ok, r * ndof + c, -1))
-            valid.append(ok)
-        lin_all = np.concatenate(lins)
-        ok_all = np.concatenate(valid)
-        uniq, inv = np.unique(lin_all[ok_all], return_inverse=True)
-        self.nnz = uniq.size
-        pos = np.full(lin_all.size, self.nnz, dtype=np.int32)
-        pos[ok_all] = inv
-        self.pos = pos
-        self.indices = (uniq % ndof).astype(np.int32)
-        row_of = uniq // ndof
-        self.indptr = np.searchsorted(row_of, np.arange(ndof + 1)).astype(np.int32)
-        diag_lin = (3 * np.arange(nf)[:, None, None] + np.arange(3)[:, None]) * ndof + (
-            3 * np.arange(nf)[:, None, None] + np.arange(3)[None, :]
-        )
-        self.diag_block_pos = np.searchsorted(uniq, diag_lin.ravel()) if nf else np.zeros(0, int)
-        self.diag_pos = np.searchsorted(uniq, np.arange(ndof) * (ndof + 1))
-        self._band_layout(row_of.astype(np.int64), self.indices.astype(np.int64))
+        self._pattern(n)
+        self._band_layout(self._rows, self.indices)
         # The factorisation reads only the band's upper triangle: the other entries are sent to
         # the dump slot, and the kernel skips them (about 40 % of a Hessian's work).
         in_band = np.zeros(self.nnz + 1, bool)
         in_band[self.band_sel] = True
-        self.pos_upper = np.where(in_band[pos], pos, self.nnz).astype(np.int32)
+        self.pos_upper = np.where(in_band[self.pos], self.pos, self.nnz).astype(np.int32)
         # The grid's graph Laplacian ``lap`` gives the harmonic extension of fixed-node data
         # into the free region (start guesses) and the Poisson "sag" field.
         self.lap_fc = lap[self.free_idx][:, self.fixed_idx]
@@ -251,6 +223,30 @@ class _MaskPlan:
             self.lap_ff = None
             self.sag = np.zeros(nf)
 
+
+    def _pattern(self, n: int) -> None:
+        """CSR pattern of the free-free Hessian, and each term block entry's slot in its data.
+
+        Every pair of particles sharing a term is a dense 3x3 block. For every entry of every
+        term block (links, then hinges, then corners; ``(3 k) x (3 k)`` in particle-major DOF
+        order, row-major) ``pos`` is its slot in the CSR data, or the dump slot ``nnz`` when it
+        touches a fixed DOF. Compiled (:func:`_kernel.hessian_pattern`): as numpy array
+        operations this was two thirds of a mask's set-up, 10 ms for 600 free particles.
+        """
+        nf = self.nf
+        pmap = np.full(n, -1, dtype=np.int64)
+        pmap[self.free_idx] = np.arange(nf)
+        t = self.terms
+        reds = tuple(np.ascontiguousarray(pmap[x]) for x in (t.links, t.hinges, t.corners))
+        indptr, indices, pos, diag, pindptr, pindices = _kernel.hessian_pattern(reds, nf)
+        self.nnz = int(indptr[-1])
+        self.indptr, self.indices, self.pos = indptr, indices, pos
+        self._rows = np.repeat(np.arange(3 * nf), np.diff(indptr))
+        self._graph = sp.csr_matrix(
+            (np.ones(pindices.size, np.int8), pindices, pindptr), shape=(nf, nf)
+        )
+        self.diag_block_pos = diag
+        self.diag_pos = diag.reshape(nf, 3, 3)[:, [0, 1, 2], [0, 1, 2]].reshape(-1)
 
     def _band_layout(self, rows: np.ndarray, cols: np.ndarray) -> None:
         """Order the free DOFs for a banded Cholesky and map the CSR data into the band.
@@ -264,9 +260,7 @@ class _MaskPlan:
             self.perm = np.zeros(0, np.int64)
             self.bw, self.band_sel, self.band_flat = 0, np.zeros(0, np.int64), np.zeros(0, np.int64)
             return
-        prow, pcol = rows // 3, cols // 3
-        graph = sp.csr_matrix((np.ones(prow.size), (prow, pcol)), shape=(self.nf, self.nf))
-        order = reverse_cuthill_mckee(graph, symmetric_mode=True).astype(np.int64)
+        order = reverse_cuthill_mckee(self._graph, symmetric_mode=True).astype(np.int64)
         self.perm = (3 * order[:, None] + np.arange(3)).ravel()  # new DOF -> old DOF
         inv = np.empty(ndof, np.int64)
         inv[self.perm] = np.arange(ndof)
