@@ -58,7 +58,7 @@ def choose_sides(
     best = None
     for sides in (SIDES, SIDES_MIRRORED):
         feasible = FeasibleSet(box, sector=(sides["drape"], SECTOR_HALF_WIDTH))
-        got = layer1.promising(feasible, np.random.default_rng([seed, 7]), n_keep=1)
+        got = layer1.promising(feasible, np.random.default_rng([seed, 7]), n_keep=1, arm=True)
         key = got[0][1].key()[:2] if got else (math.inf, math.inf)
         if best is None or key < best[0]:
             best = (key, sides)

@@ -410,6 +410,7 @@ class Layer1:
         n_keep: int = 4,
         avoid: list[np.ndarray] | None = None,
         timings: dict[str, float] | None = None,
+        arm: bool = False,
     ) -> list[tuple[Placement, Score]]:
         """Draw samples, refine the best by local search, return the best few (best first).
 
@@ -421,6 +422,11 @@ class Layer1:
             avoid: placement vectors already handed out; near duplicates are skipped.
             timings: if given, ``generate_s`` (random samples and their scores) and
                 ``maximise_s`` (local search and final ranking) are added to it (s).
+            arm: rank with the arm screen too (:func:`arm_clear`, needs the field), and
+                refine up to ``3 * n_keep`` more samples while every refined one has
+                waypoints out of reach or blocked. Off in the anytime loop: over the whole
+                ring it never changed a sample there, and on a 1086-waypoint task it costs
+                a tenth of the time to the first placement; the choice of sides uses it.
         """
         t0 = time.perf_counter()
         V = feasible.sample(rng, n_samples)
@@ -443,11 +449,11 @@ class Layer1:
             found.append(v)
         if not found:
             return []
-        fine = self.fine.score_vectors(np.array(found), arm=True)
+        fine = self.fine.score_vectors(np.array(found), arm=arm)
         # Where the arm screen blocks every refined sample (a base beside a tall mold, which
         # the map alone rates highly), a few more of the random samples are refined.
         extra = 0
-        while rest and extra < 3 * n_keep and min(sc.key() for sc in fine)[0] > 0:
+        while arm and rest and extra < 3 * n_keep and min(sc.key() for sc in fine)[0] > 0:
             i = rest.pop(0)
             extra += 1
             v, _ = self.local_search(V[i].copy(), feasible, scores[i])
@@ -455,7 +461,7 @@ class Layer1:
                 continue
             taken.append(v)
             found.append(v)
-            fine.extend(self.fine.score_vectors(v[None], arm=True))
+            fine.extend(self.fine.score_vectors(v[None], arm=arm))
         ranked = sorted(zip(found, fine, strict=True), key=lambda vs: vs[1].key())[:n_keep]
         if timings is not None:
             timings["maximise_s"] = timings.get("maximise_s", 0.0) + time.perf_counter() - t1
