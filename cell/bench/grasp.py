@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
+import time
 
 import numpy as np
 
@@ -48,6 +50,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _cpu_s() -> float:
+    """Processor seconds of this process and its reaped children (the search's workers).
+
+    Unlike the wall time, it does not grow when other work, or another machine on the same
+    host, takes the processors; a search on ``n`` workers takes at least ``cpu / n`` of wall.
+    """
+    ch = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + ch.ru_utime + ch.ru_stime
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the comparison and print it."""
     from plans.drape.result import drape_job
@@ -69,12 +81,16 @@ def run(args: argparse.Namespace) -> int:
             rows.append({"mold": name, "robot": "-", "error": str(exc)})
             continue
         for robot in (0, 1):
+            c0 = _cpu_s()
             with Evaluator(problem, args.workers) as ev:
                 ours = plan_robot(problem, robot, ev, args.time_limit)
+            our_cpu = _cpu_s() - c0
             with Evaluator(problem, args.workers) as ev:
                 rand = random_initial_path(problem, robot, ev, np.random.default_rng(args.seed))
+            c0 = _cpu_s()
             with Evaluator(problem, args.workers) as ev:
                 bf = brute_force(problem, robot, ev)
+            bf_cpu = _cpu_s() - c0
             p2, p3 = PAPER_TABLE2[name][robot], PAPER_TABLE3[name][robot]
             rows.append(
                 {
@@ -82,9 +98,11 @@ def run(args: argparse.Namespace) -> int:
                     "robot": ROBOT_NAMES[robot],
                     "bf_nodes": bf.nodes_evaluated,
                     "bf_time_s": round(bf.time_s, 3),
+                    "bf_cpu_s": round(bf_cpu, 3),
                     "bf_cost": bf.path.cost,
                     "our_nodes": ours.nodes_evaluated,
                     "our_time_s": round(ours.time_s, 3),
+                    "our_cpu_s": round(our_cpu, 3),
                     "our_cost": ours.path.cost,
                     "time_reduction_pct": round(100.0 * (1.0 - ours.time_s / bf.time_s), 2),
                     "cost_gap_pct": round(100.0 * (ours.path.cost / bf.path.cost - 1.0), 3),
@@ -115,6 +133,7 @@ def run(args: argparse.Namespace) -> int:
         "BF time s",
         "our nodes",
         "our time s",
+        "our cpu s",
         "target s",
         "% time cut",
         "BF cost",
@@ -135,6 +154,7 @@ def run(args: argparse.Namespace) -> int:
             f"{r['bf_time_s']:.1f} [{r['paper_bf_time_s']:.0f}]",
             f"{r['our_nodes']} [{r['paper_our_nodes']}]",
             f"{r['our_time_s']:.1f} [{r['paper_our_time_s']:.1f}]",
+            f"{r['our_cpu_s']:.1f}",
             f"{r['target_time_s']:.2f}",
             f"{r['time_reduction_pct']:.1f}",
             f"{r['bf_cost']:.3f} [{r['paper_optimal']:.2f}]",
