@@ -57,7 +57,8 @@ class TestPyBulletHeater(HeaterContract):
     settle_time_s = 2.0
 
     @pytest.fixture(scope="class")
-    def heater_world(self):
+    @classmethod
+    def heater_world(cls):
         w = World(WorldOptions(ply=False))
         w.start_clock(realtime_factor=20.0)
         yield w
