@@ -111,7 +111,8 @@ class _Worker:
 
         Chaining from the very last solution (not from, say, the centre of the search) lets
         the solver predict the new state from that solution's factorised Hessian, which takes
-        a handful of Newton steps instead of a dozen or more.
+        a handful of Newton steps instead of a dozen or more. ``warm`` overrides that start
+        (the probes' same height one stage before); a memoised location is never re-solved.
         """
         key = (robot, stage, tuple(holds))
         hit = self.memo.get(key)
