@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from plans.drape.particles import PlyModel
-from plans.drape.solver import ContactPenalty, DrapeSolver, SolveOptions
+from plans.drape.solver import ContactPenalty, DrapeSolver, SolveOptions, SolveResult
 from plans.material import Material
 
 
@@ -61,6 +61,83 @@ class _Hold:
     offsets_tcp: np.ndarray  # (k, 3) positions in the TCP frame at the grasp
 
 
+class PlySettler:
+    """The ply's solver and its warm start: settles the free nodes for given fixed ones.
+
+    Runs in the world's process or in the ply worker (``sim.ply_worker``); the same
+    sequence of calls gives the same positions in either.
+
+    Args:
+        rows, cols, link_m: The particle grid.
+        material: The emulated material.
+        distance: The mold's distance field (mold frame) to keep free nodes off it, or None.
+        max_iter, accept_force_n, gtol_rel: As for :class:`EmulatedPly`.
+    """
+
+    def __init__(
+        self,
+        rows: int,
+        cols: int,
+        link_m: float,
+        material: Material,
+        distance: object | None,
+        max_iter: int,
+        accept_force_n: float,
+        gtol_rel: float,
+    ) -> None:
+        self.model = PlyModel(rows, cols, link_m, material)
+        contact = ContactPenalty(distance) if distance is not None else None
+        self.solver = DrapeSolver(
+            self.model, SolveOptions(max_iter=max_iter, gtol_rel=gtol_rel, contact=contact)
+        )
+        self.accept_force_n = float(accept_force_n)
+        self.last_result = None
+
+    def settle(self, fixed: np.ndarray, targets: np.ndarray) -> np.ndarray:
+        """Positions (rows, cols, 3) in equilibrium with ``fixed`` nodes at ``targets``."""
+        warm = None
+        if self.last_result is not None:
+            # Start from the last state with the fixed nodes already at their new places: the
+            # solver's first-order predictor (used when handed its own last result) was seen to
+            # start a held-corner lift ~4 kN out of balance, which 8 steps do not recover.
+            warm = np.array(self.last_result.positions)
+            warm[fixed] = targets[fixed]
+        # The first solve starts cold and needs the full Newton budget.
+        budget = None if warm is not None else 60
+        res = self.solver.solve(fixed, targets, warm=warm, max_iter=budget)
+        if not res.converged and res.grad_norm_n > self.accept_force_n:
+            # A large move of the held nodes can leave the few warm Newton steps far from
+            # equilibrium; finish the solve now rather than show a stretched ply for updates.
+            res = self.solver.solve(fixed, targets, warm=res, max_iter=60)
+        self.last_result = res
+        return np.array(res.positions)
+
+
+class _InProcess:
+    """Settles in the calling process: a solve is done when submitted."""
+
+    def __init__(self, settler: PlySettler) -> None:
+        self.settler = settler
+        self._out: np.ndarray | None = None
+
+    @property
+    def pending(self) -> bool:
+        return self._out is not None
+
+    def submit(self, fixed: np.ndarray, targets: np.ndarray) -> None:
+        self._out = self.settler.settle(fixed, targets)
+
+    def poll(self) -> None:
+        pass
+
+    def result(self) -> np.ndarray:
+        out, self._out = self._out, None
+        return out
+
+    def close(self) -> None:
+        pass
+
+
 class EmulatedPly:
     """The ply's particles in the mold frame, updated at the world's ply rate.
 
@@ -85,6 +162,9 @@ class EmulatedPly:
             updates of `layup bench sim` on mold D), and an update needs 2-3 Newton steps
             where the planner's tolerance spent the whole warm budget of 8 (about 10 ms less
             per update).
+        worker: Settle in a child process (``sim.ply_worker.PlyWorker``): an update hands
+            the new boundary conditions to it and returns, and the positions are collected
+            when they are next read. Reads see what they would see settled in process.
     """
 
     def __init__(
@@ -102,6 +182,7 @@ class EmulatedPly:
         max_iter: int = 8,
         accept_force_n: float = 0.05,
         gtol_rel: float = 1e-2,
+        worker: bool = False,
     ) -> None:
         self.draped = np.array(draped_mold, dtype=float)
         self._draped_flat = self.draped.reshape(-1, 3)
@@ -109,23 +190,57 @@ class EmulatedPly:
         self.mismatch = mismatch or MaterialMismatch()
         self.material = self.mismatch.apply(material or Material())
         self.model = PlyModel(rows, cols, link_m, self.material)
-        contact = ContactPenalty(distance) if distance is not None else None
-        self.solver = DrapeSolver(
-            self.model, SolveOptions(max_iter=max_iter, gtol_rel=gtol_rel, contact=contact)
-        )
+        args = (rows, cols, link_m, self.material, distance, max_iter, accept_force_n, gtol_rel)
+        if worker:
+            from sim.ply_worker import PlyWorker
+
+            self._settle: _InProcess | PlyWorker = PlyWorker(args)
+        else:
+            self._settle = _InProcess(PlySettler(*args))
         self.tack_force_n = float(tack_force_n) / self.mismatch.tack_scale
         self.tack_band_m, self.reach_m = float(tack_band_m), float(reach_m)
-        self.accept_force_n = float(accept_force_n)
         self.grasp_pairs = None if grasp_pairs is None else np.asarray(grasp_pairs, dtype=int)
         self.tacked = np.zeros((rows, cols), bool)
         if initially_tacked is not None:
             self.tacked |= np.asarray(initially_tacked, bool)
         self.holds: dict[str, _Hold] = {}
         self.stuck: dict[str, _Hold] = {}
-        self.last_result = None
-        self.positions = self.draped.copy()
+        self._positions = self.draped.copy()
         self.updates = 0
-        self.positions = self._solve(None, {})
+        self._solve(None, {})
+
+    @property
+    def positions(self) -> np.ndarray:
+        """Node positions in the mold frame, (rows, cols, 3), m (the latest update's)."""
+        if self._settle.pending:
+            self._positions = self._settle.result()
+        return self._positions
+
+    @positions.setter
+    def positions(self, value: np.ndarray) -> None:
+        if self._settle.pending:
+            self._settle.result()
+        self._positions = np.asarray(value, dtype=float)
+
+    @property
+    def last_result(self) -> SolveResult | None:
+        """The last solve's result when settling in process (None in the worker's case)."""
+        settler = getattr(self._settle, "settler", None)
+        return None if settler is None else settler.last_result
+
+    def worker_time(self) -> tuple[float, int, float] | None:
+        """``(wall_s, solves, cpu_s)`` of the ply worker's solves collected so far.
+
+        None when settling in process.
+        """
+        s = self._settle
+        if isinstance(s, _InProcess):
+            return None
+        return s.solve_time_s, s.solves, s.solve_cpu_s
+
+    def close(self) -> None:
+        """Stop the ply worker, if any (idempotent)."""
+        self._settle.close()
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -211,13 +326,13 @@ class EmulatedPly:
 
     def update(self, T_world_mold: np.ndarray, tcp_poses: dict[str, np.ndarray]) -> None:
         """Settle the free nodes for the present tacks and finger poses (world frame)."""
-        self.positions = self._solve(T_world_mold, tcp_poses)
+        self._solve(T_world_mold, tcp_poses)
         self.updates += 1
 
-    def _solve(self, T_world_mold: np.ndarray | None, tcp_poses: dict[str, np.ndarray]):
+    def _solve(self, T_world_mold: np.ndarray | None, tcp_poses: dict[str, np.ndarray]) -> None:
         fixed = self.tacked.copy()
-        targets = self.positions.copy()
-        targets[self.tacked] = self.draped[self.tacked]
+        # Only the fixed entries count; the free ones are the solver's to find.
+        targets = self.draped.copy()
         if T_world_mold is not None:
             T_mold_world = np.linalg.inv(T_world_mold)
             for name, hold in list(self.holds.items()) + list(self.stuck.items()):
@@ -230,23 +345,8 @@ class EmulatedPly:
                 targets[hold.nodes[:, 0], hold.nodes[:, 1]] = p
         if not fixed.any():
             # Nothing holds the ply: it has no equilibrium; leave it where it is.
-            return self.positions
-        warm = None
-        if self.last_result is not None:
-            # Start from the last state with the fixed nodes already at their new places: the
-            # solver's first-order predictor (used when handed its own last result) was seen to
-            # start a held-corner lift ~4 kN out of balance, which 8 steps do not recover.
-            warm = np.array(self.last_result.positions)
-            warm[fixed] = targets[fixed]
-        # The first solve starts cold and needs the full Newton budget.
-        budget = None if warm is not None else 60
-        res = self.solver.solve(fixed, targets, warm=warm, max_iter=budget)
-        if not res.converged and res.grad_norm_n > self.accept_force_n:
-            # A large move of the held nodes can leave the few warm Newton steps far from
-            # equilibrium; finish the solve now rather than show a stretched ply for updates.
-            res = self.solver.solve(fixed, targets, warm=res, max_iter=60)
-        self.last_result = res
-        return np.array(res.positions)
+            return
+        self._settle.submit(fixed, targets)
 
     # -- rendering ----------------------------------------------------------------------------
 

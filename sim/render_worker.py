@@ -15,17 +15,16 @@ import ast
 import itertools
 import mmap
 import os
-import subprocess
 import sys
 import tempfile
 import time
 import weakref
 from collections import deque
-from multiprocessing.connection import Connection, Pipe
 from typing import Any
 
 import numpy as np
 
+from sim._child import batch_priority, connection, spawn, stop
 from sim.camera import DepthNoise, Pinhole, apply_noise
 from sim.urdf import SCRATCH_ENV, scratch_dir
 
@@ -136,16 +135,10 @@ class RenderWorker:
         arm_triangles: int | None = 600,
         layers: bool = True,
     ) -> None:
-        # A fresh interpreter on an inherited pipe: unlike multiprocessing's spawn it does not
-        # re-run the parent's main script, and unlike fork it shares no PyBullet state.
-        self._conn, child = Pipe()
-        self._proc = subprocess.Popen(
-            [sys.executable, "-m", "sim.render_worker", str(child.fileno()), repr(near_m),
-             repr(far_m), repr(arm_triangles), repr(bool(layers))],
-            pass_fds=[child.fileno()],
-            env={**os.environ, SCRATCH_ENV: str(scratch_dir())},
+        self._conn, self._proc = spawn(
+            "sim.render_worker", repr(near_m), repr(far_m), repr(arm_triangles),
+            repr(bool(layers)), env={SCRATCH_ENV: str(scratch_dir())},
         )  # fmt: skip
-        child.close()
         self._pending: deque[tuple[Any, _Slot]] = deque()
         self._done: dict[Any, np.ndarray] = {}
         self._slots: list[_Slot] = []
@@ -218,21 +211,7 @@ class RenderWorker:
 
     def close(self) -> None:
         """Stop the child (idempotent)."""
-        if self._proc.poll() is None:
-            try:
-                self._conn.send(("stop",))
-                # Frames nobody collected may fill the pipe and block the child in send():
-                # read them off until it has gone.
-                deadline = time.monotonic() + 5.0
-                while self._proc.poll() is None and time.monotonic() < deadline:
-                    if self._conn.poll(0.01):
-                        self._conn.recv()
-            except (BrokenPipeError, EOFError, OSError):
-                pass
-            if self._proc.poll() is None:
-                self._proc.kill()
-            self._proc.wait()
-        self._conn.close()
+        stop(self._conn, self._proc)
         for slot in self._slots:
             slot.close()
         self._slots.clear()
@@ -266,19 +245,7 @@ class WorkerScene:
         self.worker.close()
 
 
-def _batch_priority() -> None:
-    """Run as a batch task: same share of the processor, but waking up (a frame request)
-    does not preempt the physics loop that sent it. As a normal task the child took the
-    parent's processor on every request whenever the machine had no idle one, and the
-    parent's send of a few kilobytes then waited the 4 ms a frame renders for.
-    """
-    try:
-        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
-    except (AttributeError, OSError):  # not Linux
-        pass
-
-
 if __name__ == "__main__":
-    _batch_priority()
-    _serve(Connection(int(sys.argv[1])), float(sys.argv[2]), float(sys.argv[3]),
+    batch_priority()
+    _serve(connection(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3]),
            ast.literal_eval(sys.argv[4]), ast.literal_eval(sys.argv[5]))  # fmt: skip

@@ -75,6 +75,9 @@ class WorldOptions:
             contact with an awake body wakes it). A resting arm's state is then exactly what
             it would be awake, at a fraction of the cost; arms that move or press under
             impedance never sleep. False simulates every arm every step.
+        ply_worker: Settle the ply in a child process (``sim.ply_worker``) while the physics
+            steps on; its positions are collected when read. The ply is the same as settled
+            in the loop, update for update.
     """
 
     mold: str = "D"
@@ -92,6 +95,7 @@ class WorldOptions:
     render_layers: bool = True
     seed: int = 0
     sleep_at_rest: bool = True
+    ply_worker: bool = False
 
 
 @dataclass
@@ -233,6 +237,7 @@ class World:
             initially_tacked=first,
             grasp_pairs=pairs if len(pairs) else None,
             distance=dist,
+            worker=self.options.ply_worker,
         )
 
     # -- building ------------------------------------------------------------------------
@@ -301,6 +306,8 @@ class World:
                     pass
                 self.client = -1
             self.renderer.close()
+            if self.ply is not None:
+                self.ply.close()
 
     def __enter__(self) -> World:
         return self
@@ -563,6 +570,13 @@ class World:
             return None
         w = self._worker
         return w.render_time_s, w.frames, w.render_cpu_s
+
+    def ply_worker_time(self) -> tuple[float, int, float] | None:
+        """``(wall_s, solves, cpu_s)`` of the ply worker's solves collected so far.
+
+        None without a ply worker.
+        """
+        return None if self.ply is None else self.ply.worker_time()
 
     def _frame_rng(self, cam: CameraModel, index: int) -> np.random.Generator:
         return np.random.default_rng([self.options.seed, cam.index, index])

@@ -47,6 +47,7 @@ class Setting:
             (``sim.world.WorldOptions.render_layers``).
         sleep_at_rest: Let resting arms sleep (``sim.world.WorldOptions.sleep_at_rest``).
         camera: Depth resolution ``(width, height)``, or None for the configured one.
+        ply_worker: Settle the ply in a child process (``sim.world.WorldOptions.ply_worker``).
     """
 
     name: str
@@ -54,6 +55,7 @@ class Setting:
     render_layers: bool
     sleep_at_rest: bool
     camera: tuple[int, int] | None
+    ply_worker: bool = False
 
 
 def with_camera_mode(config: CellConfig, mode: tuple[int, int] | None) -> CellConfig:
@@ -82,6 +84,7 @@ def bench(
     sleep_at_rest: bool = True,
     camera: tuple[int, int] | None = None,
     render_layers: bool = True,
+    ply_worker: bool = False,
 ) -> dict:
     """Run the benchmark once; return its figures.
 
@@ -93,6 +96,7 @@ def bench(
         sleep_at_rest: Let resting arms sleep.
         camera: Depth resolution (width, height), or None for the configured one.
         render_layers: Per-body render layers, cached and cropped.
+        ply_worker: Settle the ply in a child process.
     """
     from drivers.pybullet.worlds import world_for_config
     from sim.trajectory import sample_hermite
@@ -100,7 +104,8 @@ def bench(
 
     config = with_camera_mode(load_config(DEFAULT_CONFIG), camera)
     options = WorldOptions(seed=seed, render_worker=worker, camera_hz=camera_hz,
-                           sleep_at_rest=sleep_at_rest, render_layers=render_layers)  # fmt: skip
+                           sleep_at_rest=sleep_at_rest, render_layers=render_layers,
+                           ply_worker=ply_worker)  # fmt: skip
     world = world_for_config(config, options)
     devices = build_cell(config, world=world)
     try:
@@ -122,6 +127,7 @@ def bench(
         before = {k: getattr(world, k) for k in
                   ("render_time_s", "ply_time_s", "control_time_s", "physics_time_s")}  # fmt: skip
         worker0 = world.worker_render_time()
+        ply0 = world.ply_worker_time()
         wall0, sim0, steps0 = time.perf_counter(), world.time_s, world.steps
         cpu0 = time.process_time()
         arm = world.arms[drape.name]
@@ -154,6 +160,10 @@ def bench(
             worker_cpu = w_cpu - worker0[2]
         else:
             render_ms = 1e3 * spent["render_time_s"] / max(frames, 1)
+        ply_cpu = 0.0
+        ply1 = world.ply_worker_time()
+        if ply0 is not None:
+            ply_cpu = ply1[2] - ply0[2]
         camera_s = spent["render_time_s"] + hal_s
         k = world.cameras[camera_dev.name].intrinsics
         shares = {
@@ -167,11 +177,13 @@ def bench(
         return {
             "realtime_factor": sim_t / wall,
             # Processor time rather than wall time: what the run would take if its processes
-            # had their cores to themselves (the worker renders in parallel with the physics,
-            # so the slower of the two sets the pace). Robust to other load on the machine.
-            "realtime_factor_cpu": sim_t / max(cpu, worker_cpu, 1e-9),
+            # had their cores to themselves (the workers render and settle the ply in parallel
+            # with the physics, so the slower side sets the pace; on two cores the workers
+            # share one). Robust to other load on the machine.
+            "realtime_factor_cpu": sim_t / max(cpu, worker_cpu + ply_cpu, 1e-9),
             "main_cpu_s": cpu,
             "worker_cpu_s": worker_cpu,
+            "ply_worker_cpu_s": ply_cpu,
             "sim_time_s": sim_t,
             "wall_time_s": wall,
             "arms": len(world.arms),
@@ -182,6 +194,7 @@ def bench(
             "render_worker": worker,
             "render_layers": render_layers,
             "sleep_at_rest": sleep_at_rest,
+            "ply_worker": ply_worker,
             "physics_us_per_step": 1e6 * spent["physics_time_s"] / steps,
             "control_us_per_step": 1e6 * spent["control_time_s"] / steps,
             "render_ms_per_frame": render_ms,
@@ -228,7 +241,10 @@ def run(args: argparse.Namespace) -> int:
                 camera=None),
         Setting("all_awake", render_worker=True, render_layers=True, sleep_at_rest=False,
                 camera=mode),
-        Setting("now", render_worker=True, render_layers=True, sleep_at_rest=True, camera=mode),
+        Setting("ply_in_loop", render_worker=True, render_layers=True, sleep_at_rest=True,
+                camera=mode),
+        Setting("now", render_worker=True, render_layers=True, sleep_at_rest=True, camera=mode,
+                ply_worker=True),
     ]
     if not (1 <= args.repeat <= 20):
         raise LayupError(f"--repeat must be in [1, 20], got {args.repeat}")
@@ -240,16 +256,17 @@ def run(args: argparse.Namespace) -> int:
         for s in settings:
             r = bench(args.seconds, seed=args.seed, worker=s.render_worker,
                       sleep_at_rest=s.sleep_at_rest, camera=s.camera,
-                      render_layers=s.render_layers)  # fmt: skip
+                      render_layers=s.render_layers, ply_worker=s.ply_worker)  # fmt: skip
             best = results.get(s.name)
             if best is None or r["realtime_factor"] > best["realtime_factor"]:
                 results[s.name] = r
     now, base = results["now"], results["baseline"]
     out: dict = {k: _round(v) for k, v in now.items()}
     out["speedup_vs_baseline"] = round(now["realtime_factor"] / base["realtime_factor"], 3)
-    out["speedup_all_awake_vs_baseline"] = round(
-        results["all_awake"]["realtime_factor"] / base["realtime_factor"], 3
-    )
+    for name in ("all_awake", "ply_in_loop"):
+        out[f"speedup_{name}_vs_baseline"] = round(
+            results[name]["realtime_factor"] / base["realtime_factor"], 3
+        )
     # Kept for earlier readers of this JSON: the worker's factor and the baseline's.
     out["realtime_factor_render_worker"] = out["realtime_factor"]
     out["realtime_factor_baseline"] = _round(base["realtime_factor"])
@@ -301,8 +318,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "at 5 Hz) with the earlier settings (baseline: rendering in the physics loop at the "
         "configured resolution over the whole image, every arm stepped every step), with "
         "rendering in a worker process at a D415 depth mode in cached, cropped layers "
-        "(all_awake), and with resting arms asleep as well (now); report how much faster than "
-        "real time each runs and where the time goes.",
+        "(all_awake), with resting arms asleep as well (ply_in_loop), and with the ply settled "
+        "in a child process as well (now); report how much faster than real time each runs "
+        "and where the time goes.",
     )
     p.add_argument("--seconds", type=float, default=4.0, help="emulated seconds (default 4)")
     p.add_argument("--camera", default="424x240", metavar="WxH",

@@ -122,7 +122,8 @@ def run_smoke(config: CellConfig, mold: str = "D", seconds: float = 3.0, seed: i
     from drivers.pybullet.worlds import world_for_config
     from sim.world import WorldOptions
 
-    world = world_for_config(config, WorldOptions(mold=mold, seed=seed))
+    # The ply settles in a child process while the physics steps on (same ply, faster loop).
+    world = world_for_config(config, WorldOptions(mold=mold, seed=seed, ply_worker=True))
     devices = build_cell(config, world=world)
     roles = {s.name: s.role for s in config.of_kind("robot")}
     drape_name = next(n for n, r in roles.items() if r == "draping")

@@ -66,3 +66,56 @@ def test_fingers_take_nearest_nodes_without_a_grasp_point(drape):
     assert (16, 16) in held
     T[:3, 3] = [1.0, 1.0, 1.0]
     assert ply.grasp("h", T, np.eye(4)) == 0
+
+
+def _script(ply):
+    """Tack under a roller, take a corner, lift it in steps, let go: the positions each time."""
+    out = []
+    ply.tack_under(roller_over(ply, (2, 8), 20.0), np.eye(4))
+    ply.update(np.eye(4), {})
+    out.append(ply.positions.copy())
+    T = np.eye(4)
+    T[:3, 3] = ply.positions[16, 16] + [0.0, 0.0, 0.01]
+    assert ply.grasp("g", T, np.eye(4)) == 2
+    for dz in (0.01, 0.02, 0.03):
+        lifted = T.copy()
+        lifted[2, 3] += dz
+        ply.update(np.eye(4), {"g": lifted})
+    out.append(ply.positions.copy())
+    ply.open_fingers("g")
+    ply.air_jet("g")
+    ply.update(np.eye(4), {})
+    out.append(ply.positions.copy())
+    return out
+
+
+def test_ply_worker_settles_exactly_as_in_process(drape):
+    local = make_ply(drape)
+    worker = make_ply(drape, worker=True)
+    try:
+        for a, b in zip(_script(local), _script(worker), strict=True):
+            np.testing.assert_array_equal(a, b)
+        # The lift moved the held corner: the comparison is not between two unmoved plies.
+        first, lifted, _ = _script(make_ply(drape))
+        assert np.abs(lifted - first).max() > 0.01
+        wall_s, solves, cpu_s = worker.worker_time()
+        assert solves == 6 and wall_s > 0 and cpu_s > 0
+        assert local.worker_time() is None
+    finally:
+        worker.close()
+        worker.close()  # idempotent
+
+
+def test_a_lost_ply_worker_is_reported_not_waited_for(drape):
+    from sim.ply_worker import PlyWorkerError
+
+    ply = make_ply(drape, worker=True)
+    try:
+        assert ply.positions.shape == ply.draped.shape  # the first solve is in
+        ply._settle._proc.kill()
+        ply._settle._proc.wait()
+        with pytest.raises(PlyWorkerError, match="ply worker exited"):
+            ply.update(np.eye(4), {})
+            _ = ply.positions
+    finally:
+        ply.close()

@@ -193,13 +193,15 @@ def test_resting_arms_may_sleep_and_sleeping_changes_nothing():
     assert t_asleep[1] < 0.5 * t_awake[1]
 
 
-@pytest.fixture
-def ply_world():
-    w = World(WorldOptions(ply_contact=False))
+@pytest.fixture(params=[False, True], ids=["ply_in_process", "ply_worker"])
+def ply_world(request):
+    w = World(WorldOptions(ply_contact=False, ply_worker=request.param))
     w.add_arm("grasp", yaw_pose(-0.7, 0.55, -40), "gripper")
     w.add_gripper("g", "grasp")
     yield w
     w.close()
+    if request.param:
+        assert w.ply._settle._proc.poll() is not None  # the world took its worker down
 
 
 def _put_grasp_point_at_fingers(w):
