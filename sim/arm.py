@@ -14,6 +14,7 @@ import pybullet as pb
 
 from plans.robot.model import Iiwa14
 from sim._impedance import control_torques as _compiled_control
+from sim._impedance import control_work_size, pack_params
 from sim.urdf import FINGER_LINKS, FLANGE_LINK, ROLLER_LINK, TCP_LINK, ToolSpec, arm_urdf
 
 N_JOINTS = 7
@@ -243,8 +244,16 @@ class Arm:
         )
         self._force_ff_n = np.array([0.0, 0.0, float(imp.contact_force_n)])
         self._damping6 = np.concatenate([self._damping_n_s_m, [ROT_DAMPING_NMS_RAD] * 3])
-        self._gains = np.array([self.dt_s, ROT_STIFFNESS_NM_RAD, NULL_STIFFNESS_NM_RAD,
-                                NULL_DAMPING_NMS_RAD, _JJT_REG_VALUE])  # fmt: skip
+        gains = np.array([self.dt_s, ROT_STIFFNESS_NM_RAD, NULL_STIFFNESS_NM_RAD,
+                          NULL_DAMPING_NMS_RAD, _JJT_REG_VALUE])  # fmt: skip
+        # The compiled step's constants in one vector, and its scratch: a compiled call's
+        # dispatch costs about 0.15 us per array argument.
+        self._control_params = pack_params(
+            *self.dynamics_parameters(), self._stiffness_n_m, self._damping6, self._force_ff_n,
+            self.max_torque_nm, gains,
+        )  # fmt: skip
+        self._control_work = np.empty(control_work_size(N_JOINTS))
+        self._control_state = np.empty((2, N_JOINTS))
         self._hold_T = self.model.kinematics(q, self.T_flange_tcp)[0]
         self._hold_q = q
 
@@ -354,19 +363,18 @@ class Arm:
         ``T_d`` is in the robot's base frame. The TCP pose and Jacobian, the mass matrix and
         the gravity and Coriolis torques (the simulator's own model,
         :meth:`dynamics_parameters`) and the law are one compiled call
-        (:func:`sim._impedance.control_torques`, about 6 us): as separate calls (the
-        planner's kinematics, pinocchio's mass matrix, PyBullet's inverse dynamics) a step
-        cost about 18 us, now 13 us, of which reading the joint state is 5 us and sending
-        the torques 1.5 us.
+        (:func:`sim._impedance.control_torques`) on the joint state, the desired pose and
+        posture, and the constants packed once in :meth:`set_impedance`; it writes the torques
+        into ``_torque_cmd`` and allocates nothing. The joint state goes in as one (2, 7)
+        array, filled from the transposed rows PyBullet returns.
         """
         s = pb.getJointStates(self.body, self.joints, physicsClientId=self.client)
-        q = np.array([x[0] for x in s])
-        qd = np.array([x[1] for x in s])
-        tau = _compiled_control(
-            q, qd, *self.dynamics_parameters(), T_d, q_null, self._stiffness_n_m,
-            self._damping6, self._force_ff_n, self.max_torque_nm, self._gains,
-        )  # fmt: skip
-        self._torque_cmd = tau
+        rows = zip(*s, strict=True)
+        state = self._control_state
+        state[0] = next(rows)
+        state[1] = next(rows)
+        tau = self._torque_cmd
+        _compiled_control(state, T_d, q_null, self._control_params, self._control_work, tau)
         pb.setJointMotorControlArray(
             self.body, self.joints, pb.TORQUE_CONTROL, forces=tau.tolist(),
             physicsClientId=self.client,

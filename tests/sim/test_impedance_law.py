@@ -9,6 +9,7 @@ from plans.robot.model import Iiwa14
 from plans.robot.tools import Roller
 from sim import arm as sa
 from sim._impedance import impedance_torques
+from sim.urdf import ToolSpec
 
 
 def _state(rng: np.random.Generator, model: Iiwa14, T_flange_tcp: np.ndarray):
@@ -96,5 +97,48 @@ def test_arm_terms_are_the_simulators_own_model():
                                                    [0.0] * 7, physicsClientId=client)  # fmt: skip
             np.testing.assert_allclose(bias, sim_bias, atol=1e-10)
         assert m.frames[m.getFrameId(FLANGE_LINK)].parentJoint == 7
+    finally:
+        pb.disconnect(physicsClientId=client)
+
+
+def test_arm_step_is_the_law_on_the_arms_own_terms():
+    # The per-step call (packed constants, scratch, state read from the simulator) against the
+    # numpy law on the allocating arm_terms; and a scratch left dirty by one step changes
+    # nothing in the next.
+    import pybullet as pb
+
+    from sim._impedance import arm_terms, control_torques, control_work_size
+
+    client = pb.connect(pb.DIRECT)
+    try:
+        pb.setGravity(0, 0, -9.81, physicsClientId=client)
+        q0 = np.array([0.0, 0.5, 0.0, -1.2, 0.0, 1.0, 0.0])
+        arm = sa.Arm(client, "a", np.eye(4), ToolSpec("roller"), sa.IIWA14_MAX_TORQUE_NM, q0)
+        arm.set_impedance(sa.Impedance(np.array([3000.0, 3000.0, 2000.0]), 20.0))
+        params = arm.dynamics_parameters()
+        rng = np.random.default_rng(7)
+
+        def reference(q, qd, T_d, q_null):
+            T, J, M, bias = arm_terms(q, qd, *params)
+            return sa.impedance_law(q, qd, T, J, M, T_d, q_null, arm._stiffness_n_m,
+                                    arm._damping6, arm._force_ff_n, bias, arm.max_torque_nm,
+                                    arm.dt_s)  # fmt: skip
+
+        work = np.full(control_work_size(7), np.nan)
+        tau = np.empty(7)
+        for _ in range(10):
+            q, qd = rng.uniform(-2.0, 2.0, 7), rng.normal(0.0, 0.5, 7)
+            T_d = arm_terms(q + rng.normal(0.0, 0.02, 7), qd, *params)[0]
+            q_null = q + rng.normal(0.0, 0.1, 7)
+            control_torques(np.array([q, qd]), T_d, q_null, arm._control_params, work, tau)
+            np.testing.assert_allclose(tau, reference(q, qd, T_d, q_null), rtol=1e-9, atol=1e-9)
+        for _ in range(20):
+            arm.control()
+            pb.stepSimulation(physicsClientId=client)
+        q, qd = arm.joint_state()
+        arm._impedance_torques(arm._hold_T, arm._hold_q)
+        np.testing.assert_allclose(arm.applied_torques(),
+                                   reference(q, qd, arm._hold_T, arm._hold_q),
+                                   rtol=1e-9, atol=1e-9)  # fmt: skip
     finally:
         pb.disconnect(physicsClientId=client)
