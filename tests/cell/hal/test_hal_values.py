@@ -114,3 +114,37 @@ def test_depth_frame_validates():
     bad_pose = dict(ok, T_world_camera=np.diag([1.0, 1.0, -1.0, 1.0]))  # a reflection
     with pytest.raises(ValueError, match="rotation"):
         DepthFrame(depth_m=np.zeros((3, 4), np.float32), **bad_pose)
+
+
+@pytest.mark.parametrize("size", [(424, 240), (5, 3)])
+def test_backprojection_is_the_plain_masked_products(size):
+    # The gathered 24-byte items against the obvious per-column version: same points, same
+    # (row-major) order, bit for bit; invalid pixels (0, +-inf, NaN, negative) dropped. An odd
+    # width puts a ray with x = 0 on the centre column, where 0 * inf must not warn.
+    import warnings
+
+    from cell.hal.camera import backproject
+
+    w, h = size
+    k = CameraIntrinsics.from_fov(w, h, 65.0)
+    rng = np.random.default_rng(11)
+    depth = rng.uniform(0.2, 3.0, (h, w)).astype(np.float32)
+    pick = rng.random((h, w))
+    depth[pick < 0.05] = 0.0
+    depth[(pick >= 0.05) & (pick < 0.08)] = np.inf
+    depth[(pick >= 0.08) & (pick < 0.11)] = np.nan
+    depth[(pick >= 0.11) & (pick < 0.12)] = -np.inf
+    depth[(pick >= 0.12) & (pick < 0.13)] = -0.5
+    depth[h // 2, (w - 1) // 2] = np.inf
+    depth[0, 0] = np.finfo(np.float32).smallest_subnormal  # > 0: a valid point
+
+    valid = np.isfinite(depth) & (depth > 0)
+    v, u = np.nonzero(valid)
+    z = depth[valid].astype(float)
+    ref = np.column_stack([(u - k.cx) / k.fx * z, (v - k.cy) / k.fy * z, z])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        got = backproject(depth, k)
+    assert got.dtype == np.float64 and got.shape == ref.shape and got.flags.c_contiguous
+    np.testing.assert_array_equal(got, ref)
+    assert backproject(np.zeros((h, w), np.float32), k).shape == (0, 3)
