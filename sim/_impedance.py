@@ -28,7 +28,9 @@ def _view2(buf, o, a, b):
     """``buf[o : o + a b]`` as an (a, b) C-ordered array, without copying.
 
     Unlike ``reshape`` (an opaque runtime call) the shape and strides stay visible to the
-    compiler: with ``reshape`` views the step ran slower than with fresh arrays.
+    compiler: with ``reshape`` views the step ran slower than with fresh arrays. Nothing
+    checks that ``buf`` is long enough: the callers size their scratch by the ``*_size``
+    functions below.
     """
     return as_strided(buf[o : o + a * b], (a, b), (8 * b, 8))
 
@@ -517,10 +519,10 @@ def control_torques(
         tau: Receives the joint torques, N m, (n,).
     """
     n = N_JOINTS
-    if state.shape[1] != n or params.shape[0] != params_size(n) or (
+    if state.shape != (2, n) or tau.shape[0] != n or params.shape[0] != params_size(n) or (
         work.shape[0] < control_work_size(n)
     ):
-        raise ValueError("state, params or work has the wrong size for N_JOINTS joints")
+        raise ValueError("state, tau, params or work has the wrong size for N_JOINTS joints")
     q = state[0]
     qd = state[1]
     o = 0
