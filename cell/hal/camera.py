@@ -82,30 +82,33 @@ def _rays(intrinsics: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
     return rx, ry
 
 
-#: One back-projected point, x, y, z as float64, viewed as a single 24-byte item.
-_POINT = np.dtype((np.void, 24))
-
-
 def backproject(depth_m: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
     """Points of the valid pixels (finite, > 0) in the camera frame, m, shape (N, 3).
 
-    Row-major pixel order. The rays are computed once per intrinsics (a frame stream has one).
-    A frame's three products are taken over the whole image, interleaved as (H, W, 3), and the
-    valid pixels' points gathered in one pass as 24-byte items: gathering x, y and z one by
-    one and writing them into the columns took 1.4 ms at 424x240, this 0.85 ms (numpy only,
-    so the HAL stays cheap to import).
+    Row-major pixel order. The rays are computed once per intrinsics (a frame stream has one);
+    the frame itself is one compiled pass (``cell/hal/_backproject.py``, numba, loaded with
+    the first frame so that importing the HAL stays light): 1.4 ms at 640x480 where the
+    masked numpy products (:func:`backproject_numpy`, the reference) take 3.9 ms.
     """
+    from cell.hal._backproject import valid_points
+
     depth_m = np.asarray(depth_m)
-    valid = depth_m > 0  # False for NaN
-    valid &= depth_m < np.inf
     rx, ry = _rays(intrinsics)
-    full = np.empty((*depth_m.shape, 3))
-    with np.errstate(invalid="ignore"):  # 0 * inf on the invalid pixels, dropped below
-        np.multiply(rx, depth_m, out=full[..., 0])
-        np.multiply(ry, depth_m, out=full[..., 1])
-    full[..., 2] = depth_m
-    points = full.reshape(-1).view(_POINT)[valid.reshape(-1)]
-    return points.view(np.float64).reshape(-1, 3)
+    if depth_m.shape != rx.shape:
+        raise ValueError(f"depth image of shape {depth_m.shape}, intrinsics {rx.shape}")
+    return valid_points(depth_m, rx, ry)
+
+
+def backproject_numpy(depth_m: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
+    """:func:`backproject` in numpy: the readable reference its kernel is tested against."""
+    valid = np.isfinite(depth_m) & (depth_m > 0)
+    rx, ry = _rays(intrinsics)
+    out = np.empty((int(valid.sum()), 3))
+    z = depth_m[valid]
+    out[:, 2] = z
+    out[:, 0] = rx[valid] * out[:, 2]
+    out[:, 1] = ry[valid] * out[:, 2]
+    return out
 
 
 @dataclass(frozen=True, eq=False)

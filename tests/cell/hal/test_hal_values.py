@@ -117,13 +117,11 @@ def test_depth_frame_validates():
 
 
 @pytest.mark.parametrize("size", [(424, 240), (5, 3)])
-def test_backprojection_is_the_plain_masked_products(size):
-    # The gathered 24-byte items against the obvious per-column version: same points, same
-    # (row-major) order, bit for bit; invalid pixels (0, +-inf, NaN, negative) dropped. An odd
-    # width puts a ray with x = 0 on the centre column, where 0 * inf must not warn.
-    import warnings
-
-    from cell.hal.camera import backproject
+def test_backprojection_kernel_equals_the_numpy_reference(size):
+    # Same points, same (row-major) order, bit for bit, against the numpy version and the
+    # plain masked products; invalid pixels (0, +-inf, NaN, negative) dropped, a subnormal
+    # depth kept. An odd width puts a ray with x = 0 on the centre column (0 * inf there).
+    from cell.hal.camera import backproject, backproject_numpy
 
     w, h = size
     k = CameraIntrinsics.from_fov(w, h, 65.0)
@@ -141,10 +139,21 @@ def test_backprojection_is_the_plain_masked_products(size):
     valid = np.isfinite(depth) & (depth > 0)
     v, u = np.nonzero(valid)
     z = depth[valid].astype(float)
-    ref = np.column_stack([(u - k.cx) / k.fx * z, (v - k.cy) / k.fy * z, z])
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        got = backproject(depth, k)
-    assert got.dtype == np.float64 and got.shape == ref.shape and got.flags.c_contiguous
-    np.testing.assert_array_equal(got, ref)
+    plain = np.column_stack([(u - k.cx) / k.fx * z, (v - k.cy) / k.fy * z, z])
+    got = backproject(depth, k)
+    assert got.dtype == np.float64 and got.shape == plain.shape and got.flags.c_contiguous
+    np.testing.assert_array_equal(got, plain)
+    np.testing.assert_array_equal(got, backproject_numpy(depth, k))
+    np.testing.assert_array_equal(backproject(depth.astype(float), k), plain)
     assert backproject(np.zeros((h, w), np.float32), k).shape == (0, 3)
+    with pytest.raises(ValueError, match="shape"):
+        backproject(depth.T, k)
+
+
+def test_importing_the_hal_does_not_load_numba():
+    # The back-projection kernel is imported with the first frame: the HAL stays light.
+    import subprocess
+    import sys
+
+    code = "import sys, cell.hal; assert 'numba' not in sys.modules, 'numba imported'"
+    subprocess.run([sys.executable, "-c", code], check=True)
