@@ -127,6 +127,9 @@ class _InProcess:
     def submit(self, fixed: np.ndarray, targets: np.ndarray) -> None:
         self._out = self.settler.settle(fixed, targets)
 
+    def busy(self) -> bool:
+        return False
+
     def poll(self) -> None:
         pass
 
@@ -221,6 +224,11 @@ class EmulatedPly:
         if self._settle.pending:
             self._settle.result()
         self._positions = np.asarray(value, dtype=float)
+
+    @property
+    def settling(self) -> bool:
+        """Whether the ply worker is still settling an update (never, in process)."""
+        return self._settle.busy()
 
     @property
     def last_result(self) -> SolveResult | None:

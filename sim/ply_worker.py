@@ -43,8 +43,8 @@ def _serve(conn: Any) -> None:
             except Exception as exc:  # reported to the parent, which raises it
                 out = ("error", f"{type(exc).__name__}: {exc}")
             conn.send((*out, time.perf_counter() - t0, time.process_time() - c0))
-    except (EOFError, KeyboardInterrupt):
-        pass
+    except (EOFError, BrokenPipeError, ConnectionResetError, KeyboardInterrupt):
+        pass  # the parent has gone: nobody to answer
 
 
 class PlyWorkerError(RuntimeError):
@@ -111,6 +111,11 @@ class PlyWorker:
         """Collect finished solves without waiting."""
         while self._in_flight and self._conn.poll():
             self._collect()
+
+    def busy(self) -> bool:
+        """Whether a solve is still running (collects finished ones)."""
+        self.poll()
+        return bool(self._in_flight)
 
     def result(self) -> np.ndarray:
         """The positions of the latest solve submitted, waiting for it if needed."""

@@ -62,8 +62,8 @@ def _serve(
                 mm = slots[slot] = _map(slot, depth.nbytes)
             np.frombuffer(mm, np.float32, depth.size)[:] = depth.ravel()
             conn.send((key, time.perf_counter() - t0, time.process_time() - c0))
-    except (EOFError, KeyboardInterrupt):
-        pass
+    except (EOFError, BrokenPipeError, ConnectionResetError, KeyboardInterrupt):
+        pass  # the parent has gone: nobody to answer
     finally:
         for mm in slots.values():
             mm.close()

@@ -165,6 +165,8 @@ class World:
         self._next_frame_step = self._frame_every
         self._frame_index = 0
         self._ply_sent: np.ndarray | None = None
+        # Frame requests waiting for the ply worker's solve in flight when they were taken.
+        self._deferred: list[tuple] = []
         T_table = np.eye(4)
         T_table[2, 3] = -TABLE_HALF_EXTENTS_M[2]
         box = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=TABLE_HALF_EXTENTS_M,
@@ -346,6 +348,8 @@ class World:
                     self._update_ply()
                 if self._worker is not None and self.steps >= self._next_frame_step:
                     self._trigger_frames()
+                if self._deferred and not self.ply.settling:
+                    self._send_deferred()
 
     def run(self, seconds: float) -> None:
         """Advance by ``seconds`` of emulator time."""
@@ -443,6 +447,7 @@ class World:
             self.T_world_mold = np.array(T_world_mold, dtype=float)
             pb.resetBasePositionAndOrientation(self.mold_body, *_pose(self.T_world_mold),
                                                physicsClientId=self.client)  # fmt: skip
+            self._send_deferred()  # frames taken before the move show the mold unmoved
             self.renderer.move_static("mold", self.T_world_mold)
             for arm in self.arms.values():
                 arm.wake()  # a mold moved into a resting tool must push it
@@ -494,6 +499,8 @@ class World:
             np.round(attached[n], 6).tobytes() + n.encode() for n in sorted(attached)
         ) + self.T_world_mold.tobytes()
         if key != self._ply_key:
+            # A frame still waiting for the solve in flight gets it before the next solve.
+            self._send_deferred()
             ply.update(self.T_world_mold, attached)
             self._ply_key = key
         self.ply_time_s += time.perf_counter() - t0
@@ -581,16 +588,17 @@ class World:
     def _frame_rng(self, cam: CameraModel, index: int) -> np.random.Generator:
         return np.random.default_rng([self.options.seed, cam.index, index])
 
-    def _snapshot(self) -> tuple[dict[str, np.ndarray], tuple | None]:
-        arm_q = {name: arm.joint_state()[0] for name, arm in self.arms.items()}
-        ply = None
-        if self.ply is not None:
-            verts = self.ply.positions_world(self.T_world_mold)
-            if self._ply_sent is None or not np.array_equal(verts, self._ply_sent):
-                # The triangles never change: the worker keeps them from the first frame.
-                ply = (verts, self.ply.faces() if self._ply_sent is None else None)
-                self._ply_sent = verts
-        return arm_q, ply
+    def _ply_mesh(self) -> tuple | None:
+        """The ply's vertices (and triangles, the first time) if changed since last sent."""
+        if self.ply is None:
+            return None
+        verts = self.ply.positions_world(self.T_world_mold)
+        if self._ply_sent is not None and np.array_equal(verts, self._ply_sent):
+            return None
+        # The triangles never change: the worker keeps them from the first frame.
+        ply = (verts, self.ply.faces() if self._ply_sent is None else None)
+        self._ply_sent = verts
+        return ply
 
     def _trigger_frames(self, fresh: CameraModel | None = None) -> None:
         """Hand the present scene to the render worker, one frame per streaming camera.
@@ -599,6 +607,12 @@ class World:
         Frames nobody reads would queue up in the worker (it renders them in order) and
         delay the next reader by as many frames. ``fresh`` is a camera that needs a frame
         now whatever its clock says.
+
+        While the ply worker settles an update, the frame's arm poses are taken now and the
+        request waits for the solve (sent from :meth:`step` when it is in, or when the frame
+        is read, or before the next solve or a mold move, whichever comes first): the frame
+        shows the ply an in-process ply would show, and the physics loop does not wait for
+        the solve.
         """
         # Frames stay on the camera's clock (multiples of its period) whatever triggered them.
         self._next_frame_step = (self.steps // self._frame_every + 1) * self._frame_every
@@ -608,18 +622,27 @@ class World:
             return
         t0 = time.perf_counter()
         self._frame_index += 1
-        arm_q, ply = self._snapshot()
+        arm_q = {name: arm.joint_state()[0] for name, arm in self.arms.items()}
         for cam in cams:
-            key = (cam.name, self._frame_index)
-            self._worker.request(key, cam.intrinsics, cam.T_world_camera, arm_q, ply,
-                                 self.options.noise,
-                                 [self.options.seed, cam.index, self._frame_index])  # fmt: skip
-            ply = None
             cam.stream.append((self._frame_index, now))
             del cam.stream[:-3]
+        self._deferred.append((cams, self._frame_index, arm_q))
+        if self.ply is None or not self.ply.settling:
+            self._send_deferred()
         self._worker.poll()
         self._worker.discard({(c.name, i) for c in self.cameras.values() for i, _ in c.stream})
         self.render_time_s += time.perf_counter() - t0
+
+    def _send_deferred(self) -> None:
+        """Send the frame requests taken so far (waiting for the ply's solve if needed)."""
+        while self._deferred:
+            cams, index, arm_q = self._deferred.pop(0)
+            ply = self._ply_mesh()
+            for cam in cams:
+                self._worker.request((cam.name, index), cam.intrinsics, cam.T_world_camera,
+                                     arm_q, ply, self.options.noise,
+                                     [self.options.seed, cam.index, index])  # fmt: skip
+                ply = None
 
     def _streamed_depth(self, cam: CameraModel) -> tuple[np.ndarray, float, int]:
         """The newest frame at least one period old (else the oldest still current one)."""
@@ -633,6 +656,7 @@ class World:
             current = [cam.stream[-1]]
         old = [(i, t) for i, t in current if t <= now - period + 1e-9]
         index, stamp = old[-1] if old else current[0]
+        self._send_deferred()
         depth = self._worker.result((cam.name, index))
         return depth, stamp, index
 

@@ -14,6 +14,7 @@ from sim.camera import DepthNoise, Pinhole
 from sim.world import CameraFailure, World, WorldOptions
 
 K = Pinhole(640, 480, 502.6, 502.6, 319.5, 239.5)
+K_HALF = Pinhole(320, 240, 251.3, 251.3, 159.5, 119.5)
 
 
 def down_camera(x: float, y: float, z: float, tilt_deg: float = 0.0) -> np.ndarray:
@@ -440,3 +441,40 @@ def test_render_worker_frames_travel_through_slots_it_removes():
         worker.close()
         worker.close()  # idempotent
     assert not any(os.path.exists(p) for p in paths)
+
+
+@pytest.mark.slow
+def test_ply_worker_and_render_worker_stream_the_frames_of_an_in_process_ply():
+    from sim.trajectory import sample_hermite
+
+    noise = DepthNoise(sigma_rel=0.0, dropout=0.0)
+    runs = {}
+    for workers in (False, True):
+        with World(WorldOptions(ply_contact=False, noise=noise, render_worker=workers,
+                                ply_worker=workers, camera_hz=5.0)) as w:  # fmt: skip
+            arm = w.add_arm("grasp", yaw_pose(-0.7, 0.55, -40), "gripper")
+            w.add_gripper("g", "grasp")
+            w.add_camera("c", down_camera(0.0, 0.0, 1.4), K_HALF)
+            _put_grasp_point_at_fingers(w)
+            assert w.grasp("g") == 2
+            q0 = arm.joint_state()[0]
+            lift = np.array([0.0, -0.25, 0.0, 0.25, 0.0, 0.0, 0.0])
+            q_ref, qd_ref = sample_hermite([0, 1.0], [q0, q0 + lift], np.zeros((2, 7)), w.dt_s)
+            arm.follow(q_ref, qd_ref)  # the held corner moves: the ply settles every update
+            frames = {}
+            if workers:
+                w.capture("c")  # starts the stream; from then on frames come a period late
+            for _ in range(5):
+                w.run(0.2)
+                depth, stamp = w.capture("c")
+                frames[round(stamp, 3)] = depth
+            runs[workers] = (frames, w.ply.positions.copy())
+    (inline, p0), (streamed, p1) = runs[False], runs[True]
+    np.testing.assert_array_equal(p0, p1)
+    # Each streamed frame is the in-loop frame of its time: the ply the in-process world
+    # showed then, though the worker's solve may still have been running when it was taken.
+    common = sorted(set(inline) & set(streamed))
+    assert common == [0.2, 0.4, 0.6, 0.8]
+    for t in common:
+        np.testing.assert_allclose(streamed[t], inline[t], atol=1e-5)
+    assert np.abs(inline[0.8] - inline[0.2]).max() > 0.01  # the lifted ply shows in them
