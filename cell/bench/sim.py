@@ -120,6 +120,13 @@ def bench(
         drape.set_impedance(ImpedanceCommand(STIFFNESS_N_M, DRAPE_FORCE_N))
         drape.execute(cosine_move(drape.joint_state().positions_rad, Q[0], 1.0))
         world.run(0.3)
+        # One frame before the clock starts: the render worker builds its scene (arm meshes
+        # decimated, layers set up) while the world is built and the arm moves, and the
+        # HAL's compiled back-projection loads with its first frame. Both happen once per
+        # session; in the timed loop they were 0.4-0.7 s of a 0.5 s run.
+        t_first = time.perf_counter()
+        camera_dev.capture()
+        first_frame_s = time.perf_counter() - t_first
         forces: list[float] = []
         period = int(round(1.0 / (camera_hz * world.dt_s)))
         frames = 0
@@ -191,6 +198,7 @@ def bench(
             "camera_hz": camera_hz,
             "camera": f"{k.width}x{k.height}",
             "frames": frames,
+            "first_frame_s": first_frame_s,
             "render_worker": worker,
             "render_layers": render_layers,
             "sleep_at_rest": sleep_at_rest,
