@@ -1,8 +1,9 @@
 """The anytime placement loop of Sec. 7.7.2: layer-1 samples fed to layer-2 on both cores.
 
-Each sample's paths are split over the worker processes (fork), so one evaluation uses every
-core; a sample is dropped as soon as its shared failure count reaches the budget. It decides
-nothing about which robot goes where: that is :mod:`plans.placement.cell`'s job.
+Each sample's paths are split into chunks the worker processes (fork) take as they free up,
+so one evaluation uses every core; a sample is dropped as soon as its shared failure count
+reaches the budget. It decides nothing about which robot goes where: that is
+:mod:`plans.placement.cell`'s job.
 """
 
 from __future__ import annotations
@@ -23,6 +24,12 @@ from plans.placement.types import Evaluation, Placement
 # Set in the parent right before the pool forks; workers read their copy.
 _STATE: dict = {}
 _MAX_SAMPLES = 4096
+#: A sample's paths go to the workers in this many chunks per worker, taken as workers free
+#: up. Equal waypoint counts are not equal work: on mold E the second half of the paths (many
+#: short strokes, each starting cold) took 1.5-3 times as long as the first, and one worker
+#: idled for up to 0.9 s of a 1.4 s first sample.
+CHUNKS_PER_WORKER = 3
+PREFETCH_FIRST = 1
 
 
 def _worker_eval(slot: int, vector: np.ndarray, paths: list[int]) -> Evaluation:
@@ -183,7 +190,7 @@ def anytime_search(
     rng = np.random.default_rng(seed)
     accept = accept or (lambda e: True)
     t0 = time.perf_counter()
-    chunks = split_paths(evaluator, workers)
+    chunks = split_paths(evaluator, workers * CHUNKS_PER_WORKER if workers > 1 else 1)
     n_paths = len(evaluator.task.T_mold_waypoints)
     limit = max_samples if max_samples is not None else _MAX_SAMPLES
     evaluations: list[Evaluation] = []
@@ -239,8 +246,9 @@ def anytime_search(
         slot = 0
         stop = False
         while not stop and time.perf_counter() - t0 < time_limit_s:
-            # Keep one sample per worker queued behind the one being evaluated.
-            while len(inflight) < 2 and slot < _MAX_SAMPLES:
+            # Keep a sample queued behind the one being evaluated, from the first result on:
+            # before it, making the next sample would take a core from the first evaluation.
+            while len(inflight) < (2 if evaluations else PREFETCH_FIRST) and slot < _MAX_SAMPLES:
                 ps = next_sample()
                 if ps is None:
                     break

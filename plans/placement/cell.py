@@ -7,10 +7,10 @@ IK or map queries of its own beyond the collision check between arms.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections import Counter
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np

@@ -52,9 +52,14 @@ def test_anytime_search_on_both_cores_finds_a_placement_the_ik_confirms(
 
 def test_chunks_cover_every_path_once(small_task, field_d):
     ev = ExactEvaluator(small_task, placement_roller(), field_d)
+    n_paths = len(small_task.T_mold_waypoints)
     chunks = split_paths(ev, 2)
-    assert sorted(k for c in chunks for k in c) == list(range(len(small_task.T_mold_waypoints)))
+    assert sorted(k for c in chunks for k in c) == list(range(n_paths))
     assert len(chunks) == 2
+    # The anytime loop deals finer chunks (several per worker); still each path once, in order.
+    fine = split_paths(ev, 6)
+    assert [k for c in fine for k in c] == list(range(n_paths))
+    assert 2 < len(fine) <= min(6, n_paths)
 
 
 def test_a_sample_stops_after_two_failed_waypoints(small_task, field_d):
