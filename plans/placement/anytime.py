@@ -25,10 +25,14 @@ from plans.placement.types import Evaluation, Placement
 _STATE: dict = {}
 _MAX_SAMPLES = 4096
 #: A sample's paths go to the workers in this many chunks per worker, taken as workers free
-#: up. Equal waypoint counts are not equal work: on mold E the second half of the paths (many
-#: short strokes, each starting cold) took 1.5-3 times as long as the first, and one worker
-#: idled for up to 0.9 s of a 1.4 s first sample.
-CHUNKS_PER_WORKER = 3
+#: up, the last paths first. Equal waypoint counts are not equal work: on mold E the second
+#: half of the paths (many short strokes, each starting cold) took 1.5-3 times as long as
+#: the first, and one worker idled for up to 0.9 s of a 1.4 s first sample; on mold C the
+#: last sixth took 2-3 times as long as each of the first four, and started last it ran
+#: alone at the end.
+CHUNKS_PER_WORKER = 5
+#: Samples in flight before the first result is in (two after it: one queued behind the one
+#: being evaluated).
 PREFETCH_FIRST = 1
 
 
@@ -253,7 +257,9 @@ def anytime_search(
                 if ps is None:
                     break
                 v = ps[0].as_vector()
-                jobs = [pool.apply_async(_worker_eval, (slot, v, c)) for c in chunks]
+                # The last paths go out first: they were the most expensive ones on the
+                # built-in molds, and a heavy chunk started last would run alone at the end.
+                jobs = [pool.apply_async(_worker_eval, (slot, v, c)) for c in chunks[::-1]][::-1]
                 inflight[slot] = {"jobs": jobs, "score": ps[1]}
                 slot += 1
             if not inflight:
