@@ -36,7 +36,10 @@ CHUNKS_PER_WORKER = 5
 PREFETCH_FIRST = 1
 
 
-def _worker_eval(slot: int, vector: np.ndarray, paths: list[int]) -> Evaluation:
+def _worker_eval(
+    slot: int, vector: np.ndarray, paths: list[int]
+) -> tuple[Evaluation, float, float]:
+    """One chunk of a sample, with its start and end on the shared monotonic clock (s)."""
     ev: ExactEvaluator = _STATE["evaluator"]
     fails = _STATE["fails"]
     budget = ev.max_failures
@@ -45,17 +48,29 @@ def _worker_eval(slot: int, vector: np.ndarray, paths: list[int]) -> Evaluation:
         with fails.get_lock():
             fails[slot] += 1
 
-    return ev.evaluate(
+    t0 = time.perf_counter()
+    out = ev.evaluate(
         Placement.from_vector(vector),
         paths,
         abort=lambda: fails[slot] >= budget,
         failures_so_far=lambda: fails[slot],
         report_failure=bump,
     )
+    return out, t0, time.perf_counter()
 
 
-def merge(parts: list[Evaluation], n_paths: int, order: list[list[int]]) -> Evaluation:
-    """Join the evaluations of a sample's path chunks into one, in path order."""
+def merge(
+    parts: list[Evaluation],
+    n_paths: int,
+    order: list[list[int]],
+    spans: list[tuple[float, float]] | None = None,
+) -> Evaluation:
+    """Join the evaluations of a sample's path chunks into one, in path order.
+
+    ``spans`` are the chunks' ``(start, end)`` times on one clock: the sample's ``time_s``
+    is then from the first start to the last end (the chunks ran on several workers, more
+    than one chunk each); without them it is the longest chunk's.
+    """
     q: list[np.ndarray | None] = [None] * n_paths
     variants = [0] * n_paths
     tcps: list[np.ndarray | None] = [None] * n_paths
@@ -80,7 +95,11 @@ def merge(parts: list[Evaluation], n_paths: int, order: list[list[int]]) -> Eval
         min_manipulability=min(sig) if sig else 0.0,
         max_joint_speed_ratio=max(e.max_joint_speed_ratio for e in parts),
         max_torque_ratio=max(e.max_torque_ratio for e in parts),
-        time_s=max(e.time_s for e in parts),
+        time_s=(
+            max(b for _, b in spans) - min(a for a, _ in spans)
+            if spans
+            else max(e.time_s for e in parts)
+        ),
         variants=tuple(variants),
         T_flange_tcp=tuple(tcps) if all(t is not None for t in tcps) else (),
     )
@@ -271,7 +290,8 @@ def anytime_search(
                 time.sleep(0.002)
                 continue
             d = inflight.pop(s)
-            ev = merge([j.get() for j in d["jobs"]], n_paths, chunks)
+            got = [j.get() for j in d["jobs"]]
+            ev = merge([g[0] for g in got], n_paths, chunks, [(g[1], g[2]) for g in got])
             scores.append(d["score"])
             stop = done(ev)
     finally:

@@ -44,6 +44,8 @@ def test_anytime_search_on_both_cores_finds_a_placement_the_ik_confirms(
     res = anytime_search(ev, sampler, time_limit_s=20.0, seed=1, workers=2)
     assert res.accepted and res.best.verified
     assert res.time_to_first_s is not None and res.time_to_first_s <= res.elapsed_s
+    # A sample's time is its chunks' span on the workers, within the search's own time.
+    assert 0.0 < res.best.time_s <= res.time_to_first_s
     assert _recheck(ev, res.best) == small_task.n_waypoints == res.best.solved
     # The same seed gives the same placement, whatever the process timing.
     again = anytime_search(ev, sampler, time_limit_s=20.0, seed=1, workers=2)
@@ -60,6 +62,25 @@ def test_chunks_cover_every_path_once(small_task, field_d):
     fine = split_paths(ev, 6)
     assert [k for c in fine for k in c] == list(range(n_paths))
     assert 2 < len(fine) <= min(6, n_paths)
+
+
+def test_merged_chunks_take_the_span_of_their_runs(small_task, field_d):
+    import dataclasses
+
+    from plans.placement.anytime import merge
+    from plans.placement.types import Placement
+
+    ev = ExactEvaluator(small_task, placement_roller(), field_d)
+    n = len(small_task.T_mold_waypoints)
+    chunks = split_paths(ev, 2)
+    parts = [dataclasses.replace(ev.evaluate(Placement(0.0, -0.7, 90.0), c), time_s=1.0)
+             for c in chunks]  # fmt: skip
+    # Three chunks' worth of time on two workers: the span, not the longest chunk.
+    assert merge(parts, n, chunks, [(10.0, 11.0), (10.0, 12.5)]).time_s == 2.5
+    assert merge(parts, n, chunks).time_s == 1.0
+    whole = ev.evaluate(Placement(0.0, -0.7, 90.0))
+    merged = merge(parts, n, chunks)
+    assert merged.solved == whole.solved and merged.waypoints == whole.waypoints
 
 
 def test_a_sample_stops_after_two_failed_waypoints(small_task, field_d):
