@@ -314,10 +314,15 @@ class _Context:
     na_prev: float = 1.0
 
     def correlation(self, J: np.ndarray) -> float:
-        """Pearson correlation of ``J`` with the previous waypoint's Jacobian."""
+        """Pearson correlation of ``J`` with the previous waypoint's Jacobian.
+
+        ``a_prev`` is centred, so ``a_prev . (b - mean b) = a_prev . b`` and ``b`` need not
+        be centred: three reductions instead of a copy and two (this runs every iteration).
+        """
         b = J.ravel()
-        b = b - b.sum() / b.size
-        return float(self.a_prev @ b) / (self.na_prev * math.sqrt(float(b @ b)))
+        sb = float(b.sum())
+        var = float(b @ b) - sb * sb / b.size
+        return float(self.a_prev @ b) / (self.na_prev * math.sqrt(max(var, 1e-300)))
 
 
 @dataclass(frozen=True)
@@ -615,7 +620,7 @@ class ConstrainedIk:
                         # The exact null space of the task: constraints never trade off pose.
                         Jt = Jr.copy()
                         Jt[:, held] = 0.0
-                        N = _EYE7 - np.linalg.pinv(Jt, rcond=1e-6) @ Jt
+                        N = _null_projector(Jt)
                     if held is not _NONE_HELD and held.any():
                         N[held, :] = 0.0
                         N[:, held] = 0.0
@@ -1017,6 +1022,18 @@ _NO_ROWS = np.zeros(0)
 _NO_ROWS.setflags(write=False)
 _NO_JAC = np.zeros((0, N_JOINTS))
 _NO_JAC.setflags(write=False)
+
+
+def _null_projector(J: np.ndarray, rcond: float = 1e-6) -> np.ndarray:
+    """``I - pinv(J) J`` (7, 7), the projector onto J's null space, from one SVD.
+
+    ``pinv(J) J = V_r V_r^T`` over the right singular vectors whose singular values exceed
+    ``rcond`` times the largest (``np.linalg.pinv``'s cut-off): the same matrix without
+    forming the pseudo-inverse (about a third of ``pinv``'s time).
+    """
+    _, sv, vt = np.linalg.svd(J, full_matrices=False)
+    vr = vt[sv > rcond * sv[0]] if sv.size else vt[:0]
+    return _EYE7 - vr.T @ vr
 
 
 def _correlation_gradient(
