@@ -233,8 +233,8 @@ class EmulatedPly:
     @property
     def last_result(self) -> SolveResult | None:
         """The last solve's result when settling in process (None in the worker's case)."""
-        settler = getattr(self._settle, "settler", None)
-        return None if settler is None else settler.last_result
+        s = self._settle
+        return s.settler.last_result if isinstance(s, _InProcess) else None
 
     def worker_time(self) -> tuple[float, int, float] | None:
         """``(wall_s, solves, cpu_s)`` of the ply worker's solves collected so far.
