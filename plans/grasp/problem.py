@@ -18,6 +18,7 @@ from plans.drape.result import DrapeResult
 from plans.drape.solver import DrapeSolver, SolveOptions, SolveResult
 from plans.errors import InfeasibleError, JobError
 from plans.expert import GRASP1, GRASP2, ON_LINE
+from plans.grasp.approach import JAW_CLEARANCE_M, PLANNING_MARGIN_M, JawApproach
 from plans.material import Material
 
 ROBOT_NAMES = ("grasp1", "grasp2")
@@ -46,6 +47,9 @@ class GraspSettings:
             default adds the maximum itself, the third level of that spacing: on mold C the
             best grasps sit at the maximum height, the two lower probes ranked their grasp
             points 14th to 17th of 18, and the plan cost 3.08 instead of 2.98.
+        jaw_check: Only consider locations the open jaw of the gripper can approach without
+            touching the mold (:mod:`plans.grasp.approach`, the test the grasping robots'
+            placement applies). Off, the search is the paper's, over the whole lattice.
     """
 
     w_energy: float = 0.4
@@ -60,6 +64,7 @@ class GraspSettings:
     slack: float = 0.97
     max_local_steps: int = 60
     probe_fractions: tuple[float, ...] = (1.0 / 3.0, 2.0 / 3.0, 1.0)
+    jaw_check: bool = True
 
     def __post_init__(self) -> None:
         w = (self.w_energy, self.w_collision, self.w_regrasp)
@@ -141,19 +146,36 @@ class GraspProblem:
         self.particle_weight_n = m.particle_weight_n
         self.energy_ref_j = m.particle_weight_n * m.n * self.settings.energy_ref_height_m
         self._frames = np.array([self._frame(g) for g in self.grasp_points]).reshape(-1, 3, 3)
+        self.jaw = (
+            JawApproach(field, clearance_m=JAW_CLEARANCE_M + PLANNING_MARGIN_M)
+            if self.settings.jaw_check
+            else None
+        )
+        self._reach: dict[tuple[int, tuple[float, float]], bool] = {}
+        self._graspable = [self._any_reachable(g.index) for g in self.grasp_points]
         for robot in (GRASP1, GRASP2):
             for s in range(1, self.n_stages + 1):
                 if not self.nodes_of(robot, s):
-                    raise InfeasibleError(
-                        f"stage {s} leaves no grasp point for {ROBOT_NAMES[robot]}: every grasp "
-                        "point on its edges is conformed by then; use fewer stages, allow more "
-                        "edges (expert.grasp_edges) or move the partition"
+                    avail = [g for g in self.grasp_points if g.robot == robot and g.available(s)]
+                    why = (
+                        f"the open jaw of the gripper cannot approach any of its {len(avail)} "
+                        "grasp points left without touching the mold, at any location of the "
+                        "search box; raise grasp.max_height_m or y_range_m"
+                        if avail
+                        else "every grasp point on its edges is conformed by then; use fewer "
+                        "stages, allow more edges (expert.grasp_edges) or move the partition"
                     )
+                    raise InfeasibleError(f"stage {s} leaves no grasp point for "
+                                          f"{ROBOT_NAMES[robot]}: {why}")  # fmt: skip
 
     # --- grasp points and locations ------------------------------------------------------
     def nodes_of(self, robot: int, stage: int) -> list[int]:
         """Indices of the grasp points ``robot`` may hold during ``stage`` (the graph's nodes)."""
-        return [g.index for g in self.grasp_points if g.robot == robot and g.available(stage)]
+        return [
+            g.index
+            for g in self.grasp_points
+            if g.robot == robot and g.available(stage) and self._graspable[g.index]
+        ]
 
     def _frame(self, g) -> np.ndarray:
         """Columns X (along the edge), Y (horizontal, out of the ply), Z (up) at a grasp point."""
@@ -197,7 +219,8 @@ class GraspProblem:
         """Return a start location at height ``z`` for the location search.
 
         Y is chosen so the flap from the nearest held particle to the gripper is ``slack`` of
-        its length along the ply (taut flaps stretch, slack ones lie down on the mold).
+        its length along the ply (taut flaps stretch, slack ones lie down on the mold); a
+        location the open jaw cannot reach is replaced by the nearest one it can.
         """
         fixed = self.fixed_mask(robot, stage)
         g = self.grasp_points[gp]
@@ -212,7 +235,7 @@ class GraspProblem:
         qy = float(q @ f[:, 1])
         disc = qy * qy - float(q @ q) + reach * reach
         y = -qy + math.sqrt(disc) if disc >= 0 else -qy
-        return self.snap((y, z))
+        return self.nearest_reachable(gp, (y, z))
 
     def snap(self, yz: tuple[float, float]) -> tuple[float, float]:
         """The nearest lattice location inside the bounds."""
@@ -225,6 +248,79 @@ class GraspProblem:
         """Whether a location lies inside the search box."""
         s = self.settings
         return abs(yz[0]) <= s.y_range_m + 1e-12 and -1e-12 <= yz[1] <= s.max_height_m + 1e-12
+
+    def _lattice(self) -> list[tuple[float, float]]:
+        s = self.settings
+        ny = int(round(s.y_range_m / s.step_m))
+        nz = int(round(s.max_height_m / s.step_m))
+        return [self.snap((i * s.step_m, k * s.step_m)) for i in range(-ny, ny + 1)
+                for k in range(nz + 1)]  # fmt: skip
+
+    def reachable_many(self, gp: int, yzs: list[tuple[float, float]]) -> np.ndarray:
+        """:meth:`reachable` for many lattice locations of one grasp point in one pass."""
+        return self._check_reach(gp, yzs)
+
+    def _check_reach(self, gp: int, yzs: list[tuple[float, float]]) -> np.ndarray:
+        """:meth:`reachable` for many lattice locations of one grasp point, memoised."""
+        todo = [yz for yz in yzs if (gp, yz) not in self._reach]
+        if todo and self.jaw is not None:
+            f = self._frames[gp]
+            pos = np.array([self.location(gp, yz) for yz in todo])
+            n = len(todo)
+            ok = self.jaw.reachable(pos, np.tile(f[:, 0], (n, 1)), np.tile(f[:, 1], (n, 1)))
+            self._reach.update(((gp, yz), bool(o)) for yz, o in zip(todo, ok, strict=True))
+        elif todo:
+            self._reach.update(((gp, yz), True) for yz in todo)
+        return np.array([self._reach[(gp, yz)] for yz in yzs], dtype=bool)
+
+    def reachable(self, gp: int, yz: tuple[float, float]) -> bool:
+        """Whether the open jaw can approach grasp point ``gp`` held at ``yz`` at all.
+
+        Some orientation of the approach cone keeps gripper and wrist clear of the mold
+        (:class:`plans.grasp.approach.JawApproach`); where none does, no robot position can
+        hold the ply there, so the search never goes there. Always True without the check.
+        """
+        return bool(self._check_reach(gp, [yz])[0])
+
+    def allowed(self, gp: int, yz: tuple[float, float]) -> bool:
+        """Whether the search may hold ``gp`` at ``yz``: in the box and reachable by the jaw."""
+        return self.in_bounds(yz) and self.reachable(gp, yz)
+
+    def _any_reachable(self, gp: int) -> bool:
+        if self.jaw is None:
+            return True
+        s = self.settings
+        top = [self.snap((y, s.max_height_m)) for y in (0.0, s.y_range_m, -s.y_range_m)]
+        if self._check_reach(gp, top).any():
+            return True
+        return bool(self._check_reach(gp, self._lattice()).any())
+
+    def nearest_reachable(self, gp: int, yz: tuple[float, float]) -> tuple[float, float]:
+        """The lattice location the jaw can reach nearest to ``yz`` (higher first on ties)."""
+        yz = self.snap(yz)
+        if self.reachable(gp, yz):
+            return yz
+        s = self.settings
+        step = s.step_m
+        span = int(round(max(2 * s.y_range_m, s.max_height_m) / step)) + 1
+        for k in range(1, span + 1):
+            ring = {
+                self.snap((yz[0] + i * step, yz[1] + j * step))
+                for i in range(-k, k + 1)
+                for j in range(-k, k + 1)
+                if max(abs(i), abs(j)) == k
+            }
+            ring = sorted(
+                (c for c in ring if self.in_bounds(c) and c != yz),
+                key=lambda c: ((c[0] - yz[0]) ** 2 + (c[1] - yz[1]) ** 2, -c[1], c[0]),
+            )
+            if ring:
+                ok = self._check_reach(gp, ring)
+                if ok.any():
+                    return ring[int(np.argmax(ok))]
+        raise InfeasibleError(
+            f"grasp point {gp}: the open jaw reaches no location of the search box"
+        )  # not reached for the grasp points of nodes_of, which each reach one
 
     # --- masks ------------------------------------------------------------------------------
     def fixed_mask(self, robot: int | None, stage: int) -> np.ndarray:

@@ -200,13 +200,22 @@ class _Worker:
                 dirs.remove(last)
                 dirs.insert(0, last)
             moved = False
+            # One jaw-clearance pass for the four neighbours (memoised per location).
+            nbs = [p.snap((cur[0] + d[0], cur[1] + d[1])) for d in dirs]
+            p.reachable_many(gp, [nb for nb in nbs if p.in_bounds(nb)])
             for d in dirs:
-                if grad is not None and here_ev.n_colliding == 0 and grad @ d >= 0.0:
-                    # Nothing touches here, so no move can lower the collision term, and the
-                    # energy does not fall along d (to first order): d cannot be better.
-                    continue
                 nb = p.snap((cur[0] + d[0], cur[1] + d[1]))
-                if nb == cur or not p.in_bounds(nb):
+                if nb != cur and p.in_bounds(nb) and not p.reachable(gp, nb):
+                    # The jaw cannot hold the point there: slide along the edge of what it
+                    # can reach instead (a diagonal step), so the descent is not stopped by
+                    # the first unreachable neighbour, as at the foot of a steep flank.
+                    nb = self._slide(gp, cur, d, grad)
+                if nb == cur or not p.allowed(gp, nb):
+                    continue
+                mv = (nb[0] - cur[0], nb[1] - cur[1])
+                if grad is not None and here_ev.n_colliding == 0 and grad @ mv >= 0.0:
+                    # Nothing touches here, so no move can lower the collision term, and the
+                    # energy does not fall along the move (to first order): it cannot be better.
                     continue
                 if nb not in evals:
                     evals[nb] = self._eval(robot, stage, [(gp, nb)])
@@ -230,6 +239,22 @@ class _Worker:
             solves=self.solves - s0,
             unconverged=self.unconverged - u0,
         )
+
+    def _slide(self, gp: int, cur: YZ, d: tuple[float, float], grad) -> YZ:
+        """The diagonal neighbour beside the blocked move ``d`` that the jaw reaches, or cur.
+
+        Of the two, the one the energy gradient falls along more is tried first.
+        """
+        p = self.p
+        e = (d[1], d[0])  # the perpendicular lattice step
+        cands = [(d[0] + e[0], d[1] + e[1]), (d[0] - e[0], d[1] - e[1])]
+        if grad is not None:
+            cands.sort(key=lambda m: grad[0] * m[0] + grad[1] * m[1])
+        for m in cands:
+            nb = p.snap((cur[0] + m[0], cur[1] + m[1]))
+            if nb != cur and p.allowed(gp, nb):
+                return nb
+        return cur
 
     def combined(
         self, stage: int, candidates: list[list[tuple[int, YZ]]]
@@ -260,7 +285,7 @@ class _Worker:
                     for dy, dz in ((0.0, step), (0.0, -step), (step, 0.0), (-step, 0.0)):
                         gp, yz = cur[k]
                         nb = p.snap((yz[0] + dy, yz[1] + dz))
-                        if nb == yz or not p.in_bounds(nb):
+                        if nb == yz or not p.allowed(gp, nb):
                             continue
                         cand = list(cur)
                         cand[k] = (gp, nb)

@@ -14,15 +14,18 @@ from pathlib import Path
 import numpy as np
 
 from plans.errors import LayupError
+from plans.grasp.approach import (
+    APPROACH_DOWN_RAD,
+    CONE_RAD,
+    ConeClearance,
+    JawApproach,
+    cone_clearance,
+)
 from plans.robot.model import Iiwa14
 from plans.robot.se3 import rot_z
 from plans.robot.spheres import DistanceField, with_wrist
 from plans.robot.tcp_assignment import assign_tcps, flange_poses
 from plans.robot.tools import Gripper, Roller
-
-# The gripper's jaw runs along its flange x; the IK's 1-axis tolerance keeps a TCP y fixed, so
-# the grasp TCP is the gripper TCP turned about z to put its y along the jaw (the ply edge).
-_R_GRIPPER_TO_GRASP_TCP = rot_z(-np.pi / 2)
 
 ROBOT_NAMES = ("drape", "grasp1", "grasp2")
 _R_HALF_TURN_Z = rot_z(np.pi)
@@ -148,68 +151,6 @@ def cone_options(
         need = np.where(tool_spheres.contact, 0.0, clearance_m)
         valid = ~np.any(d - tool_spheres.radii < need, axis=2)
     return T_f, valid
-
-
-@dataclass(frozen=True)
-class ConeClearance:
-    """The best clearance (m) of tool and wrist to the mold over each waypoint's cone.
-
-    Tool and wrist (links 6-7) move rigidly with the flange, so a waypoint whose every cone
-    orientation brings one of their spheres within the IK's clearance fails wherever the
-    robot stands: it needs no search to rule out.
-
-    Attributes:
-        best_m: per waypoint, the clearance at its best orientation (N,) (m).
-        tilt_rad: that orientation's tilt within the cone (N,) (rad).
-        part: per waypoint, what limits it there (``finger``, ``gripper body``, ``wrist``).
-        tilts: how many orientations were checked over the cone.
-        slack_m: how much more a clearance between two checked tilts can be (Lipschitz bound
-            of the sphere motion over half a tilt step) (m).
-    """
-
-    best_m: np.ndarray
-    tilt_rad: np.ndarray
-    part: tuple[str, ...]
-    tilts: int
-    slack_m: float
-
-    def impossible(self, clearance_m: float) -> np.ndarray:
-        """Indices of waypoints no orientation of the cone clears by ``clearance_m``."""
-        return np.flatnonzero(self.best_m + self.slack_m < clearance_m)
-
-
-def cone_clearance(
-    T_mold_wp: np.ndarray,
-    T_flange_tcp: np.ndarray,
-    cone_rad: float,
-    field: DistanceField,
-    tool_spheres,
-    parts: tuple[str, ...],
-    n_tilts: int = 101,
-) -> ConeClearance:
-    """Best tool-and-wrist clearance over the whole 1-axis cone of each waypoint (n, 4, 4).
-
-    ``parts`` names what each sphere of ``tool_spheres`` belongs to.
-    """
-    tilts = np.linspace(-cone_rad, cone_rad, max(2, n_tilts))
-    T_f = flange_poses(T_mold_wp, T_flange_tcp[None], tilts).reshape(len(T_mold_wp), -1, 4, 4)
-    c = np.einsum("ntij,sj->ntsi", T_f[..., :3, :3], tool_spheres.centers_flange)
-    c = c + T_f[..., None, :3, 3]
-    d = np.asarray(field.distance(c.reshape(-1, 3)), dtype=float).reshape(c.shape[:3])
-    d = d - tool_spheres.radii
-    worst = d.min(axis=2)  # (n, t)
-    k = worst.argmax(axis=1)
-    n = np.arange(len(T_mold_wp))
-    limiting = d[n, k].argmin(axis=1)
-    # A sphere moves at most |centre - TCP| per radian of tilt about the TCP's y axis.
-    lever = float(np.linalg.norm(tool_spheres.centers_flange - T_flange_tcp[:3, 3], axis=1).max())
-    return ConeClearance(
-        best_m=worst[n, k],
-        tilt_rad=tilts[k],
-        part=tuple(parts[j] for j in limiting),
-        tilts=len(tilts),
-        slack_m=0.5 * lever * float(tilts[1] - tilts[0]),
-    )
 
 
 def drape_task(
@@ -423,8 +364,8 @@ def grasp_task(
     name: str,
     field: DistanceField,
     gripper: Gripper | None = None,
-    approach_down_rad: float = np.deg2rad(15.0),
-    cone_rad: float = np.deg2rad(25.0),
+    approach_down_rad: float = APPROACH_DOWN_RAD,
+    cone_rad: float = CONE_RAD,
     n_tilts: int = 5,
     clearance_m: float = 0.01,
     neighbourhood_m: float = 0.05,
@@ -440,31 +381,16 @@ def grasp_task(
     impedance control may move the gripper); layer 2 solves IK at the locations themselves, with
     the cone as tolerance.
     """
-    gripper = gripper or Gripper()
-    T_tcp = gripper.T_flange_tcp.copy()
-    T_tcp[:3, :3] = T_tcp[:3, :3] @ _R_GRIPPER_TO_GRASP_TCP
+    jaw = JawApproach(field, gripper, approach_down_rad, cone_rad)
+    T_tcp, spheres = jaw.T_flange_tcp, jaw.spheres
     tilts = np.linspace(-cone_rad, cone_rad, n_tilts) if n_tilts > 1 else np.zeros(1)
-    T_wp = []
-    for loc in locations:
-        y = loc.edge_dir
-        # Approach into the ply (-out), tilted down; orthogonalised against the edge.
-        z = -np.cos(approach_down_rad) * loc.out_dir - np.sin(approach_down_rad) * np.array(
-            [0.0, 0.0, 1.0]
-        )
-        z = z - (z @ y) * y
-        z /= np.linalg.norm(z)
-        T = np.eye(4)
-        T[:3, :3] = np.column_stack([np.cross(y, z), y, z])
-        T[:3, 3] = loc.position
-        T_wp.append(T)
-    T_wp = np.array(T_wp)
-    spheres = with_wrist(gripper.spheres(), Iiwa14(payload=gripper.payload))
-    n_tool = len(gripper.spheres().radii)
-    parts = tuple(
-        ("gripper body" if j < 2 else "finger of the open jaw") if j < n_tool else "wrist"
-        for j in range(len(spheres.radii))
+    where = (
+        [loc.position for loc in locations],
+        [loc.edge_dir for loc in locations],
+        [loc.out_dir for loc in locations],
     )
-    reach = cone_clearance(T_wp, T_tcp, cone_rad, field, spheres, parts)
+    T_wp = jaw.frames(*where)
+    reach = jaw.clearance(*where)
     opts, valid = cone_options(T_wp, T_tcp[None], tilts, field, spheres, clearance_m)
     if neighbourhood_m > 0.0:
         g = neighbourhood_m * np.array([-1.0, 0.0, 1.0])
