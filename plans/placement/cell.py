@@ -30,6 +30,7 @@ from plans.placement.tasks import (
 from plans.placement.types import Evaluation
 from plans.robot.capability import CapabilityMap
 from plans.robot.model import Iiwa14
+from plans.robot.tcp_assignment import flange_poses
 from plans.robot.tools import Gripper
 
 # Bearings (rad) from the mold centre of each robot's side: draping robot in front (-y),
@@ -44,9 +45,7 @@ SIDES_MIRRORED = {name: -bearing for name, bearing in SIDES.items()}
 SECTOR_HALF_WIDTH = np.deg2rad(30.0)
 
 
-def choose_sides(
-    task: Task, cmap: CapabilityMap, field, box, seed: int = 0
-) -> dict[str, float]:
+def choose_sides(task: Task, cmap: CapabilityMap, field, box, seed: int = 0) -> dict[str, float]:
     """The layout (:data:`SIDES` or :data:`SIDES_MIRRORED`) for the draping robot's task.
 
     The mirrored layout is taken only when its sector's best layer-1 sample has fewer
@@ -167,7 +166,8 @@ def unreachable_grasp_message(
         p = loc.position
         gap = float(np.asarray(field.distance(p[None]))[0])
         stage = (
-            f"stage {loc.stages[0]}" if loc.stages[0] == loc.stages[1]
+            f"stage {loc.stages[0]}"
+            if loc.stages[0] == loc.stages[1]
             else f"stages {loc.stages[0]}-{loc.stages[1]}"
         )
         gp = f", grasp point {loc.grasp_point}" if loc.grasp_point >= 0 else ""
@@ -320,6 +320,53 @@ class ArmCollision:
         return ok, clear, worst
 
 
+def tool_arm_clearance(
+    task: Task, tool, arms: list[tuple[np.ndarray, np.ndarray, np.ndarray]], n_tilts: int = 101
+) -> tuple[np.ndarray, float]:
+    """Per grasp location, the best clearance (m) of the tool to the arms placed earlier.
+
+    The gripper's spheres move rigidly with the flange, whose pose a location fixes up to the
+    approach cone's tilt; wherever the grasping robot stands they sit at the same place. So
+    the largest, over the cone, of their smallest clearance to the other arms' spheres in the
+    location's stages bounds what any placement can keep. The nearest obstacle sphere is
+    looked for among the 16 nearest centres, which can only overstate the clearance.
+
+    Returns:
+        ``(best (N,), slack)``: the clearances and how much more one between two checked
+        tilts can be (m).
+    """
+    ts = tool.spheres()
+    T_wp = task.T_mold_waypoints[0]
+    T_tcp = task.T_flange_tcp[0]
+    tilts = np.linspace(-task.cone_rad, task.cone_rad, max(2, n_tilts))
+    best = np.full(len(T_wp), math.inf)
+    trees: dict[int, tuple[cKDTree, np.ndarray]] = {}
+    for i, (T, st) in enumerate(zip(T_wp, task.waypoint_stages, strict=True)):
+        T_f = flange_poses(T[None], T_tcp[i][None], tilts).reshape(-1, 4, 4)
+        c = np.matmul(T_f[:, :3, :3], ts.centers_flange.T).swapaxes(1, 2) + T_f[:, None, :3, 3]
+        clr = np.full(len(tilts), math.inf)
+        for stage in range(int(st[0]), int(st[1]) + 1):
+            if stage not in trees:
+                used = [(o[2][:, 0] <= stage) & (o[2][:, 1] >= stage) for o in arms]
+                pts = np.concatenate(
+                    [o[0][u].reshape(-1, 3) for o, u in zip(arms, used, strict=True)]
+                )
+                rad = np.concatenate(
+                    [np.tile(o[1], int(u.sum())) for o, u in zip(arms, used, strict=True)]
+                )
+                trees[stage] = (cKDTree(pts), rad) if len(pts) else (None, rad)
+            tree, rad = trees[stage]
+            if tree is None:
+                continue
+            d, j = tree.query(c.reshape(-1, 3), k=min(16, len(rad)))
+            d, j = d.reshape(c.shape[0] * c.shape[1], -1), j.reshape(c.shape[0] * c.shape[1], -1)
+            gap = (d - rad[j]).min(axis=1).reshape(c.shape[:2]) - ts.radii
+            clr = np.minimum(clr, gap.min(axis=1))
+        best[i] = clr.max()
+    lever = float(np.linalg.norm(ts.centers_flange - T_tcp[0][:3, 3], axis=1).max())
+    return best, 0.5 * lever * float(tilts[1] - tilts[0])
+
+
 def _configs(ev: Evaluation, task: Task) -> tuple[np.ndarray, np.ndarray]:
     Q = np.concatenate(ev.q)
     ok = ~np.isnan(Q).any(axis=1)
@@ -408,6 +455,24 @@ def place_cell(
             keepout_m=keepout_m,
         )
         evaluator = ExactEvaluator(task, tool, field, seed=seed + k, cmap=cmap)
+        if arms and grasp_plan is not None:
+            # A planned location whose gripper comes too close to an arm placed earlier at
+            # every tilt of its cone fails wherever this robot stands: say so now.
+            best, slack = tool_arm_clearance(task, tool, arms)
+            bad = np.flatnonzero(best + slack < arm_clearance_m)
+            if len(bad):
+                others = ", ".join(p.name for p in placed)
+                where = "; ".join(
+                    f"location {i + 1} (stage {task.waypoint_stages[i][0]}): "
+                    + (f"{best[i] * 1e3:.0f} mm" if best[i] >= 0.0 else "overlapping")
+                    for i in bad[:4]
+                )
+                raise InfeasibleError(
+                    f"{name}: at {len(bad)} of {task.n_waypoints} planned grasp locations the "
+                    f"gripper comes closer to the {others} arm than {arm_clearance_m * 1e3:.0f} "
+                    f"mm in that stage at every tilt of its approach cone, wherever the robot "
+                    f"stands ({where}); the grasp plan must hold the ply elsewhere there"
+                )
 
         exhaustive = grasp_plan is not None
         rejected: list[tuple[int, float]] = []
@@ -450,7 +515,5 @@ def place_cell(
             RobotPlacement(name, task, ev, search, "roller" if name == "drape" else "gripper")
         )
     xy = [p.evaluation.placement.xy for p in placed]
-    base = min(
-        float(np.linalg.norm(xy[i] - xy[j])) for i in range(3) for j in range(i + 1, 3)
-    )
+    base = min(float(np.linalg.norm(xy[i] - xy[j])) for i in range(3) for j in range(i + 1, 3))
     return CellPlacement(tuple(placed), clear, base, prep_s, dropped)

@@ -169,3 +169,34 @@ def _shift(dy):
     T = np.zeros((4, 4))
     T[1, 3] = dy
     return T
+
+
+def test_tool_arm_clearance_bounds_every_configuration_and_sees_an_arm_in_the_way(field_d, mold_d):
+    from plans.placement.cell import tool_arm_clearance
+    from plans.placement.tasks import GraspLocation, grasp_task
+    from plans.robot.tcp_assignment import flange_poses
+    from plans.robot.tools import Gripper
+
+    _, mold, _ = mold_d
+    top = np.array([0.0, 0.0, float(mold.height(np.zeros((1, 2)))[0])]) + [0.0, 0.0, 0.12]
+    edge, out = np.array([1.0, 0.0, 0.0]), np.array([0.0, -1.0, 0.0])
+    far = top + [0.3, 0.0, 0.0]
+    locs = [GraspLocation(top, edge, out, (2, 2)), GraspLocation(far, edge, out, (2, 2))]
+    task = grasp_task(locs, "grasp1", field_d, neighbourhood_m=0.0)
+    # Another arm: one sphere of 5 cm at the first location, used in stage 2 only.
+    arm = (np.array([[top]]), np.array([0.05]), np.array([[2, 2]]))
+    best, slack = tool_arm_clearance(task, Gripper(), [arm])
+    assert best[0] < -0.02  # the gripper holds the ply inside it at every tilt
+    assert best[1] > 0.1
+    assert 0.0 < slack < 0.002
+    # an upper bound of what any one tilt keeps (here the cone's centre and one edge)
+    ts = Gripper().spheres()
+    for tilt in (0.0, task.cone_rad):
+        T_f = flange_poses(task.T_mold_waypoints[0][1:], task.T_flange_tcp[0][1:], np.array([tilt]))
+        c = T_f.reshape(4, 4)[:3, :3] @ ts.centers_flange.T
+        c = c.T + T_f.reshape(4, 4)[:3, 3]
+        gap = float((np.linalg.norm(c - top, axis=1) - 0.05 - ts.radii).min())
+        assert best[1] >= gap - 1e-12
+    # in a stage the other arm is not used, nothing is in the way
+    arm_later = (arm[0], arm[1], np.array([[3, 3]]))
+    assert np.isinf(tool_arm_clearance(task, Gripper(), [arm_later])[0]).all()
