@@ -160,7 +160,7 @@ class GraspProblem:
                     why = (
                         f"the open jaw of the gripper cannot approach any of its {len(avail)} "
                         "grasp points left without touching the mold, at any location of the "
-                        "search box; raise grasp.max_height_m or y_range_m"
+                        "search box; allow other edges (expert.grasp_edges) or use other stages"
                         if avail
                         else "every grasp point on its edges is conformed by then; use fewer "
                         "stages, allow more edges (expert.grasp_edges) or move the partition"
