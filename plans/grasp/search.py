@@ -177,9 +177,11 @@ class _Worker:
         move goes first (the collision term has no gradient, but its slope persists), and the
         first move that lowers the stage cost is taken. A location is final when none of its
         four neighbours is cheaper, as in steepest descent, but a move usually costs one solve
-        instead of three or four. Unit lattice steps: coarser steps were tried and cost more
-        solves, because a long move is far from the warm start and the solve needs more Newton
-        steps.
+        instead of three or four. Only locations the open jaw reaches count
+        (:meth:`GraspProblem.allowed`); a move into one it does not is replaced by the diagonal
+        step beside it that stays reachable. Unit lattice steps: coarser steps were tried and
+        cost more solves, because a long move is far from the warm start and the solve needs
+        more Newton steps.
         """
         p = self.p
         s0, u0 = self.solves, self.unconverged
