@@ -1,11 +1,13 @@
 """A voxel signed-distance field of a mold, for clearance and collision queries (Sec. 6.3).
 
 Built once per mold with ``scipy.ndimage.distance_transform_edt`` and queried by trilinear
-interpolation; it knows only an occupancy grid, not the mold's shape.
+interpolation. Near the surface, where clearances and contacts are decided, the transform's
+values can be replaced by the solid's exact distances (``Mold.distance_field`` does).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +37,8 @@ class DistanceField:
         origin: np.ndarray,
         resolution: float,
         near: np.ndarray | None = None,
+        exact: Callable[[np.ndarray], np.ndarray] | None = None,
+        band: float = 3.0,
     ) -> DistanceField:
         """Build the field from a boolean grid ``(nx, ny, nz)`` of voxels inside the solid.
 
@@ -51,6 +55,10 @@ class DistanceField:
                 surface (for a height field, the distance to the tangent plane under each
                 centre). Where they agree with the transform to within a voxel they replace
                 it, which takes the half-voxel quantisation out of near-contact queries.
+            exact: Optionally, the solid's exact signed distance at points ``(n, 3)``; it
+                replaces the transform at the centres within ``band`` voxels of the surface
+                (where clearances and contacts are decided), and ``near`` is then not used.
+            band: See ``exact``.
         """
         occupied = np.asarray(occupied, dtype=bool)
         if not occupied.any():
@@ -59,7 +67,11 @@ class DistanceField:
         inside = ndimage.distance_transform_edt(occupied, sampling=resolution)
         half = 0.5 * resolution
         sdf = np.where(occupied, -(inside - half), outside - half)
-        if near is not None:
+        if exact is not None:
+            idx = np.nonzero(np.abs(sdf) < band * resolution)
+            centres = np.asarray(origin, dtype=float) + resolution * np.stack(idx, axis=1)
+            sdf[idx] = exact(centres)
+        elif near is not None:
             use = (np.abs(sdf) < 2.0 * resolution) & (np.abs(near - sdf) < resolution)
             sdf = np.where(use, near, sdf)
         sdf = sdf.astype(np.float32)

@@ -90,8 +90,16 @@ class Mold:
             return cached
         fp = self.footprint
         side = min(clearance, 0.15)
-        xs = np.arange(fp.u_min - side, fp.u_max + side + resolution, resolution)
-        ys = np.arange(fp.v_min - side, fp.v_max + side + resolution, resolution)
+        # Voxel centres at whole multiples of the resolution, so that a mold symmetric about
+        # an axis is rasterised symmetrically: with an accumulated arange the profile ends of
+        # mold B (|y| <= 90 mm) fell a voxel apart on its two sides.
+        def axis(lo: float, hi: float) -> np.ndarray:
+            return resolution * np.arange(
+                np.floor(lo / resolution + 1e-9), np.ceil(hi / resolution - 1e-9) + 1.0
+            )
+
+        xs = axis(fp.u_min - side, fp.u_max + side)
+        ys = axis(fp.v_min - side, fp.v_max + side)
         zs = np.arange(-2 * resolution, self.height_m + clearance + resolution, resolution)
         gx, gy = np.meshgrid(xs, ys, indexing="ij")
         on = fp.contains(gx, gy)
@@ -99,13 +107,104 @@ class Mold:
         top = np.where(on, z, 0.0)
         # The table under the mold is solid too: the ply must not pass under the flange.
         occupied = (zs[None, None, :] <= top[:, :, None]) | (zs <= 0.0)
-        cos_slope = np.where(on, 1.0 / np.sqrt(1.0 + zx**2 + zy**2), 1.0)
-        near = (zs[None, None, :] - top[:, :, None]) * cos_slope[:, :, None]
         df = DistanceField.from_occupancy(
-            occupied, np.array([xs[0], ys[0], zs[0]]), resolution, near=near
+            occupied,
+            np.array([xs[0], ys[0], zs[0]]),
+            resolution,
+            exact=self._signed_distance_fn(0.5 * resolution),
         )
         self._fields[resolution] = df
         return df
+
+    def _signed_distance_fn(self, step: float):
+        """The solid's signed distance (positive outside), from its boundary sampled every ``step``.
+
+        The solid is the height field over the footprint with the table (z <= 0) under it. Its
+        boundary is sampled on the top and the four side walls with outward normals; a query
+        takes the nearest sample and the distance to its tangent plane, which is exact for a
+        plane and second order in ``step`` on a curved face (a few micrometres on these molds),
+        or the distance to the sample itself where the point lies beyond an edge. The table
+        top off the footprint is exact. The sign is that of the solid's own inside test, so it
+        does not depend on the grid (a voxel transform of the occupancy put the side walls a
+        voxel apart on the two sides of a symmetric mold).
+        """
+        from scipy.spatial import cKDTree
+
+        fp = self.footprint
+        us = np.linspace(fp.u_min, fp.u_max, int(np.ceil((fp.u_max - fp.u_min) / step)) + 1)
+        vs = np.linspace(fp.v_min, fp.v_max, int(np.ceil((fp.v_max - fp.v_min) / step)) + 1)
+        U, V = np.meshgrid(us, vs, indexing="ij")
+        z, zx, zy = self.solid.eval(U, V)
+        pts = [np.stack([U, V, z], axis=-1).reshape(-1, 3)]
+        nrm = np.stack([-zx, -zy, np.ones_like(z)], axis=-1).reshape(-1, 3)
+        nrms = [nrm / np.linalg.norm(nrm, axis=1, keepdims=True)]
+        edges = (
+            (us, np.full_like(us, fp.v_min), (0.0, -1.0)),
+            (us, np.full_like(us, fp.v_max), (0.0, 1.0)),
+            (np.full_like(vs, fp.u_min), vs, (-1.0, 0.0)),
+            (np.full_like(vs, fp.u_max), vs, (1.0, 0.0)),
+        )
+        # Vertical faces inside the footprint (the extruded profiles end in one above the base
+        # plate): where two neighbouring top samples differ by more than the sampling allows,
+        # the step is found by bisection along the segment and sampled down its height.
+        for axis in (0, 1):
+            a = [slice(None, -1) if k == axis else slice(None) for k in range(2)]
+            b = [slice(1, None) if k == axis else slice(None) for k in range(2)]
+            za, zb = z[tuple(a)], z[tuple(b)]
+            jump = np.abs(za - zb) > 4.0 * step
+            if not jump.any():
+                continue
+            pa = np.stack([U[tuple(a)][jump], V[tuple(a)][jump]], axis=1)
+            pb = np.stack([U[tuple(b)][jump], V[tuple(b)][jump]], axis=1)
+            z_a, z_b = za[jump], zb[jump]
+            lo, hi = np.zeros(len(pa)), np.ones(len(pa))
+            for _ in range(12):  # to step / 4096
+                mid = 0.5 * (lo + hi)
+                q = pa + mid[:, None] * (pb - pa)
+                zq = self.solid.eval(q[:, 0], q[:, 1])[0]
+                like_a = np.abs(zq - z_a) <= np.abs(zq - z_b)
+                lo, hi = np.where(like_a, mid, lo), np.where(like_a, hi, mid)
+            foot = pa + (0.5 * (lo + hi))[:, None] * (pb - pa)
+            z_lo, z_hi = np.minimum(z_a, z_b), np.maximum(z_a, z_b)
+            k = np.maximum(np.ceil((z_hi - z_lo) / step).astype(int), 1)
+            t = np.concatenate(
+                [
+                    np.linspace(l0, h0, n, endpoint=False)
+                    for l0, h0, n in zip(z_lo, z_hi, k, strict=True)
+                ]
+            )
+            out = np.zeros((len(pa), 3))
+            out[:, axis] = np.where(z_a > z_b, 1.0, -1.0)  # from the high side to the low
+            pts.append(np.column_stack([np.repeat(foot, k, axis=0), t]))
+            nrms.append(np.repeat(out, k, axis=0))
+        for eu, ev, (nx, ny) in edges:
+            ez = self.solid.eval(eu, ev)[0]
+            k = np.maximum(np.ceil(ez / step).astype(int), 1)
+            t = np.concatenate(
+                [np.linspace(0.0, h, n, endpoint=False) for h, n in zip(ez, k, strict=True)]
+            )
+            pts.append(np.column_stack([np.repeat(eu, k), np.repeat(ev, k), t]))
+            nrms.append(np.tile([nx, ny, 0.0], (int(k.sum()), 1)))
+        samples, normals = np.concatenate(pts), np.concatenate(nrms)
+        tree = cKDTree(samples)
+
+        def fn(p: np.ndarray) -> np.ndarray:
+            p = np.asarray(p, dtype=float).reshape(-1, 3)
+            dist, j = tree.query(p)
+            rel = p - samples[j]
+            along = np.sum(rel * normals[j], axis=1)
+            lateral = np.linalg.norm(rel - along[:, None] * normals[j], axis=1)
+            # The tangent plane where the sample is the foot point (to within the sampling),
+            # the sample itself beyond an edge or a corner.
+            mag = np.where(lateral <= step, np.abs(along), dist)
+            on = fp.contains(p[:, 0], p[:, 1])
+            top = np.where(on, self.solid.eval(p[:, 0], p[:, 1])[0], 0.0)
+            inside = (on & (p[:, 2] <= top)) | (p[:, 2] <= 0.0)
+            # The table's top, off the footprint.
+            mag = np.where(~on, np.minimum(mag, np.abs(p[:, 2])), mag)
+            return np.where(inside, -mag, mag)
+
+        return fn
 
     def check_height_field_under(self, p_mold: np.ndarray) -> None:
         """Raise :class:`MoldError` if any point ``(n, 3)`` lies over an undercut of the mesh."""

@@ -183,3 +183,40 @@ def test_distance_field_sphere():
 def test_distance_field_resolution_bound():
     with pytest.raises(ValueError):
         builtin("D").distance_field(0.01)
+
+
+def test_exact_signed_distance_matches_the_sphere_and_the_table():
+    mold = builtin("sphere")
+    fn = mold._signed_distance_fn(0.0025)
+    centre = np.array([0.0, 0.0, 0.02 - (0.3 - 0.08)])
+    rng = np.random.default_rng(4)
+    d = rng.uniform(-0.01, 0.03, 2000)
+    th = rng.uniform(0, 0.45, 2000)
+    ph = rng.uniform(0, 2 * np.pi, 2000)
+    u = np.column_stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)])
+    p = centre + u * (0.3 + d)[:, None]
+    assert np.abs(fn(p) - d).max() < 2e-5  # second order in the 2.5 mm sampling
+    # beside the footprint, above the table: the height above it, or the distance to the wall
+    fp = mold.footprint
+    q = np.array([[fp.u_max + 0.1, 0.0, 0.004], [fp.u_max + 0.003, 0.0, 0.01]])
+    assert np.allclose(fn(q), [0.004, 0.003], atol=1e-9)
+    assert fn(np.array([[0.0, 0.0, 0.0]]))[0] < 0.0  # inside
+
+
+def test_distance_field_is_mirror_symmetric_on_a_symmetric_mold():
+    """The field no longer depends on where the voxel grid puts the mold's side walls."""
+    mold = builtin("B")
+    df = mold.distance_field()
+    fn = mold._signed_distance_fn(0.0025)
+    rng = np.random.default_rng(5)
+    fp = mold.footprint
+    p = np.column_stack([
+        rng.uniform(fp.u_min - 0.03, fp.u_max + 0.03, 20000),
+        rng.uniform(0.0, fp.v_max + 0.03, 20000),
+        rng.uniform(0.0, mold.height_m + 0.02, 20000),
+    ])  # fmt: skip
+    d = fn(p)
+    near = (d > 0.002) & (d < 0.012)
+    a, b = df.distance(p[near]), df.distance(p[near] * [1.0, -1.0, 1.0])
+    assert np.percentile(np.abs(a - b), 95) < 1e-3  # the voxel transform: 5 mm
+    assert np.percentile(np.abs(a - d[near]), 95) < 1.5e-3
