@@ -120,13 +120,12 @@ class Mold:
         """The solid's signed distance (positive outside), from its boundary sampled every ``step``.
 
         The solid is the height field over the footprint with the table (z <= 0) under it. Its
-        boundary is sampled on the top and the four side walls with outward normals; a query
-        takes the nearest sample and the distance to its tangent plane, which is exact for a
-        plane and second order in ``step`` on a curved face (a few micrometres on these molds),
-        or the distance to the sample itself where the point lies beyond an edge. The table
-        top off the footprint is exact. The sign is that of the solid's own inside test, so it
-        does not depend on the grid (a voxel transform of the occupancy put the side walls a
-        voxel apart on the two sides of a symmetric mold).
+        boundary is sampled on the top, the four side walls and any vertical face inside the
+        footprint, with outward normals; a query takes the nearest sample and the distance to
+        its tangent plane, which is exact for a plane and second order in ``step`` on a curved
+        face (6 um from the analytic sphere at 2.5 mm), or the distance to the sample itself
+        where the point lies beyond an edge. The table top off the footprint is exact. The
+        sign is that of the solid's own inside test, not of a rasterised occupancy.
         """
         from scipy.spatial import cKDTree
 
