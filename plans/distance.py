@@ -36,7 +36,6 @@ class DistanceField:
         occupied: np.ndarray,
         origin: np.ndarray,
         resolution: float,
-        near: np.ndarray | None = None,
         exact: Callable[[np.ndarray], np.ndarray] | None = None,
         band: float = 3.0,
     ) -> DistanceField:
@@ -51,13 +50,10 @@ class DistanceField:
             occupied: Voxels whose centre is inside the solid.
             origin: Mold coordinates of voxel ``[0, 0, 0]``'s centre, m.
             resolution: Voxel edge, m.
-            near: Optional sub-voxel signed distances ``(nx, ny, nz)`` valid close to the
-                surface (for a height field, the distance to the tangent plane under each
-                centre). Where they agree with the transform to within a voxel they replace
-                it, which takes the half-voxel quantisation out of near-contact queries.
             exact: Optionally, the solid's exact signed distance at points ``(n, 3)``; it
-                replaces the transform at the centres within ``band`` voxels of the surface
-                (where clearances and contacts are decided), and ``near`` is then not used.
+                replaces the transform at the centres within ``band`` voxels of the surface,
+                where clearances and contacts are decided (the transform alone is off by up
+                to half a voxel there).
             band: See ``exact``.
         """
         occupied = np.asarray(occupied, dtype=bool)
@@ -71,9 +67,6 @@ class DistanceField:
             idx = np.nonzero(np.abs(sdf) < band * resolution)
             centres = np.asarray(origin, dtype=float) + resolution * np.stack(idx, axis=1)
             sdf[idx] = exact(centres)
-        elif near is not None:
-            use = (np.abs(sdf) < 2.0 * resolution) & (np.abs(near - sdf) < resolution)
-            sdf = np.where(use, near, sdf)
         sdf = sdf.astype(np.float32)
         grad = np.stack(np.gradient(sdf, resolution), axis=0).astype(np.float32)
         return cls(np.asarray(origin, dtype=float), float(resolution), sdf, grad)
