@@ -103,8 +103,7 @@ class Mold:
         zs = np.arange(-2 * resolution, self.height_m + clearance + resolution, resolution)
         gx, gy = np.meshgrid(xs, ys, indexing="ij")
         on = fp.contains(gx, gy)
-        z, zx, zy = self.solid.eval(gx, gy)
-        top = np.where(on, z, 0.0)
+        top = np.where(on, self.solid.eval(gx, gy)[0], 0.0)
         # The table under the mold is solid too: the ply must not pass under the flange.
         occupied = (zs[None, None, :] <= top[:, :, None]) | (zs <= 0.0)
         df = DistanceField.from_occupancy(

@@ -257,11 +257,7 @@ class GraspProblem:
                 for k in range(nz + 1)]  # fmt: skip
 
     def reachable_many(self, gp: int, yzs: list[tuple[float, float]]) -> np.ndarray:
-        """:meth:`reachable` for many lattice locations of one grasp point in one pass."""
-        return self._check_reach(gp, yzs)
-
-    def _check_reach(self, gp: int, yzs: list[tuple[float, float]]) -> np.ndarray:
-        """:meth:`reachable` for many lattice locations of one grasp point, memoised."""
+        """:meth:`reachable` for many lattice locations of one grasp point, in one memoised pass."""
         todo = [yz for yz in yzs if (gp, yz) not in self._reach]
         if todo and self.jaw is not None:
             f = self._frames[gp]
@@ -280,7 +276,7 @@ class GraspProblem:
         (:class:`plans.grasp.approach.JawApproach`); where none does, no robot position can
         hold the ply there, so the search never goes there. Always True without the check.
         """
-        return bool(self._check_reach(gp, [yz])[0])
+        return bool(self.reachable_many(gp, [yz])[0])
 
     def allowed(self, gp: int, yz: tuple[float, float]) -> bool:
         """Whether the search may hold ``gp`` at ``yz``: in the box and reachable by the jaw."""
@@ -291,9 +287,9 @@ class GraspProblem:
             return True
         s = self.settings
         top = [self.snap((y, s.max_height_m)) for y in (0.0, s.y_range_m, -s.y_range_m)]
-        if self._check_reach(gp, top).any():
+        if self.reachable_many(gp, top).any():
             return True
-        return bool(self._check_reach(gp, self._lattice()).any())
+        return bool(self.reachable_many(gp, self._lattice()).any())
 
     def nearest_reachable(self, gp: int, yz: tuple[float, float]) -> tuple[float, float]:
         """The lattice location the jaw can reach nearest to ``yz`` (higher first on ties)."""
@@ -315,7 +311,7 @@ class GraspProblem:
                 key=lambda c: ((c[0] - yz[0]) ** 2 + (c[1] - yz[1]) ** 2, -c[1], c[0]),
             )
             if ring:
-                ok = self._check_reach(gp, ring)
+                ok = self.reachable_many(gp, ring)
                 if ok.any():
                     return ring[int(np.argmax(ok))]
         raise InfeasibleError(
