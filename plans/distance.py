@@ -7,10 +7,12 @@ values can be replaced by the solid's exact distances (``Mold.distance_field`` d
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from scipy import ndimage
 
 
@@ -88,7 +90,18 @@ class DistanceField:
         return clamped.T, extra
 
     def distance(self, p_mold: np.ndarray) -> np.ndarray:
-        """Return signed distances (n,) of points ``(n, 3)`` in the mold frame, m."""
+        """Return signed distances (n,) of points ``(n, 3)`` in the mold frame, m.
+
+        Trilinear in the voxel centres' values, continued outside the grid by the distance
+        to its boundary (a compiled loop; :meth:`distance_reference` is the same through
+        ``scipy.ndimage.map_coordinates``, about ten times slower on the few dozen points a
+        robot's spheres query at once).
+        """
+        p = np.ascontiguousarray(np.asarray(p_mold, dtype=float).reshape(-1, 3))
+        return _trilinear(self.sdf, self.origin, self.resolution, p)
+
+    def distance_reference(self, p_mold: np.ndarray) -> np.ndarray:
+        """:meth:`distance` through ``scipy.ndimage.map_coordinates`` (the tests' reference)."""
         idx, extra = self._index(p_mold)
         d = ndimage.map_coordinates(self.sdf, idx, order=1, mode="nearest")
         return d + extra
@@ -100,3 +113,45 @@ class DistanceField:
             [ndimage.map_coordinates(g, idx, order=1, mode="nearest") for g in self.grad],
             axis=1,
         )
+
+
+@njit(cache=True)
+def _trilinear(sdf, origin, resolution, P):
+    """Trilinear interpolation of ``sdf`` at mold points ``P`` (n, 3), clamped to the grid.
+
+    Plus the distance from each point to the grid where it lies outside. The interpolated
+    value is rounded to float32 as ``map_coordinates`` does on a float32 grid.
+    """
+    nx, ny, nz = sdf.shape
+    out = np.empty(P.shape[0])
+    hi = (nx - 1.0, ny - 1.0, nz - 1.0)
+    for k in range(P.shape[0]):
+        extra2 = 0.0
+        f = np.empty(3)
+        i0 = np.empty(3, dtype=np.int64)
+        for a in range(3):
+            x = (P[k, a] - origin[a]) / resolution
+            c = min(max(x, 0.0), hi[a])
+            extra2 += ((x - c) * resolution) ** 2
+            n = sdf.shape[a]
+            i = int(math.floor(c))
+            if i > n - 2:
+                i = n - 2
+            if i < 0:
+                i = 0
+            i0[a] = i
+            f[a] = c - i if n > 1 else 0.0
+        i, j, l = i0[0], i0[1], i0[2]
+        i1 = min(i + 1, nx - 1)
+        j1 = min(j + 1, ny - 1)
+        l1 = min(l + 1, nz - 1)
+        fx, fy, fz = f[0], f[1], f[2]
+        c00 = sdf[i, j, l] * (1.0 - fx) + sdf[i1, j, l] * fx
+        c10 = sdf[i, j1, l] * (1.0 - fx) + sdf[i1, j1, l] * fx
+        c01 = sdf[i, j, l1] * (1.0 - fx) + sdf[i1, j, l1] * fx
+        c11 = sdf[i, j1, l1] * (1.0 - fx) + sdf[i1, j1, l1] * fx
+        c0 = c00 * (1.0 - fy) + c10 * fy
+        c1 = c01 * (1.0 - fy) + c11 * fy
+        d = np.float32(c0 * (1.0 - fz) + c1 * fz)
+        out[k] = np.float64(d) + math.sqrt(extra2)
+    return out

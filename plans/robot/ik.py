@@ -8,6 +8,7 @@ A returned configuration always lies within the joint limits; a failure names th
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -17,6 +18,7 @@ import pinocchio as pin
 from scipy.linalg.lapack import dposv as _dposv
 
 from plans.errors import LayupError
+from plans.robot import _ik_kernel as _kern
 from plans.robot.model import (
     N_JOINTS,
     Iiwa14,
@@ -313,6 +315,21 @@ class _Context:
     a_prev: np.ndarray | None = None
     na_prev: float = 1.0
 
+    @functools.cached_property
+    def kernel_q(self) -> np.ndarray:
+        """``q_prev`` for the compiled kernel (zeros when there is none)."""
+        return np.zeros(N_JOINTS) if self.q_prev is None else np.array(self.q_prev)
+
+    @functools.cached_property
+    def kernel_a(self) -> np.ndarray:
+        """``a_prev`` for the compiled kernel (zeros when there is none)."""
+        return np.zeros(6 * N_JOINTS) if self.a_prev is None else np.array(self.a_prev)
+
+    @functools.cached_property
+    def kernel_twist(self) -> np.ndarray:
+        """``twist`` for the compiled kernel (zeros when there is none)."""
+        return np.zeros(6) if self.twist is None else np.array(self.twist)
+
     def correlation(self, J: np.ndarray) -> float:
         """Pearson correlation of ``J`` with the previous waypoint's Jacobian.
 
@@ -335,6 +352,12 @@ class _Flags:
     force: bool
     collision: bool
     max_step: float
+
+    @functools.cached_property
+    def kernel_flags(self) -> np.ndarray:
+        """Singularity, continuity, velocity and force as 0/1 for the compiled kernel."""
+        return np.array([self.singularity, self.continuity, self.velocity, self.force],
+                        dtype=np.int64)  # fmt: skip
 
     @property
     def pose_only(self) -> bool:
@@ -368,6 +391,9 @@ class ConstrainedIk:
         T_mold_base: pose of the robot base in the mold frame (4, 4).
         sequence: how constraints are applied (Table 7).
         seed: seed or generator for random restarts.
+        compiled: run the descent of every stage without the collision term in the compiled
+            kernel (:mod:`plans.robot._ik_kernel`); False runs the numpy reference, which
+            the tests compare it against.
     """
 
     def __init__(
@@ -379,6 +405,7 @@ class ConstrainedIk:
         T_mold_base: np.ndarray | None = None,
         sequence: ConstraintSequence = ConstraintSequence.SUCCESSIVE,
         seed: int | np.random.Generator = 0,
+        compiled: bool = True,
     ) -> None:
         if (field is None) != (spheres is None):
             raise LayupError("collision checking needs both a sphere model and a distance field")
@@ -395,6 +422,15 @@ class ConstrainedIk:
         self._lo, self._hi = lim.q_min, lim.q_max
         self._qd = lim.qd_max * self.settings.velocity_ratio
         self._tau = lim.tau_max * self.settings.torque_ratio
+        self.compiled = bool(compiled)
+        if self.compiled:
+            st = self.settings
+            self._kern_settings = np.concatenate([
+                [st.position_tol_m, st.orientation_tol_rad, st.min_manipulability,
+                 st.min_jacobian_correlation, st.max_joint_step_rad, st.contact_force_n],
+                self._qd, self._tau,
+            ])  # fmt: skip
+            self._kern_robot = _kernel_robot(robot)
 
     # -- public API ---------------------------------------------------------------------
 
@@ -544,7 +580,7 @@ class ConstrainedIk:
             elif attempt > 0:
                 q = np.clip(q_start + self.rng.normal(0.0, 0.25, N_JOINTS), lo, hi)
             if target.cone_rad is not None:
-                if self._residuals(target, q, ctx, flags)[4]:
+                if self._done(target, q, ctx, flags):
                     return q, iterations, attempt, True
                 # Aim at the cone's centre first: the 6-D problem converges in fewer steps,
                 # and the tolerance is then only spent where a constraint needs it.
@@ -579,6 +615,14 @@ class ConstrainedIk:
         within the task's null space, so a constraint that the redundancy can satisfy never
         trades off pose accuracy, and one it cannot shows up as that constraint failing.
         """
+        if self.compiled and not active.collision:
+            # Fresh writeable arrays throughout: numba compiles one specialisation per
+            # read-only/writeable combination of its arguments.
+            q, kind, value, it, done = _kern.lm(
+                np.array(q, dtype=float), np.array(lo), np.array(hi), self.settings.max_iterations,
+                active.max_step, *self._kernel_args(target, ctx, active),
+            )  # fmt: skip
+            return q, (int(kind), float(value)), int(it), bool(done)
         r, Jr, h, G, done, task_ok = self._residuals(target, q, ctx, active)
         hh = float(h @ h) if len(h) else 0.0
         cost = float(r @ r) + hh
@@ -654,6 +698,33 @@ class ConstrainedIk:
         if done:
             return q, (0, 0.0), it, True
         return best_q, best_rank, it, False
+
+    def _done(self, target: IkTarget, q: np.ndarray, ctx: _Context, active: _Flags) -> bool:
+        """Whether ``q`` already ends the stage (task within tolerance, no penalty active)."""
+        if self.compiled and not active.collision:
+            r, Jr = np.empty(7), np.empty((7, N_JOINTS))
+            h, G = np.empty(_kern.MAX_PENALTY_ROWS), np.empty((_kern.MAX_PENALTY_ROWS, N_JOINTS))
+            args = self._kernel_args(target, ctx, active)
+            return bool(_kern.residuals(np.array(q, dtype=float), *args, r, Jr, h, G)[2])
+        return self._residuals(target, q, ctx, active)[4]
+
+    def _kernel_args(self, target: IkTarget, ctx: _Context, active: _Flags) -> tuple:
+        """The compiled kernel's arguments after ``q`` for this target, context and stage."""
+        k = target.__dict__.get("_kernel")
+        if k is None:
+            Mtb = target._M_target_base
+            T7 = self.robot.T_link7_flange @ target.T_flange_tcp
+            k = (
+                T7,
+                (np.array(target.T_base_target), np.array(Mtb.rotation),
+                 np.array(Mtb.translation)),
+                -1.0 if target.cone_rad is None else float(target.cone_rad),
+            )  # fmt: skip
+            object.__setattr__(target, "_kernel", k)  # derived data, not state
+        return (
+            self._kern_robot, k[0], k[1], k[2], active.kernel_flags,
+            ctx.kernel_q, ctx.kernel_a, ctx.na_prev, ctx.kernel_twist, self._kern_settings,
+        )  # fmt: skip
 
     # -- residuals -------------------------------------------------------------------------
 
@@ -986,6 +1057,23 @@ class ConstrainedIk:
 
 
 _EYE7 = np.eye(N_JOINTS)
+
+
+def _kernel_robot(robot: Iiwa14) -> tuple[np.ndarray, ...]:
+    """The compiled kernel's robot model: joint placements, link masses and centres, gravity."""
+    k = robot.__dict__.get("_ik_kernel_model")
+    if k is None:
+        model = robot.pinocchio_model
+        inertias = [model.inertias[j] for j in range(1, N_JOINTS + 1)]
+        k = (
+            np.ascontiguousarray(robot._R_place),
+            np.ascontiguousarray(robot._p_place),
+            np.array([I.mass for I in inertias]),
+            np.array([I.lever for I in inertias]),
+            np.array(model.gravity.linear, dtype=float),
+        )
+        robot.__dict__["_ik_kernel_model"] = k
+    return k
 
 
 def _spd_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:

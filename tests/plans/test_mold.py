@@ -220,3 +220,12 @@ def test_distance_field_is_mirror_symmetric_on_a_symmetric_mold():
     a, b = df.distance(p[near]), df.distance(p[near] * [1.0, -1.0, 1.0])
     assert np.percentile(np.abs(a - b), 95) < 1e-3  # the voxel transform: 5 mm
     assert np.percentile(np.abs(a - d[near]), 95) < 1.5e-3
+
+
+def test_compiled_distance_equals_map_coordinates_inside_and_outside_the_grid():
+    field = builtin("D").distance_field()
+    rng = np.random.default_rng(0)
+    lo = field.origin - 0.1
+    hi = field.origin + np.array(field.shape) * field.resolution + 0.1
+    P = rng.uniform(lo, hi, size=(5000, 3))
+    np.testing.assert_array_equal(field.distance(P), field.distance_reference(P))
