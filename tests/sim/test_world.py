@@ -183,15 +183,15 @@ def _rest_move_spike_press(sleep: bool) -> tuple[list[np.ndarray], list[float]]:
 
 
 def test_resting_arms_may_sleep_and_sleeping_changes_nothing():
-    awake, t_awake = _rest_move_spike_press(sleep=False)
-    asleep, t_asleep = _rest_move_spike_press(sleep=True)
+    awake, _ = _rest_move_spike_press(sleep=False)
+    asleep, _ = _rest_move_spike_press(sleep=True)
     for a, b in zip(awake, asleep, strict=True):
         np.testing.assert_allclose(b, a, atol=1e-6)
     # The spike moved the arm (it was woken), and so did impedance under the second spike.
     assert np.abs(asleep[4] - asleep[3]).max() > 1e-7
     assert np.abs(asleep[6] - asleep[5]).max() > 1e-5
-    # Asleep, a resting arm costs the physics a fraction of its awake cost.
-    assert t_asleep[1] < 0.5 * t_awake[1]
+    # What sleeping saves is measured by `layup bench sim` (its all_awake column), not here:
+    # a timing ratio in a unit test failed under the parallel suite's load.
 
 
 @pytest.fixture(params=[False, True], ids=["ply_in_process", "ply_worker"])
