@@ -117,6 +117,17 @@ class ExactEvaluator:
         self._table_p = T[:, :3, 3]
         self._table_z = T[:, :3, 2]
         self._table_y = T[:, :3, 1]
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Load the IK's compiled kernels now, before any search forks its workers.
+
+        Each process otherwise loads them (about 0.1-0.3 s) with its first waypoint, inside
+        the time to the first placement.
+        """
+        if self.task.T_mold_waypoints and len(self.task.T_mold_waypoints[0]):
+            placement = Placement(0.0, 0.0, 0.0)
+            self._ik(placement, 0).load_kernels(self.targets(placement, 0)[0], self._table_q[0])
 
     def start_guess(
         self,

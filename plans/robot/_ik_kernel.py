@@ -21,6 +21,8 @@ import math
 import numpy as np
 from numba import njit
 
+from plans.distance import _trilinear
+
 N = 7
 #: Penalty rows at most: singularity 1, joint steps 7, correlation 1, speeds 7, torques 7.
 MAX_PENALTY_ROWS = 23
@@ -787,3 +789,121 @@ def lm(
     if done:
         return q, 0, 0.0, it, True
     return best_q, bk, bv, it, False
+
+
+@njit(cache=True)
+def sphere_clearance(Z, O, Rj, links, centers, radii, T_mold_base, sdf, origin, resolution):
+    """Signed clearances ``d - r`` of spheres on the links (link 0 is the base) to a field.
+
+    ``links`` (m,) and ``centers`` (m, 3) place the spheres in their link frames; the joint
+    frames come from :func:`chain`; ``T_mold_base`` is the base in the field's frame.
+    """
+    m = links.shape[0]
+    P = np.empty((m, 3))
+    for s in range(m):
+        k = links[s]
+        c = centers[s]
+        for a in range(3):
+            if k == 0:
+                x = c[a]
+            else:
+                R = Rj[k - 1]
+                x = O[k - 1, a] + R[a, 0] * c[0] + R[a, 1] * c[1] + R[a, 2] * c[2]
+            P[s, a] = x
+    Pm = np.empty((m, 3))
+    for s in range(m):
+        for a in range(3):
+            Pm[s, a] = (
+                T_mold_base[a, 0] * P[s, 0] + T_mold_base[a, 1] * P[s, 1]
+                + T_mold_base[a, 2] * P[s, 2] + T_mold_base[a, 3]
+            )  # fmt: skip
+    d = _trilinear(sdf, origin, resolution, Pm)
+    return d - radii
+
+
+@njit(cache=True)
+def solve_first_attempts(
+    q, q_min, q_max, qd_max, max_iterations, sing, robot, T7_tcp, target, centre, cone,
+    ctx_q, ctx_a, ctx_na, ctx_twist, ctx_dt, has_prev, has_twist, st,
+    check_collision, links, centers, radii, required, T_mold_base, sdf, origin, resolution,
+):  # fmt: skip
+    """Constraint sequence 3 (Table 7) without restarts, as ``ConstrainedIk.solve``.
+
+    Runs each stage's first attempt, the pose with singularity and continuity, then with
+    velocity and force, and checks the collision. Returns ``(solved, q, iterations,
+    position_error, orientation_error, manipulability)``; ``solved`` is False when a stage
+    needs a restart or the collision stage, which the caller then runs as before (the
+    first attempts use no random numbers, so that repeats exactly what happened here).
+    """
+    iterations = 0
+    fl = np.zeros(4, dtype=np.int64)
+    for stage in range(2):
+        fl[0] = 1 if sing else 0
+        fl[1] = 1 if has_prev else 0
+        fl[2] = 1 if (stage == 1 and has_twist) else 0
+        fl[3] = 1 if stage == 1 else 0
+        max_step = 0.3 if has_prev else 1.0
+        lo = q_min.copy()
+        hi = q_max.copy()
+        if stage == 1 and has_prev and ctx_dt > 0.0:
+            # Eq. 9 is a box around the previous configuration.
+            empty = False
+            for j in range(N):
+                reach = qd_max[j] * ctx_dt
+                lo[j] = max(q_min[j], ctx_q[j] - reach)
+                hi[j] = min(q_max[j], ctx_q[j] + reach)
+                if lo[j] > hi[j]:
+                    empty = True
+            if empty:
+                lo = q_min.copy()
+                hi = q_max.copy()
+        for j in range(N):
+            q[j] = min(max(q[j], lo[j]), hi[j])
+        done = False
+        if cone >= 0.0:
+            r, Jr = np.empty(7), np.empty((7, N))
+            h, G = np.empty(MAX_PENALTY_ROWS), np.empty((MAX_PENALTY_ROWS, N))
+            done = residuals(
+                q, robot, T7_tcp, target, cone, fl, ctx_q, ctx_a, ctx_na, ctx_twist, st,
+                r, Jr, h, G,
+            )[2]  # fmt: skip
+            if not done:
+                q, _, _, it, _ = lm(
+                    q, lo, hi, max_iterations, max_step, robot, T7_tcp, centre, -1.0, fl,
+                    ctx_q, ctx_a, ctx_na, ctx_twist, st,
+                )  # fmt: skip
+                iterations += it
+        if not done:
+            q, _, _, it, done = lm(
+                q, lo, hi, max_iterations, max_step, robot, T7_tcp, target, cone, fl,
+                ctx_q, ctx_a, ctx_na, ctx_twist, st,
+            )  # fmt: skip
+            iterations += it
+        if not done:
+            return False, q, iterations, 0.0, 0.0, 0.0
+    R = np.empty((3, 3))
+    p = np.empty(3)
+    Z = np.empty((N, 3))
+    O = np.empty((N, 3))
+    Rj = np.empty((N, 3, 3))
+    chain(q, robot[0], robot[1], T7_tcp, R, p, Z, O, Rj)
+    if check_collision:
+        clr = sphere_clearance(Z, O, Rj, links, centers, radii, T_mold_base, sdf, origin,
+                               resolution)  # fmt: skip
+        for s in range(clr.shape[0]):
+            if clr[s] < required[s]:
+                return False, q, iterations, 0.0, 0.0, 0.0
+    T_t = target[0]
+    pe = math.sqrt((p[0] - T_t[0, 3]) ** 2 + (p[1] - T_t[1, 3]) ** 2 + (p[2] - T_t[2, 3]) ** 2)
+    if cone < 0.0:
+        w, _ = log3(R @ T_t[:3, :3].T)
+        oe = math.sqrt(w[0] ** 2 + w[1] ** 2 + w[2] ** 2)
+    else:
+        y0, y1, y2 = R[0, 1], R[1, 1], R[2, 1]
+        t0, t1, t2 = T_t[0, 1], T_t[1, 1], T_t[2, 1]
+        ux, uy, uz = y1 * t2 - y2 * t1, y2 * t0 - y0 * t2, y0 * t1 - y1 * t0
+        oe = math.atan2(math.sqrt(ux * ux + uy * uy + uz * uz), y0 * t0 + y1 * t1 + y2 * t2)
+    J = np.empty((6, N))
+    point_jacobian(p, Z, O, J)
+    L = np.empty((6, 6))
+    return True, q, iterations, pe, oe, manipulability(J, L)

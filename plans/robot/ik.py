@@ -17,6 +17,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.linalg.lapack import dposv as _dposv
 
+from plans.distance import DistanceField as VoxelField
 from plans.errors import LayupError
 from plans.robot import _ik_kernel as _kern
 from plans.robot.model import (
@@ -27,7 +28,7 @@ from plans.robot.model import (
     manipulability_gradient,
     manipulability_single,
 )
-from plans.robot.se3 import angle_between, log3, rot_y, skew
+from plans.robot.se3 import angle_between, log3_batch, rot_y, skew
 from plans.robot.spheres import DistanceField, SphereModel
 
 
@@ -431,6 +432,25 @@ class ConstrainedIk:
                 self._qd, self._tau,
             ])  # fmt: skip
             self._kern_robot = _kernel_robot(robot)
+            # Fresh writeable arrays: numba compiles one specialisation per combination of
+            # read-only and writeable arguments.
+            self._kern_lo, self._kern_hi = np.array(self._lo), np.array(self._hi)
+            self._kern_qd = np.array(self._qd)
+            # The kernel interpolates voxel fields itself; any other field is checked here.
+            self._kern_grid = isinstance(field, VoxelField)
+            if self._kern_grid:
+                sp = spheres.spheres
+                self._kern_spheres = (
+                    True, np.array(sp.link, dtype=np.int64), np.array(sp.centers_link, float),
+                    np.array(sp.radii, float), np.array(self._required_clearance()),
+                    np.array(self.T_mold_base), field.sdf, np.array(field.origin, float),
+                    float(field.resolution),
+                )  # fmt: skip
+            else:
+                self._kern_spheres = (
+                    False, np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros(0),
+                    np.eye(4), np.zeros((2, 2, 2), np.float32), np.zeros(3), 1.0,
+                )  # fmt: skip
 
     # -- public API ---------------------------------------------------------------------
 
@@ -458,6 +478,10 @@ class ConstrainedIk:
         """
         ctx = self._context(q_prev, twist, transition_time_s)
         q = np.clip(np.asarray(q_guess, dtype=float).reshape(N_JOINTS), self._lo, self._hi)
+        if self.compiled and self.sequence is ConstraintSequence.SUCCESSIVE:
+            fast = self._solve_first_attempts(target, q, ctx)
+            if fast is not None:
+                return fast
         iterations = restarts = 0
         # Whether every stage ended done (solver margins imply the exact bounds) and the
         # collision was covered by one of them or checked: then the final check can only
@@ -486,6 +510,47 @@ class ConstrainedIk:
                 q = q_stage
             break
         return self._result(target, q, ctx, iterations, restarts, proven and collision_checked)
+
+    def load_kernels(self, target: IkTarget, q: np.ndarray) -> None:
+        """Load the compiled kernels for this solver's argument types now (once a process).
+
+        A first call otherwise loads them from numba's cache (0.1-0.3 s), or compiles them
+        after a change of their source. Solving nothing is changed by this.
+        """
+        if not self.compiled:
+            return
+        q = np.clip(np.asarray(q, dtype=float), self._lo, self._hi)
+        ctx = self._context(q, np.zeros(6), 0.01)
+        flags = _Flags(True, True, True, True, False, _MAX_STEP_WARM)
+        self._done(target, q, ctx, flags)
+        self._lm(target, q, ctx, flags, self._lo, self._hi)
+        if self.sequence is ConstraintSequence.SUCCESSIVE:
+            self._solve_first_attempts(target, q, ctx)
+
+    def _solve_first_attempts(
+        self, target: IkTarget, q: np.ndarray, ctx: _Context
+    ) -> IkResult | None:
+        """Sequence 3 in one compiled call when every stage's first attempt is done.
+
+        Most waypoints of a path are: their predecessor's configuration is a close start.
+        None otherwise (a stage needs a restart, or the collision stage): then :meth:`solve`
+        runs as before, and as the first attempts draw no random numbers, it repeats them.
+        """
+        s = self.settings
+        T7, goal, cone = self._kernel_target(target)
+        centre = self._kernel_target(target._centre)[1]
+        ok, q, iterations, perr, oerr, sigma = _kern.solve_first_attempts(
+            q, self._kern_lo, self._kern_hi, self._kern_qd, s.max_iterations,
+            s.min_manipulability > 0.0, self._kern_robot, T7, goal, centre, cone,
+            ctx.kernel_q, ctx.kernel_a, ctx.na_prev, ctx.kernel_twist,
+            -1.0 if ctx.transition_time_s is None else float(ctx.transition_time_s),
+            ctx.q_prev is not None, ctx.twist is not None, self._kern_settings,
+            *self._kern_spheres,
+        )  # fmt: skip
+        if not ok or (self.field is not None and not self._kern_grid and self._collides(q)):
+            return None
+        q.setflags(write=False)
+        return IkResult(True, q, (), int(iterations), 0, float(perr), float(oerr), float(sigma))
 
     def _pose_met(self, q: np.ndarray, target: IkTarget) -> bool:
         pose = {Constraint.POSITION, Constraint.ORIENTATION, Constraint.TOLERANCE_CONE}
@@ -708,21 +773,25 @@ class ConstrainedIk:
             return bool(_kern.residuals(np.array(q, dtype=float), *args, r, Jr, h, G)[2])
         return self._residuals(target, q, ctx, active)[4]
 
-    def _kernel_args(self, target: IkTarget, ctx: _Context, active: _Flags) -> tuple:
-        """The compiled kernel's arguments after ``q`` for this target, context and stage."""
+    def _kernel_target(self, target: IkTarget) -> tuple:
+        """The TCP in the link-7 frame, the target frames and the cone, for the kernel."""
         k = target.__dict__.get("_kernel")
         if k is None:
             Mtb = target._M_target_base
-            T7 = self.robot.T_link7_flange @ target.T_flange_tcp
             k = (
-                T7,
+                self.robot.T_link7_flange @ target.T_flange_tcp,
                 (np.array(target.T_base_target), np.array(Mtb.rotation),
                  np.array(Mtb.translation)),
                 -1.0 if target.cone_rad is None else float(target.cone_rad),
             )  # fmt: skip
             object.__setattr__(target, "_kernel", k)  # derived data, not state
+        return k
+
+    def _kernel_args(self, target: IkTarget, ctx: _Context, active: _Flags) -> tuple:
+        """The compiled kernel's arguments after ``q`` for this target, context and stage."""
+        T7, goal, cone = self._kernel_target(target)
         return (
-            self._kern_robot, k[0], k[1], k[2], active.kernel_flags,
+            self._kern_robot, T7, goal, cone, active.kernel_flags,
             ctx.kernel_q, ctx.kernel_a, ctx.na_prev, ctx.kernel_twist, self._kern_settings,
         )  # fmt: skip
 
@@ -1186,19 +1255,22 @@ def path_twists(
     if not speed_mps > 0.0:
         raise LayupError(f"speed_mps must be positive, got {speed_mps}")
     n = len(targets)
-    P = np.array([t.T_base_target[:3, 3] for t in targets])
+    T = np.array([t.T_base_target for t in targets])
+    P = T[:, :3, 3]
     twists = np.zeros((n, 6))
     dts = np.zeros(n)
-    for i in range(1, n):
-        seg = float(np.linalg.norm(P[i] - P[i - 1]))
-        dts[i] = seg / speed_mps
-    for i in range(n):
-        a, b = (i, i + 1) if i + 1 < n else (i - 1, i)
-        if a < 0 or dts[b] <= 0.0:
-            continue
-        Ra, Rb = targets[a].T_base_target[:3, :3], targets[b].T_base_target[:3, :3]
-        twists[i, :3] = (P[b] - P[a]) / dts[b]
-        twists[i, 3:] = log3(Rb @ Ra.T) / dts[b]
+    if n < 2:
+        return twists, dts
+    dts[1:] = np.linalg.norm(P[1:] - P[:-1], axis=1) / speed_mps
+    # Waypoint i's twist runs from a = i to b = i + 1; the last one repeats the segment before.
+    a = np.arange(n)
+    a[-1] = n - 2
+    b = a + 1
+    ok = dts[b] > 0.0
+    a, b = a[ok], b[ok]
+    rel = T[b, :3, :3] @ np.swapaxes(T[a, :3, :3], 1, 2)
+    twists[ok, :3] = (P[b] - P[a]) / dts[b][:, None]
+    twists[ok, 3:] = log3_batch(rel) / dts[b][:, None]
     return twists, dts
 
 

@@ -78,6 +78,20 @@ def log3(R: np.ndarray) -> np.ndarray:
     return theta / (2.0 * np.sin(theta)) * w
 
 
+def log3_batch(R: np.ndarray) -> np.ndarray:
+    """:func:`log3` of a stack of rotation matrices (n, 3, 3): rotation vectors (n, 3)."""
+    R = np.asarray(R, dtype=float).reshape(-1, 3, 3)
+    cos_theta = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) * 0.5, -1.0, 1.0)
+    theta = np.arccos(cos_theta)
+    w = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)
+    small = theta < 1e-6
+    sin = np.where(small, 1.0, np.sin(theta))
+    out = np.where(small[:, None], 0.5 * w, (theta / (2.0 * sin))[:, None] * w)
+    for i in np.nonzero(np.pi - theta < 1e-4)[0]:
+        out[i] = log3(R[i])
+    return out
+
+
 def left_jacobian_inverse(phi: np.ndarray) -> np.ndarray:
     """Return J_l^{-1}(phi) of SO(3): d log(exp(phi)) for a left (world-frame) perturbation."""
     theta = float(np.linalg.norm(phi))

@@ -111,3 +111,58 @@ def test_compiled_solves_agree_with_the_reference(robot):
         assert a.success == b.success
         assert a.failed == b.failed
         np.testing.assert_allclose(a.q, b.q, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def mold_field():
+    from plans.mold import builtin
+
+    return builtin("D").distance_field()
+
+
+def _roller_solvers(field, T_mold_base, compiled_too=True):
+    from plans.placement.exact import placement_spheres
+    from plans.robot.tools import Roller
+
+    roller = Roller()
+    robot = Iiwa14(payload=roller.payload)
+    spheres = placement_spheres(robot, roller)
+    st = ikm.IkSettings(min_manipulability=0.01, contact_force_n=20.0, clearance_m=0.003)
+    make = lambda c: ikm.ConstrainedIk(robot, st, spheres, field, T_mold_base, compiled=c)  # noqa: E731
+    return robot, roller, spheres, make(True), make(False)
+
+
+def test_sphere_clearance_matches_the_sphere_model(mold_field):
+    T_mold_base = np.eye(4)
+    T_mold_base[:3, 3] = [-0.6, 0.1, 0.0]
+    robot, _, spheres, ikc, _ = _roller_solvers(mold_field, T_mold_base)
+    rng = np.random.default_rng(4)
+    sp = ikc._kern_spheres
+    for q in robot.random_configurations(rng, 20):
+        kr, R, p, Z, O, Rj = _frames(robot, q)
+        got = K.sphere_clearance(Z, O, Rj, *sp[1:3], sp[3], sp[5], *sp[6:])
+        np.testing.assert_allclose(got, spheres.clearance(q, mold_field, T_mold_base), atol=1e-12)
+
+
+def test_first_attempts_solve_a_stroke_as_the_reference_does(mold_field):
+    """A roller stroke over mold D: the compiled sequence 3 and the numpy one agree.
+
+    The base stands 8 cm low, so the stroke's first waypoints clear the mold (solved in one
+    compiled call each) and its last ones run into it (the collision stage, in numpy, fails).
+    """
+    T_mold_base = np.eye(4)
+    T_mold_base[:3, 3] = [-0.75, 0.0, -0.08]
+    robot, roller, _, ikc, ikp = _roller_solvers(mold_field, T_mold_base)
+    q0 = np.array([0.0, 0.9, 0.0, -1.2, 0.0, 1.0, 0.0])
+    Q = q0 + np.linspace(0.0, 1.0, 12)[:, None] * np.array([0.3, 0.1, 0.0, -0.1, 0.0, 0.1, 0.0])
+    tcp = roller.T_flange_tcp
+    targets = [ikm.IkTarget(robot.kinematics(q, tcp)[0], tcp, np.deg2rad(10.0)) for q in Q]
+    a = ikm.solve_path(ikc, targets, q0, 0.1, max_failures=12)
+    b = ikm.solve_path(ikp, targets, q0, 0.1, max_failures=12)
+    assert [r.success for r in a.results] == [r.success for r in b.results]
+    assert 3 <= sum(r.success for r in a.results) <= 9
+    assert [r.failed for r in a.results] == [r.failed for r in b.results]
+    np.testing.assert_allclose(a.q, b.q, atol=1e-6)
+    for x, y in zip(a.results, b.results, strict=True):
+        assert x.position_error_m == pytest.approx(y.position_error_m, abs=1e-9)
+        assert x.manipulability == pytest.approx(y.manipulability, rel=1e-9)
