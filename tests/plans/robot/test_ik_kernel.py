@@ -166,3 +166,18 @@ def test_first_attempts_solve_a_stroke_as_the_reference_does(mold_field):
     for x, y in zip(a.results, b.results, strict=True):
         assert x.position_error_m == pytest.approx(y.position_error_m, abs=1e-9)
         assert x.manipulability == pytest.approx(y.manipulability, rel=1e-9)
+
+
+def test_log3_batch_is_log3_row_by_row_including_near_zero_and_half_turn():
+    from plans.robot.se3 import log3, log3_batch
+
+    rng = np.random.default_rng(5)
+    axes = rng.normal(size=(12, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.array([0.0, 1e-9, 1e-7, 1e-3, 0.5, 1.0, 2.0, 3.0, np.pi - 1e-3,
+                       np.pi - 1e-5, np.pi - 1e-9, np.pi])  # fmt: skip
+    R = np.array([pin.exp3(a * w) for a, w in zip(angles, axes, strict=True)])
+    got = log3_batch(R)
+    for k in range(len(R)):
+        np.testing.assert_allclose(got[k], log3(R[k]), atol=1e-12)
+        assert np.linalg.norm(got[k]) == pytest.approx(angles[k], abs=1e-6)
