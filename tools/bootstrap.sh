@@ -31,3 +31,11 @@ if [ ! -f "$STAMP" ] || [ pyproject.toml -nt "$STAMP" ]; then
     "$VENV/bin/python" -m pip install -q -e '.[dev]'
     touch "$STAMP"
 fi
+# The constrained IK's compiled kernels take about a minute to compile the first time; do it
+# here, once, rather than inside the first plan. numba caches them next to their source.
+KERNELS=$VENV/.ik-kernels
+if [ ! -f "$KERNELS" ] || [ plans/robot/_ik_kernel.py -nt "$KERNELS" ] || [ plans/distance.py -nt "$KERNELS" ]; then
+    echo "bootstrap: compiling the IK kernels (once, about a minute)" >&2
+    "$VENV/bin/python" -c "from plans.robot.ik import warm_kernels; warm_kernels()"
+    touch "$KERNELS"
+fi

@@ -43,6 +43,96 @@ _PREC2 = math.sqrt(_EPS)  # pinocchio TaylorSeriesExpansion<double>::precision<2
 _PREC3 = _EPS ** (1.0 / 3.0)  # ... precision<3>()
 
 
+# Small dense products as loops: numba's ``@`` goes through BLAS wrappers that cost seconds
+# of compilation per operand layout and nothing at run time on 3x3 to 23x7 operands.
+@njit(cache=True)
+def mm(A, B):
+    """A @ B."""
+    n, k = A.shape
+    m = B.shape[1]
+    out = np.zeros((n, m))
+    for i in range(n):
+        for t in range(k):
+            a = A[i, t]
+            for j in range(m):
+                out[i, j] += a * B[t, j]
+    return out
+
+
+@njit(cache=True)
+def mtm(A, B):
+    """A.T @ B."""
+    k, n = A.shape
+    m = B.shape[1]
+    out = np.zeros((n, m))
+    for t in range(k):
+        for i in range(n):
+            a = A[t, i]
+            for j in range(m):
+                out[i, j] += a * B[t, j]
+    return out
+
+
+@njit(cache=True)
+def mmt(A, B):
+    """A @ B.T."""
+    n, k = A.shape
+    m = B.shape[0]
+    out = np.zeros((n, m))
+    for i in range(n):
+        for j in range(m):
+            s = 0.0
+            for t in range(k):
+                s += A[i, t] * B[j, t]
+            out[i, j] = s
+    return out
+
+
+@njit(cache=True)
+def mv(A, x):
+    """A @ x."""
+    n, k = A.shape
+    out = np.zeros(n)
+    for i in range(n):
+        s = 0.0
+        for t in range(k):
+            s += A[i, t] * x[t]
+        out[i] = s
+    return out
+
+
+@njit(cache=True)
+def mtv(A, x):
+    """A.T @ x."""
+    k, n = A.shape
+    out = np.zeros(n)
+    for t in range(k):
+        a = x[t]
+        for i in range(n):
+            out[i] += A[t, i] * a
+    return out
+
+
+@njit(cache=True)
+def lstsq(A, b):
+    """The least-norm least-squares solution of A x = b (numpy's ``lstsq`` cut-off), by SVD."""
+    u, sv, vt = np.linalg.svd(A, full_matrices=False)
+    x = np.zeros(A.shape[1])
+    if sv.size == 0:
+        return x
+    cut = _EPS * max(A.shape[0], A.shape[1]) * sv[0]
+    for k in range(sv.size):
+        if sv[k] > cut:
+            c = 0.0
+            for i in range(A.shape[0]):
+                c += u[i, k] * b[i]
+            c /= sv[k]
+            for j in range(A.shape[1]):
+                x[j] += c * vt[k, j]
+    return x
+
+
+
 @njit(cache=True)
 def chain(q, R_place, p_place, T7_tcp, R_tcp, p_tcp, Z, O, Rj):
     """Joint frames and the TCP pose at ``q``.
@@ -56,7 +146,7 @@ def chain(q, R_place, p_place, T7_tcp, R_tcp, p_tcp, Z, O, Rj):
         pp = p_place[j]
         for a in range(3):
             p[a] += R[a, 0] * pp[0] + R[a, 1] * pp[1] + R[a, 2] * pp[2]
-        Rp = R @ R_place[j]
+        Rp = mm(R, R_place[j])
         c, s = math.cos(q[j]), math.sin(q[j])
         for a in range(3):
             x, y = Rp[a, 0], Rp[a, 1]
@@ -193,13 +283,13 @@ def spd_solve(A, b, L, x):
     if cholesky(A, N, L):
         cho_solve(L, N, b, x)
     else:
-        x[:] = np.linalg.lstsq(A, b)[0]
+        x[:] = lstsq(A, b)
 
 
 @njit(cache=True)
 def manipulability(J, L):
     """sqrt(det(J J^T)) by Cholesky (0 when rank deficient)."""
-    JJt = J @ J.T
+    JJt = mmt(J, J)
     if not cholesky(JJt, 6, L):
         return 0.0
     s = 1.0
@@ -211,7 +301,7 @@ def manipulability(J, L):
 @njit(cache=True)
 def manipulability_gradient(J, dJ, L, grad):
     """Manipulability and its gradient (7,) given J and dJ/dq."""
-    JJt = J @ J.T
+    JJt = mmt(J, J)
     grad[:] = 0.0
     if not cholesky(JJt, 6, L):
         return 0.0
@@ -242,12 +332,31 @@ def manipulability_gradient(J, dJ, L, grad):
 @njit(cache=True)
 def pinv_apply(J, v, L):
     """J^+ v (7,) by a Cholesky solve of J J^T; least squares when rank deficient."""
-    JJt = J @ J.T
+    JJt = mmt(J, J)
     if cholesky(JJt, 6, L):
         y = np.empty(6)
         cho_solve(L, 6, v, y)
-        return J.T @ y
-    return np.linalg.lstsq(J, v)[0]
+        return mtv(J, y)
+    return lstsq(J, v)
+
+
+@njit(cache=True)
+def _spd_inverse(A, L):
+    """Inverse of SPD ``A`` (6, 6) by Cholesky; the pseudo-inverse when it is singular."""
+    n = A.shape[0]
+    out = np.empty((n, n))
+    e = np.zeros(n)
+    x = np.empty(n)
+    ok = cholesky(A, n, L)
+    for c in range(n):
+        e[:] = 0.0
+        e[c] = 1.0
+        if ok:
+            cho_solve(L, n, e, x)
+        else:
+            x[:] = lstsq(A, e)
+        out[:, c] = x
+    return out
 
 
 @njit(cache=True)
@@ -385,7 +494,7 @@ def log6(R, p, e, Jlog):
     C[1, 2] -= 0.5 * p[0]
     C[2, 0] -= 0.5 * p[1]
     C[2, 1] += 0.5 * p[0]
-    B = C @ A
+    B = mm(C, A)
     for a in range(3):
         for b in range(3):
             Jlog[a, b] = A[a, b]
@@ -434,8 +543,8 @@ def residuals(
     pos_tol, ori_tol = st[S_POS_TOL], st[S_ORI_TOL]
     if cone < 0.0:
         # The SE(3) error in the target frame; log6 vanishes exactly at the target pose.
-        Re = R_tb @ R
-        pe = R_tb @ p + p_tb
+        Re = mm(R_tb, R)
+        pe = mv(R_tb, p) + p_tb
         e = np.empty(6)
         Jlog = np.empty((6, 6))
         log6(Re, pe, e, Jlog)
@@ -444,7 +553,7 @@ def residuals(
             for c in range(N):
                 Jl[a, c] = R[0, a] * J[0, c] + R[1, a] * J[1, c] + R[2, a] * J[2, c]
                 Jl[a + 3, c] = R[0, a] * J[3, c] + R[1, a] * J[4, c] + R[2, a] * J[5, c]
-        JJ = Jlog @ Jl
+        JJ = mm(Jlog, Jl)
         m = 6
         for a in range(6):
             w = 1.0 if a < 3 else W_ORI
@@ -499,16 +608,16 @@ def residuals(
     dJ = np.empty((N, 6, N))
     have_dJ = False
     if sing:
-        mm = st[S_MIN_MANIP]
+        min_m = st[S_MIN_MANIP]
         sigma = manipulability(J, L)
-        want = mm * (1.0 + BAND)
+        want = min_m * (1.0 + BAND)
         if sigma < want:
-            hard |= sigma < mm * (1.0 + MARGIN)
+            hard |= sigma < min_m * (1.0 + MARGIN)
             jacobian_derivatives(J, dJ)
             have_dJ = True
             grad = np.empty(N)
             sigma = manipulability_gradient(J, dJ, L, grad)
-            scale = W_PEN / mm
+            scale = W_PEN / min_m
             h[nh] = scale * (want - sigma)
             for c in range(N):
                 G[nh, c] = -scale * grad[c]
@@ -574,14 +683,14 @@ def residuals(
                 have_dJ = True
             # J^+ v and its derivative: d qd / d q_i = dJ_i^T y + J^T dy_i with
             # dy_i = -(J J^T)^-1 (dJ_i qd + J dJ_i^T y).
-            Minv = np.linalg.inv(J @ J.T)
-            y = Minv @ ctx_twist
-            qd2 = J.T @ y
+            Minv = _spd_inverse(mmt(J, J), L)
+            y = mv(Minv, ctx_twist)
+            qd2 = mtv(J, y)
             dqd = np.empty((N, N))  # [joint, q]
             for i in range(N):
-                b_i = dJ[i].T @ y
-                dy = -(Minv @ (dJ[i] @ qd2 + J @ b_i))
-                dq_i = b_i + J.T @ dy
+                b_i = mtv(dJ[i], y)
+                dy = -mv(Minv, mv(dJ[i], qd2) + mv(J, b_i))
+                dq_i = b_i + mtv(J, dy)
                 for j in range(N):
                     dqd[j, i] = dq_i[j]
             for j in range(N):
@@ -701,12 +810,12 @@ def lm(
             return q, 0, 0.0, it - 1, True
         Jc = Jr[cur, :m]
         rc = r[cur, :m]
-        g = Jc.T @ rc
-        A = Jc.T @ Jc
+        g = mtv(Jc, rc)
+        A = mtm(Jc, Jc)
         has_c = nh > 0
         Gc = G[cur, :nh]
         hc0 = h[cur, :nh]
-        gc = Gc.T @ hc0 if has_c else np.zeros(N)
+        gc = mtv(Gc, hc0) if has_c else np.zeros(N)
         held = np.zeros(N, dtype=np.bool_)
         any_held = False
         for j in range(N):
@@ -744,10 +853,10 @@ def lm(
                         if held[j]:
                             Nproj[j, :] = 0.0
                             Nproj[:, j] = 0.0
-                P = Gc @ Nproj
-                hc = hc0 - Gc @ dq
-                spd_solve(P.T @ P + (lam + 1e-6) * eye, P.T @ hc, L, dq2)
-                dq += Nproj @ dq2
+                P = mm(Gc, Nproj)
+                hc = hc0 - mv(Gc, dq)
+                spd_solve(mtm(P, P) + (lam + 1e-6) * eye, mtv(P, hc), L, dq2)
+                dq += mv(Nproj, dq2)
             step = 0.0
             for j in range(N):
                 step = max(step, abs(dq[j]))
@@ -896,7 +1005,7 @@ def solve_first_attempts(
     T_t = target[0]
     pe = math.sqrt((p[0] - T_t[0, 3]) ** 2 + (p[1] - T_t[1, 3]) ** 2 + (p[2] - T_t[2, 3]) ** 2)
     if cone < 0.0:
-        w, _ = log3(R @ T_t[:3, :3].T)
+        w, _ = log3(mmt(R, T_t[:3, :3]))
         oe = math.sqrt(w[0] ** 2 + w[1] ** 2 + w[2] ** 2)
     else:
         y0, y1, y2 = R[0, 1], R[1, 1], R[2, 1]

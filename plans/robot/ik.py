@@ -1128,6 +1128,29 @@ class ConstrainedIk:
 _EYE7 = np.eye(N_JOINTS)
 
 
+def warm_kernels() -> None:
+    """Compile the IK's kernels into numba's cache (or load them from it).
+
+    Their first compilation takes about a minute on two cores; the environment's bootstrap
+    runs this once, so the first plan does not.
+    """
+    from plans.distance import DistanceField as Grid
+
+    robot = Iiwa14()
+    occupied = np.zeros((4, 4, 4), dtype=bool)
+    occupied[:, :, 0] = True
+    grid = Grid.from_occupancy(occupied, np.array([-0.1, -0.1, -0.1]), 0.1)
+    grid.distance(np.zeros((1, 3)))
+    spheres = SphereModel(robot)
+    q = np.full(N_JOINTS, 0.2)
+    target = IkTarget(robot.kinematics(np.full(N_JOINTS, 0.3))[0], np.eye(4), 0.2)
+    for voxels in (None, grid):
+        ik = ConstrainedIk(robot, IkSettings(min_manipulability=0.01),
+                           None if voxels is None else spheres, voxels,
+                           None if voxels is None else np.eye(4))  # fmt: skip
+        ik.load_kernels(target, q)
+
+
 def _kernel_robot(robot: Iiwa14) -> tuple[np.ndarray, ...]:
     """The compiled kernel's robot model: joint placements, link masses and centres, gravity."""
     k = robot.__dict__.get("_ik_kernel_model")
