@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from plans.errors import LayupError
 from plans.robot.model import N_JOINTS, Iiwa14
@@ -420,12 +421,40 @@ class CapabilityMap:
         T = np.asarray(T_base_flange, dtype=float)
         single = T.ndim == 2
         T = T.reshape(-1, 4, 4)
+        if self.bounds is None:
+            ok = self.accepts_reference(T)
+        else:
+            ok = _accepts(np.ascontiguousarray(T), *self._kernel_args())
+        return bool(ok[0]) if single else ok
+
+    def accepts_reference(self, T_base_flange: np.ndarray) -> np.ndarray:
+        """:meth:`accepts` of poses (n, 4, 4) in numpy (the compiled query's reference)."""
+        T = np.asarray(T_base_flange, dtype=float).reshape(-1, 4, 4)
         vv, ok = self._voxels(T[:, :3, 3], T[:, :3, 2])
         c = self.bins.cells(T[:, :3, :3])
         ok &= ((self.cells[vv, c >> 3] >> (7 - (c & 7))) & 1).astype(bool)
         if self.bounds is None:
             ok &= self._in_cones(vv, T[:, :3, :3], (0, 1, 2))
-        return bool(ok[0]) if single else ok
+        return ok
+
+    def _kernel_args(self) -> tuple:
+        cached = self.__dict__.get("_kargs")
+        if cached is None:
+            b, g, bins = self.bounds, self.grid, self.bins
+            t6, t2, d0, inv = b._table()
+            _, e1, e2 = bins._frames()
+            table = bins.__dict__["_cache"][3]
+            cached = (
+                np.asarray(g.origin, dtype=float), float(g.voxel_m),
+                np.array(g.shape, dtype=np.int64), np.ascontiguousarray(self.reachable),
+                np.asarray(b.shoulder, dtype=float), float(b.wrist_offset_m),
+                float(b.shell_m[0]), float(b.shell_m[1]), float(b.tol),
+                np.ascontiguousarray(t6), np.ascontiguousarray(t2), float(d0), float(inv),
+                np.ascontiguousarray(table), np.ascontiguousarray(e1),
+                np.ascontiguousarray(e2), int(bins.n_roll), np.ascontiguousarray(self.cells),
+            )  # fmt: skip
+            object.__setattr__(self, "_kargs", cached)  # derived data, not state
+        return cached
 
     def shell_margin(self, T_base_flange: np.ndarray) -> np.ndarray:
         """The wrist centre's depth inside the reachable shell (m) of flange poses (n, 4, 4).
@@ -1047,3 +1076,56 @@ def load_or_build(
     cmap.save(tmp)
     tmp.replace(path)  # a crash mid-write never leaves a truncated cache behind
     return cmap
+
+
+@njit(cache=True)
+def _accepts(
+    T, origin, voxel_m, shape, reachable, shoulder, wrist_m, d_min, d_max, tol, t6, t2, d0,
+    inv, table, e1, e2, n_roll, cells,
+):  # fmt: skip
+    """:meth:`CapabilityMap.accepts` with bounds, one pose at a time in one compiled loop.
+
+    The same tests in the same arithmetic as the numpy reference (voxel, reach shell and
+    angle table, orientation cell bit), without its dozen temporary arrays per call.
+    """
+    n = T.shape[0]
+    out = np.zeros(n, dtype=np.bool_)
+    nx, ny, nz = shape[0], shape[1], shape[2]
+    half_u = 0.5 * _TABLE_U
+    phi_scale = _TABLE_PHI / (2.0 * np.pi)
+    for m in range(n):
+        px, py, pz = T[m, 0, 3], T[m, 1, 3], T[m, 2, 3]
+        i = int(math.floor((px - origin[0]) / voxel_m))
+        j = int(math.floor((py - origin[1]) / voxel_m))
+        k = int(math.floor((pz - origin[2]) / voxel_m))
+        if not (0 <= i < nx and 0 <= j < ny and 0 <= k < nz):
+            continue
+        v = (i * ny + j) * nz + k
+        if not reachable[v]:
+            continue
+        zx, zy, zz = T[m, 0, 2], T[m, 1, 2], T[m, 2, 2]
+        wx = px - wrist_m * zx - shoulder[0]
+        wy = py - wrist_m * zy - shoulder[1]
+        wz = pz - wrist_m * zz - shoulder[2]
+        d = math.sqrt(wx * wx + wy * wy + wz * wz)
+        if not (d >= d_min - tol and d <= d_max + tol):
+            continue
+        kk = int((d - d0) * inv)
+        kk = min(max(kk, 0), t6.shape[0] - 1)
+        if not (zx * wx + zy * wy + zz * wz >= t6[kk] * d):
+            continue
+        if not (wz >= t2[kk] * d):
+            continue
+        iu = int((zz + 1.0) * half_u)
+        ip = int((math.atan2(zy, zx) + np.pi) * phi_scale)
+        iu = min(max(iu, 0), _TABLE_U - 1)
+        ip = min(max(ip, 0), _TABLE_PHI - 1)
+        kd = table[iu, ip]
+        xx, xy, xz = T[m, 0, 0], T[m, 1, 0], T[m, 2, 0]
+        roll = math.atan2(xx * e2[kd, 0] + xy * e2[kd, 1] + xz * e2[kd, 2],
+                          xx * e1[kd, 0] + xy * e1[kd, 1] + xz * e1[kd, 2])  # fmt: skip
+        r = int(math.floor((roll + np.pi) / (2.0 * np.pi) * n_roll))
+        r = min(max(r, 0), n_roll - 1)
+        c = kd * n_roll + r
+        out[m] = ((cells[v, c >> 3] >> (7 - (c & 7))) & 1) == 1
+    return out

@@ -197,3 +197,18 @@ def test_shell_margin_measures_the_wrist_depth(robot, cmap):
         assert np.isclose(b.shell_margin(p, down)[0], expect)
         assert np.isclose(cmap.shell_margin(T[None])[0], expect)
     assert np.isinf(dataclasses.replace(cmap, bounds=None).shell_margin(np.eye(4)[None])[0])
+
+
+def test_the_compiled_query_equals_the_numpy_one(robot, cmap):
+    rng = np.random.default_rng(11)
+    n = 200_000
+    lo = cmap.grid.origin - 0.2
+    hi = cmap.grid.origin + np.array(cmap.grid.shape) * cmap.grid.voxel_m + 0.2
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, 3] = rng.uniform(lo, hi, size=(n, 3))
+    T[:, :3, :3] = _random_rotations(rng, n)
+    # Half of them reachable for sure: flange poses of random configurations.
+    T[: n // 2] = robot.fk_batch(robot.random_configurations(rng, n // 2))
+    got = cmap.accepts(T)
+    np.testing.assert_array_equal(got, cmap.accepts_reference(T))
+    assert 0.2 < got.mean() < 0.8
