@@ -132,7 +132,6 @@ def lstsq(A, b):
     return x
 
 
-
 @njit(cache=True)
 def chain(q, R_place, p_place, T7_tcp, R_tcp, p_tcp, Z, O, Rj):
     """Joint frames and the TCP pose at ``q``.
