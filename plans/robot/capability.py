@@ -138,11 +138,20 @@ class OrientationBins:
         return table[np.clip(iu, 0, _TABLE_U - 1), np.clip(ip, 0, _TABLE_PHI - 1)]
 
     def cells(self, R: np.ndarray) -> np.ndarray:
-        """Return the cell index of each rotation (n, 3, 3) (columns: flange axes)."""
+        """Return the cell index of each rotation (n, 3, 3) (columns: flange axes).
+
+        The roll bin of ``atan2(s, c)`` over ``[-pi, pi)``; with 8 bins it is the octant of
+        ``(c, s)``, found by comparisons (:func:`_octant`), which the compiled query uses
+        too: its ``atan2`` had been 40 % of a query.
+        """
         _, e1, e2 = self._frames()
         k = self.direction_bins(R[:, :, 2])
         x = R[:, :, 0]
-        roll = np.arctan2(np.einsum("ni,ni->n", x, e2[k]), np.einsum("ni,ni->n", x, e1[k]))
+        s = np.einsum("ni,ni->n", x, e2[k])
+        c = np.einsum("ni,ni->n", x, e1[k])
+        if self.n_roll == 8:
+            return k * 8 + _octant_np(s, c)
+        roll = np.arctan2(s, c)
         r = np.floor((roll + np.pi) / (2.0 * np.pi) * self.n_roll).astype(np.int64)
         return k * self.n_roll + np.clip(r, 0, self.n_roll - 1)
 
@@ -1079,6 +1088,29 @@ def load_or_build(
 
 
 @njit(cache=True)
+def _octant(s: float, c: float) -> int:
+    """The bin of ``atan2(s, c)`` among 8 equal ones over ``[-pi, pi)``, by comparisons."""
+    if s >= 0.0:
+        if s < c:
+            return 4
+        if c > 0.0:
+            return 5
+        return 6 if -c < s else 7
+    if c < s:
+        return 0
+    if c < 0.0:
+        return 1
+    return 2 if c < -s else 3
+
+
+def _octant_np(s: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """:func:`_octant` of arrays, with the same comparisons."""
+    up = np.where(s < c, 4, np.where(c > 0.0, 5, np.where(-c < s, 6, 7)))
+    down = np.where(c < s, 0, np.where(c < 0.0, 1, np.where(c < -s, 2, 3)))
+    return np.where(s >= 0.0, up, down).astype(np.int64)
+
+
+@njit(cache=True)
 def _accepts(
     T, origin, voxel_m, shape, reachable, shoulder, wrist_m, d_min, d_max, tol, t6, t2, d0,
     inv, table, e1, e2, n_roll, cells,
@@ -1122,10 +1154,13 @@ def _accepts(
         ip = min(max(ip, 0), _TABLE_PHI - 1)
         kd = table[iu, ip]
         xx, xy, xz = T[m, 0, 0], T[m, 1, 0], T[m, 2, 0]
-        roll = math.atan2(xx * e2[kd, 0] + xy * e2[kd, 1] + xz * e2[kd, 2],
-                          xx * e1[kd, 0] + xy * e1[kd, 1] + xz * e1[kd, 2])  # fmt: skip
-        r = int(math.floor((roll + np.pi) / (2.0 * np.pi) * n_roll))
-        r = min(max(r, 0), n_roll - 1)
+        sr = xx * e2[kd, 0] + xy * e2[kd, 1] + xz * e2[kd, 2]
+        cr = xx * e1[kd, 0] + xy * e1[kd, 1] + xz * e1[kd, 2]
+        if n_roll == 8:
+            r = _octant(sr, cr)
+        else:
+            r = int(math.floor((math.atan2(sr, cr) + np.pi) / (2.0 * np.pi) * n_roll))
+            r = min(max(r, 0), n_roll - 1)
         c = kd * n_roll + r
         out[m] = ((cells[v, c >> 3] >> (7 - (c & 7))) & 1) == 1
     return out

@@ -212,3 +212,17 @@ def test_the_compiled_query_equals_the_numpy_one(robot, cmap):
     got = cmap.accepts(T)
     np.testing.assert_array_equal(got, cmap.accepts_reference(T))
     assert 0.2 < got.mean() < 0.8
+
+
+def test_the_roll_octant_is_the_atan2_bin():
+    from plans.robot.capability import _octant, _octant_np
+
+    rng = np.random.default_rng(12)
+    s, c = rng.normal(size=(2, 100_000))
+    want = np.clip(np.floor((np.arctan2(s, c) + np.pi) / (2 * np.pi) * 8).astype(int), 0, 7)
+    np.testing.assert_array_equal(_octant_np(s, c), want)
+    assert all(_octant(a, b) == w for a, b, w in zip(s[:2000], c[:2000], want[:2000], strict=True))
+    # On the bin edges (exact multiples of 45 degrees) both sides agree with each other.
+    edges = np.array([[0.0, 1.0], [1.0, 1.0], [1.0, 0.0], [1.0, -1.0], [0.0, -1.0],
+                      [-1.0, -1.0], [-1.0, 0.0], [-1.0, 1.0]])  # fmt: skip
+    assert [_octant(a, b) for a, b in edges] == list(_octant_np(edges[:, 0], edges[:, 1]))
