@@ -7,6 +7,11 @@ singularity, continuity, velocity and force penalties. The numpy version spends 
 time in the overhead of about a hundred small array operations and pinocchio calls per
 residual; here one residual costs what its arithmetic costs.
 
+:func:`residuals` and :func:`lm` are those two methods. :func:`solve_first_attempts` is
+constraint sequence 3 without restarts, with the sphere clearance against the voxel field
+(:func:`sphere_clearance`), for ``ConstrainedIk.solve``'s common case; it reports when the
+numpy path must take over.
+
 Kinematics are those of :class:`plans.robot.model.Iiwa14`: seven revolute joints about their
 local z axes, the joint placements read from its pinocchio model, Jacobians with rows
 ``(v, omega)`` in the base frame. Gravity torques use the model's link masses and centres of
