@@ -120,7 +120,7 @@ def mold_field():
     return builtin("D").distance_field()
 
 
-def _roller_solvers(field, T_mold_base, compiled_too=True):
+def _roller_solvers(field, T_mold_base):
     from plans.placement.exact import placement_spheres
     from plans.robot.tools import Roller
 
@@ -128,7 +128,10 @@ def _roller_solvers(field, T_mold_base, compiled_too=True):
     robot = Iiwa14(payload=roller.payload)
     spheres = placement_spheres(robot, roller)
     st = ikm.IkSettings(min_manipulability=0.01, contact_force_n=20.0, clearance_m=0.003)
-    make = lambda c: ikm.ConstrainedIk(robot, st, spheres, field, T_mold_base, compiled=c)  # noqa: E731
+
+    def make(compiled):
+        return ikm.ConstrainedIk(robot, st, spheres, field, T_mold_base, compiled=compiled)
+
     return robot, roller, spheres, make(True), make(False)
 
 
