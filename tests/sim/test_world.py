@@ -146,18 +146,16 @@ def test_impedance_presses_with_the_commanded_force():
         assert np.abs(np.diff(every_step)).mean() < 0.3
 
 
-def _rest_move_spike_press(sleep: bool) -> tuple[list[np.ndarray], list[float]]:
-    """Joint states after resting, a move, a force spike and impedance, and physics times."""
+def _rest_move_spike_press(sleep: bool) -> list[np.ndarray]:
+    """Joint states after resting, a move, a force spike and impedance."""
     from sim.trajectory import sample_hermite
 
-    states, times = [], []
+    states = []
     with World(WorldOptions(ply=False, sleep_at_rest=sleep)) as w:
         arm = w.add_arm("a", yaw_pose(0.7, 0.55, -140), "gripper")
 
         def rest(seconds: float) -> None:
-            t0, s0 = w.physics_time_s, w.steps
             w.run(seconds)
-            times.append((w.physics_time_s - t0) / (w.steps - s0))
             states.append(arm.joint_state()[0])
 
         rest(2.5)  # still for longer than Bullet's 2 s: asleep if it may sleep
@@ -179,12 +177,12 @@ def _rest_move_spike_press(sleep: bool) -> tuple[list[np.ndarray], list[float]]:
         rest(3.0)
         w.inject(flt.ForceSpike("a", (0.0, 0.0, 30.0), 0.05))
         rest(0.05)
-    return states, times
+    return states
 
 
 def test_resting_arms_may_sleep_and_sleeping_changes_nothing():
-    awake, _ = _rest_move_spike_press(sleep=False)
-    asleep, _ = _rest_move_spike_press(sleep=True)
+    awake = _rest_move_spike_press(sleep=False)
+    asleep = _rest_move_spike_press(sleep=True)
     for a, b in zip(awake, asleep, strict=True):
         np.testing.assert_allclose(b, a, atol=1e-6)
     # The spike moved the arm (it was woken), and so did impedance under the second spike.
