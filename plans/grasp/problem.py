@@ -18,7 +18,7 @@ from plans.drape.result import DrapeResult
 from plans.drape.solver import DrapeSolver, SolveOptions, SolveResult
 from plans.errors import InfeasibleError, JobError
 from plans.expert import GRASP1, GRASP2, ON_LINE
-from plans.grasp.approach import JAW_CLEARANCE_M, PLANNING_MARGIN_M, JawApproach
+from plans.grasp.approach import JAW_CLEARANCE_M, PLANNING_MARGIN_M, ArmKeepout, JawApproach
 from plans.material import Material
 
 ROBOT_NAMES = ("grasp1", "grasp2")
@@ -116,6 +116,9 @@ class GraspProblem:
         material: The ply's material (the partial-drape model's parameters).
         settings: Weights and discretisation.
         solve_options: Partial-drape solver options.
+        keepout: Arms placed before the grasping robots (the draping arm); a location is only
+            reachable in a stage when the jaw's clear orientation also keeps clear of them
+            as they are in that stage. Needs the jaw check.
 
     Raises:
         InfeasibleError: a stage leaves a robot without any grasp point.
@@ -128,6 +131,7 @@ class GraspProblem:
         material: Material | None = None,
         settings: GraspSettings | None = None,
         solve_options: SolveOptions | None = None,
+        keepout: ArmKeepout | None = None,
     ):
         self.result = result
         self.field = field
@@ -151,14 +155,25 @@ class GraspProblem:
             if self.settings.jaw_check
             else None
         )
-        self._reach: dict[tuple[int, tuple[float, float]], bool] = {}
-        self._graspable = [self._any_reachable(g.index) for g in self.grasp_points]
+        if keepout is not None and self.jaw is None:
+            raise JobError("a keep-out around other arms needs the jaw check (jaw_check=True)")
+        self.keepout = keepout
+        self._reach: dict[tuple[int, tuple[float, float], int | None], bool] = {}
+        self._graspable: dict[tuple[int, int | None], bool] = {}
         for robot in (GRASP1, GRASP2):
             for s in range(1, self.n_stages + 1):
                 if not self.nodes_of(robot, s):
                     avail = [g for g in self.grasp_points if g.robot == robot and g.available(s)]
+                    clear_of_mold = keepout is not None and any(
+                        self._any_reachable(g.index, None) for g in avail
+                    )
                     why = (
-                        f"the open jaw of the gripper cannot approach any of its {len(avail)} "
+                        f"wherever the open jaw of the gripper clears the mold at its "
+                        f"{len(avail)} grasp points left, it comes closer than "
+                        f"{keepout.clearance_m * 1e3:.0f} mm to the draping arm rolling that "
+                        "stage; place the draping robot elsewhere or use other stages"
+                        if clear_of_mold
+                        else f"the open jaw of the gripper cannot approach any of its {len(avail)} "
                         "grasp points left without touching the mold, at any location of the "
                         "search box; allow other edges (expert.grasp_edges) or use other stages"
                         if avail
@@ -174,7 +189,7 @@ class GraspProblem:
         return [
             g.index
             for g in self.grasp_points
-            if g.robot == robot and g.available(stage) and self._graspable[g.index]
+            if g.robot == robot and g.available(stage) and self._any_reachable(g.index, stage)
         ]
 
     def _frame(self, g) -> np.ndarray:
@@ -235,7 +250,7 @@ class GraspProblem:
         qy = float(q @ f[:, 1])
         disc = qy * qy - float(q @ q) + reach * reach
         y = -qy + math.sqrt(disc) if disc >= 0 else -qy
-        return self.nearest_reachable(gp, (y, z))
+        return self.nearest_reachable(gp, (y, z), stage)
 
     def snap(self, yz: tuple[float, float]) -> tuple[float, float]:
         """The nearest lattice location inside the bounds."""
@@ -256,45 +271,65 @@ class GraspProblem:
         return [self.snap((i * s.step_m, k * s.step_m)) for i in range(-ny, ny + 1)
                 for k in range(nz + 1)]  # fmt: skip
 
-    def reachable_many(self, gp: int, yzs: list[tuple[float, float]]) -> np.ndarray:
+    def reachable_many(
+        self, gp: int, yzs: list[tuple[float, float]], stage: int | None = None
+    ) -> np.ndarray:
         """:meth:`reachable` for many lattice locations of one grasp point, in one memoised pass."""
-        todo = [yz for yz in yzs if (gp, yz) not in self._reach]
+        if self.keepout is None:
+            stage = None  # the mold alone decides: the same in every stage
+        todo = [yz for yz in yzs if (gp, yz, stage) not in self._reach]
         if todo and self.jaw is not None:
             f = self._frames[gp]
             pos = np.array([self.location(gp, yz) for yz in todo])
             n = len(todo)
-            ok = self.jaw.reachable(pos, np.tile(f[:, 0], (n, 1)), np.tile(f[:, 1], (n, 1)))
-            self._reach.update(((gp, yz), bool(o)) for yz, o in zip(todo, ok, strict=True))
+            ok = self.jaw.reachable(
+                pos,
+                np.tile(f[:, 0], (n, 1)),
+                np.tile(f[:, 1], (n, 1)),
+                keepout=self.keepout if stage is not None else None,
+                stage=stage,
+            )
+            self._reach.update(((gp, yz, stage), bool(o)) for yz, o in zip(todo, ok, strict=True))
         elif todo:
-            self._reach.update(((gp, yz), True) for yz in todo)
-        return np.array([self._reach[(gp, yz)] for yz in yzs], dtype=bool)
+            self._reach.update(((gp, yz, stage), True) for yz in todo)
+        return np.array([self._reach[(gp, yz, stage)] for yz in yzs], dtype=bool)
 
-    def reachable(self, gp: int, yz: tuple[float, float]) -> bool:
-        """Whether the open jaw can approach grasp point ``gp`` held at ``yz`` at all.
+    def reachable(self, gp: int, yz: tuple[float, float], stage: int | None = None) -> bool:
+        """Whether the open jaw can approach grasp point ``gp`` held at ``yz`` in ``stage``.
 
         Some orientation of the approach cone keeps gripper and wrist clear of the mold
-        (:class:`plans.grasp.approach.JawApproach`); where none does, no robot position can
-        hold the ply there, so the search never goes there. Always True without the check.
+        (:class:`plans.grasp.approach.JawApproach`) and, with a keep-out, of the arms placed
+        before as they are in ``stage``; where none does, no robot position can hold the ply
+        there, so the search never goes there. Always True without the check. ``stage`` None
+        asks about the mold alone.
         """
-        return bool(self.reachable_many(gp, [yz])[0])
+        return bool(self.reachable_many(gp, [yz], stage)[0])
 
-    def allowed(self, gp: int, yz: tuple[float, float]) -> bool:
+    def allowed(self, gp: int, yz: tuple[float, float], stage: int | None = None) -> bool:
         """Whether the search may hold ``gp`` at ``yz``: in the box and reachable by the jaw."""
-        return self.in_bounds(yz) and self.reachable(gp, yz)
+        return self.in_bounds(yz) and self.reachable(gp, yz, stage)
 
-    def _any_reachable(self, gp: int) -> bool:
+    def _any_reachable(self, gp: int, stage: int | None = None) -> bool:
         if self.jaw is None:
             return True
-        s = self.settings
-        top = [self.snap((y, s.max_height_m)) for y in (0.0, s.y_range_m, -s.y_range_m)]
-        if self.reachable_many(gp, top).any():
-            return True
-        return bool(self.reachable_many(gp, self._lattice()).any())
+        if self.keepout is None:
+            stage = None
+        key = (gp, stage)
+        if key not in self._graspable:
+            s = self.settings
+            top = [self.snap((y, s.max_height_m)) for y in (0.0, s.y_range_m, -s.y_range_m)]
+            self._graspable[key] = bool(
+                self.reachable_many(gp, top, stage).any()
+                or self.reachable_many(gp, self._lattice(), stage).any()
+            )
+        return self._graspable[key]
 
-    def nearest_reachable(self, gp: int, yz: tuple[float, float]) -> tuple[float, float]:
+    def nearest_reachable(
+        self, gp: int, yz: tuple[float, float], stage: int | None = None
+    ) -> tuple[float, float]:
         """The lattice location the jaw can reach nearest to ``yz`` (higher first on ties)."""
         yz = self.snap(yz)
-        if self.reachable(gp, yz):
+        if self.reachable(gp, yz, stage):
             return yz
         s = self.settings
         step = s.step_m
@@ -311,7 +346,7 @@ class GraspProblem:
                 key=lambda c: ((c[0] - yz[0]) ** 2 + (c[1] - yz[1]) ** 2, -c[1], c[0]),
             )
             if ring:
-                ok = self.reachable_many(gp, ring)
+                ok = self.reachable_many(gp, ring, stage)
                 if ok.any():
                     return ring[int(np.argmax(ok))]
         raise InfeasibleError(

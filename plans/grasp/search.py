@@ -204,15 +204,15 @@ class _Worker:
             moved = False
             # One jaw-clearance pass for the four neighbours (memoised per location).
             nbs = [p.snap((cur[0] + d[0], cur[1] + d[1])) for d in dirs]
-            p.reachable_many(gp, [nb for nb in nbs if p.in_bounds(nb)])
+            p.reachable_many(gp, [nb for nb in nbs if p.in_bounds(nb)], stage)
             for d in dirs:
                 nb = p.snap((cur[0] + d[0], cur[1] + d[1]))
-                if nb != cur and p.in_bounds(nb) and not p.reachable(gp, nb):
+                if nb != cur and p.in_bounds(nb) and not p.reachable(gp, nb, stage):
                     # The jaw cannot hold the point there: slide along the edge of what it
                     # can reach instead (a diagonal step), so the descent is not stopped by
                     # the first unreachable neighbour, as at the foot of a steep flank.
-                    nb = self._slide(gp, cur, d, grad)
-                if nb == cur or not p.allowed(gp, nb):
+                    nb = self._slide(gp, stage, cur, d, grad)
+                if nb == cur or not p.allowed(gp, nb, stage):
                     continue
                 mv = (nb[0] - cur[0], nb[1] - cur[1])
                 if grad is not None and here_ev.n_colliding == 0 and grad @ mv >= 0.0:
@@ -242,7 +242,7 @@ class _Worker:
             unconverged=self.unconverged - u0,
         )
 
-    def _slide(self, gp: int, cur: YZ, d: tuple[float, float], grad) -> YZ:
+    def _slide(self, gp: int, stage: int, cur: YZ, d: tuple[float, float], grad) -> YZ:
         """The diagonal neighbour beside the blocked move ``d`` that the jaw reaches, or cur.
 
         Of the two, the one the energy gradient falls along more is tried first.
@@ -254,7 +254,7 @@ class _Worker:
             cands.sort(key=lambda m: grad[0] * m[0] + grad[1] * m[1])
         for m in cands:
             nb = p.snap((cur[0] + m[0], cur[1] + m[1]))
-            if nb != cur and p.allowed(gp, nb):
+            if nb != cur and p.allowed(gp, nb, stage):
                 return nb
         return cur
 
@@ -287,7 +287,7 @@ class _Worker:
                     for dy, dz in ((0.0, step), (0.0, -step), (step, 0.0), (-step, 0.0)):
                         gp, yz = cur[k]
                         nb = p.snap((yz[0] + dy, yz[1] + dz))
-                        if nb == yz or not p.allowed(gp, nb):
+                        if nb == yz or not p.allowed(gp, nb, stage):
                             continue
                         cand = list(cur)
                         cand[k] = (gp, nb)

@@ -17,12 +17,13 @@ from plans.errors import LayupError
 from plans.grasp.approach import (
     APPROACH_DOWN_RAD,
     CONE_RAD,
+    ArmKeepout,
     ConeClearance,
     JawApproach,
     cone_clearance,
 )
 from plans.robot.model import Iiwa14
-from plans.robot.se3 import rot_z
+from plans.robot.se3 import rot_y, rot_z
 from plans.robot.spheres import DistanceField, with_wrist
 from plans.robot.tcp_assignment import assign_tcps, flange_poses
 from plans.robot.tools import Gripper, Roller
@@ -359,6 +360,23 @@ def grasp_locations(
     return out
 
 
+#: The cone a grasp location keeps about its tilt clear of the arms placed before (rad).
+KEEPOUT_CONE_RAD = float(np.deg2rad(1.0))
+
+
+def _keepout_clear(opts, spheres, keepout: ArmKeepout, locations) -> np.ndarray:
+    """Per option (n, m): whether its tool and wrist keep clear of ``keepout`` in its stages."""
+    n, m = opts.shape[:2]
+    c = np.matmul(opts[..., :3, :3], spheres.centers_flange.T).swapaxes(-1, -2)
+    c = c + opts[..., None, :3, 3]  # (n, m, s, 3)
+    ok = np.ones((n, m), dtype=bool)
+    for i, loc in enumerate(locations):
+        for stage in range(int(loc.stages[0]), int(loc.stages[1]) + 1):
+            gap = keepout.clearance(c[i].reshape(-1, 3), np.tile(spheres.radii, m), stage)
+            ok[i] &= (gap.reshape(m, -1) >= keepout.clearance_m).all(axis=1)
+    return ok
+
+
 def grasp_task(
     locations: list[GraspLocation],
     name: str,
@@ -369,6 +387,7 @@ def grasp_task(
     n_tilts: int = 5,
     clearance_m: float = 0.01,
     neighbourhood_m: float = 0.05,
+    keepout: ArmKeepout | None = None,
 ) -> Task:
     """A grasping robot's task: every grasp location, each reached on its own (Sec. 7.8.2).
 
@@ -379,11 +398,12 @@ def grasp_task(
     screens the cone's orientations against the capability map over the neighbourhood N of each
     location (the location and the 26 points ``neighbourhood_m`` around it, one map voxel, where
     impedance control may move the gripper); layer 2 solves IK at the locations themselves, with
-    the cone as tolerance.
+    the cone as tolerance. With a ``keepout`` (the draping arm, placed first) an orientation
+    whose tool and wrist come closer to it than its clearance in the location's stages is
+    invalid too, so layer 1 and the TCP assignment aim the IK at one clear of both.
     """
     jaw = JawApproach(field, gripper, approach_down_rad, cone_rad)
     T_tcp, spheres = jaw.T_flange_tcp, jaw.spheres
-    tilts = np.linspace(-cone_rad, cone_rad, n_tilts) if n_tilts > 1 else np.zeros(1)
     where = (
         [loc.position for loc in locations],
         [loc.edge_dir for loc in locations],
@@ -391,6 +411,20 @@ def grasp_task(
     )
     T_wp = jaw.frames(*where)
     reach = jaw.clearance(*where)
+    if keepout is not None:
+        # The tilt clear of both mold and arms is the one to hold: aim each location there and
+        # keep the IK within a degree of it (the finger moves a few millimetres at most),
+        # where the whole cone would let it settle on a tilt in the other arm's way.
+        for i, loc in enumerate(locations):
+            tilt = 0.0
+            for stage in range(int(loc.stages[0]), int(loc.stages[1]) + 1):
+                ok, t = jaw.clear_tilt(*(np.asarray(w[i])[None] for w in where), keepout, stage)
+                if ok[0]:
+                    tilt = float(t[0])
+                    break
+            T_wp[i, :3, :3] = T_wp[i, :3, :3] @ rot_y(tilt)
+        cone_rad = KEEPOUT_CONE_RAD
+    tilts = np.linspace(-cone_rad, cone_rad, n_tilts) if n_tilts > 1 else np.zeros(1)
     opts, valid = cone_options(T_wp, T_tcp[None], tilts, field, spheres, clearance_m)
     if neighbourhood_m > 0.0:
         g = neighbourhood_m * np.array([-1.0, 0.0, 1.0])
@@ -405,6 +439,8 @@ def grasp_task(
         m = len(shifts) * len(tilts)
         opts = o.reshape(len(T_wp), len(shifts), len(tilts), 4, 4).reshape(len(T_wp), m, 4, 4)
         valid = v.reshape(len(T_wp), m)
+    if keepout is not None:
+        valid = valid & _keepout_clear(opts, spheres, keepout, locations)
     return Task(
         name=name,
         T_mold_waypoints=(T_wp,),
