@@ -1,7 +1,8 @@
 """``layup demo``: the main job end to end on a built-in mold, with a report to look at.
 
 Today the pipeline is the drape (mold, kinematic drape, automatic expert input, drape paths),
-the grasp plan and the placement of the three robots; each later stage adds its step here.
+the placement of the draping robot, the grasp plan around its arm and the placement of both
+grasping robots for that plan; each later stage adds its step here.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import sys
 from pathlib import Path
 
 from cell.commands._common import staged_output
-from cell.commands.grasp import plan_job, write_outputs
+from cell.commands.grasp import write_outputs
 from plans.errors import InfeasibleError, LayupError
 
 
@@ -35,6 +36,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Plan the built-in job and write its pictures and an HTML report."""
+    from plans.drape.result import drape_job
+    from plans.grasp.plan import grasp_planner, plan_grasps
+    from plans.grasp.problem import GraspProblem
     from plans.job import builtin_job
     from plans.placement.cell import place_cell
     from plans.placement.output import plot_layout, save_joint_paths, save_placements
@@ -44,13 +48,14 @@ def run(args: argparse.Namespace) -> int:
     if not args.grasp_time_limit > 0:
         raise LayupError(f"--grasp-time-limit must be positive, not {args.grasp_time_limit:g}")
     job = builtin_job(args.mold)
-    print(f"demo: draping mold {args.mold} and planning the grasps", file=sys.stderr)
-    mold, result, problem, plan = plan_job(job, args.grasp_time_limit)
+    print(f"demo: draping mold {args.mold}", file=sys.stderr)
+    mold, result = drape_job(job)
+    field = mold.distance_field()
     out = Path(args.out)
     with staged_output(out) as tmp:
-        write_outputs(tmp, mold, result, problem, plan)
         print(
-            "demo: placing the robots (capability map: built on first use, then cached)",
+            "demo: placing the draping robot, planning the grasps around its arm, placing the "
+            "grasping robots (capability map: built on first use, then cached)",
             file=sys.stderr,
         )
         cmap = load_or_build(default_cache_path(), Iiwa14())
@@ -60,17 +65,27 @@ def run(args: argparse.Namespace) -> int:
             speed_mps=job.process.roller_speed_mps,
             force_n=job.process.drape_force_n,
         )
-        placement_note = "grasping robots verified at the planned grasp locations"
+        placement_note = (
+            "grasps planned around the placed draping arm; grasping robots verified at the "
+            "planned grasp locations"
+        )
         try:
-            cell = place_cell(mold, result, cmap, grasp_plan=tmp / "grasp.json", **place_args)
+            planner = grasp_planner(result, field, job.material, args.grasp_time_limit)
+            cell = place_cell(mold, result, cmap, grasp_planner=planner, **place_args)
+            problem, plan = cell.grasp
         except InfeasibleError as exc:
-            # Say so, and still show a cell that reaches the grasp points' whole height band.
-            placement_note = f"planned grasp locations not reachable: {exc}"
+            # Say so, and still show a grasp plan and a cell that reaches the grasp points'
+            # whole height band.
+            placement_note = f"no cell for grasps planned around the draping arm: {exc}"
             print(
-                f"demo: {placement_note}; placing for the grasp points' height band",
+                f"demo: {placement_note}; planning the grasps alone and placing for the grasp "
+                "points' height band",
                 file=sys.stderr,
             )
+            problem = GraspProblem(result, field, job.material)
+            plan = plan_grasps(problem, args.grasp_time_limit)
             cell = place_cell(mold, result, cmap, **place_args)
+        write_outputs(tmp, mold, result, problem, plan)
         save_placements(cell, tmp / "placements.json")
         save_joint_paths(cell, tmp / "joint_paths.npz")
         plot_layout(mold, result, cell, tmp / "layout.png")

@@ -22,7 +22,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Drape the job, then place the draping robot (every drape path verified by "
         "constrained IK) and both grasping robots (every grasp location verified), with base "
         "keep-outs and no arm-arm collision at any stage. Writes DIR/placements.json "
-        "(T_world_robot per robot), DIR/joint_paths.npz and DIR/layout.png.",
+        "(T_world_robot per robot), DIR/joint_paths.npz and DIR/layout.png; with "
+        "--plan-grasps also the grasp plan made around the placed draping arm.",
     )
     add_job_arguments(p)
     p.add_argument(
@@ -40,6 +41,20 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="grasp locations from a plan written by 'layup grasp' (default: every grasp "
         "point over the height band the grasp planner searches)",
     )
+    p.add_argument(
+        "--plan-grasps",
+        action="store_true",
+        help="plan the grasps once the draping robot stands, where the grippers clear its arm, "
+        "and place the grasping robots for that plan; also writes grasp.json, grasp.png and "
+        "energy.png",
+    )
+    p.add_argument(
+        "--grasp-time-limit",
+        type=float,
+        default=20.0,
+        metavar="S",
+        help="with --plan-grasps: time limit of each grasping robot's search, s (default 20)",
+    )
     p.add_argument("--seed", type=int, default=0, metavar="N", help="random seed (default 0)")
     p.set_defaults(func=run)
 
@@ -56,7 +71,13 @@ def run(args: argparse.Namespace) -> int:
         raise LayupError(f"--time-limit must be positive, not {args.time_limit:g}")
     if args.grasp_plan is not None and not Path(args.grasp_plan).is_file():
         raise LayupError(f"--grasp-plan '{args.grasp_plan}' is not a file")
+    if args.grasp_plan is not None and args.plan_grasps:
+        raise LayupError("give --grasp-plan or --plan-grasps, not both")
+    if not args.grasp_time_limit > 0:
+        raise LayupError(f"--grasp-time-limit must be positive, not {args.grasp_time_limit:g}")
+    from cell.commands.grasp import write_outputs
     from plans.drape.result import drape_job
+    from plans.grasp.plan import grasp_planner
     from plans.placement.cell import place_cell
     from plans.placement.output import plot_layout, save_joint_paths, save_placements
     from plans.robot.capability import default_cache_path, load_or_build
@@ -75,13 +96,23 @@ def run(args: argparse.Namespace) -> int:
         speed_mps=job.process.roller_speed_mps,
         force_n=job.process.drape_force_n,
         grasp_plan=args.grasp_plan,
+        grasp_planner=grasp_planner(
+            result, mold.distance_field(), job.material, args.grasp_time_limit
+        )
+        if args.plan_grasps
+        else None,
     )
     out = Path(args.out) if args.out else Path("out") / job.name
     with staged_output(out) as tmp:
+        if cell.grasp is not None:
+            problem, plan = cell.grasp
+            write_outputs(tmp, mold, result, problem, plan)
         save_placements(cell, tmp / "placements.json")
         save_joint_paths(cell, tmp / "joint_paths.npz")
         plot_layout(mold, result, cell, tmp / "layout.png")
     summary = cell.summary() | {"out": str(out)}
+    if cell.grasp is not None:
+        summary["grasp"] = cell.grasp[1].summary(cell.grasp[0].partition)
     if args.json:
         print(json.dumps(summary))
     else:
@@ -127,4 +158,11 @@ def _print(s: dict) -> None:
         f"arm-arm clearance {1e3 * s['min_arm_clearance_m']:.0f} mm, bases at least "
         f"{s['min_base_distance_m']:.2f} m apart"
     )
+    if "grasp" in s:
+        g = s["grasp"]
+        print(
+            f"grasp plan around the draping arm: {sum(r['regrasps'] for r in g['robots'])} "
+            f"regrasps, {g['colliding_particles']} particle contacts; also written: "
+            "grasp.json, grasp.png, energy.png, drape.npz, drape.png"
+        )
     print(f"written: {s['out']}/placements.json, joint_paths.npz, layout.png")

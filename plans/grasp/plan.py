@@ -10,11 +10,13 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path as FsPath
 
 import numpy as np
 
+from plans.grasp.approach import ArmKeepout
 from plans.grasp.problem import ROBOT_NAMES, GraspProblem, StageEval
 from plans.grasp.search import Evaluator, NodeResult, RobotSearch, plan_robot
 
@@ -269,6 +271,36 @@ def plan_grasps(
     for p in problems:
         log.warning("%s", p)
     return GraspPlan(searches, robots, combined, time.perf_counter() - t0, t2 - t1, problems)
+
+
+def grasp_planner(
+    result,
+    mold_field,
+    material=None,
+    time_limit_s: float = 60.0,
+    workers: int | None = None,
+    settings=None,
+) -> Callable[[ArmKeepout], tuple[GraspProblem, GraspPlan]]:
+    """A planner for ``plans.placement.cell.place_cell(grasp_planner=...)``.
+
+    Called with the arms placed before the grasping robots (the draping arm, stage by stage),
+    it plans both robots' grasps where the open jaw clears the mold and those arms, and
+    returns ``(problem, plan)``.
+
+    Args:
+        result: The drape result.
+        mold_field: The mold's distance field.
+        material: The ply's material.
+        time_limit_s: Time limit of each robot's anytime search, s.
+        workers: Worker processes (default: one per core, at most two).
+        settings: Grasp search settings (:class:`plans.grasp.problem.GraspSettings`).
+    """
+
+    def plan(keepout: ArmKeepout) -> tuple[GraspProblem, GraspPlan]:
+        problem = GraspProblem(result, mold_field, material, settings, keepout=keepout)
+        return problem, plan_grasps(problem, time_limit_s, workers)
+
+    return plan
 
 
 def _candidates(searches, nominal, stage: int, k: int = 2) -> list[list[tuple]]:

@@ -189,7 +189,7 @@ def anytime_search(
     workers: int | None = None,
     stop_at_first: bool = True,
     max_samples: int | None = None,
-    accept: Callable[[Evaluation], bool] | None = None,
+    accept: Callable[[Evaluation], bool | Evaluation] | None = None,
 ) -> SearchResult:
     """Feed samples to layer 2 until a placement verifies or time or samples run out.
 
@@ -202,7 +202,9 @@ def anytime_search(
         stop_at_first: stop at the first verified placement that ``accept`` takes.
         max_samples: stop after this many samples were evaluated.
         accept: extra test a verified evaluation must pass to count (e.g. no collision
-            with robots already placed); default: every verified one.
+            with robots already placed); default: every verified one. It may also return a
+            verified evaluation of the same placement (some waypoints solved otherwise, to
+            pass the test), which then counts instead.
 
     Returns:
         The search result.
@@ -243,7 +245,14 @@ def anytime_search(
     def done(ev: Evaluation) -> bool:
         nonlocal first
         evaluations.append(ev)
-        if ev.verified and accept(ev):
+        got = accept(ev) if ev.verified else False
+        if isinstance(got, Evaluation):
+            if not got.verified or got.placement != ev.placement:
+                raise LayupError(
+                    "accept returned an evaluation of another placement, or an unverified one"
+                )
+            ev = evaluations[-1] = got
+        if got:
             chosen.append(ev)
             if first is None:
                 first = time.perf_counter() - t0

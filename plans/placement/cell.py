@@ -11,12 +11,14 @@ import dataclasses
 import math
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from plans.errors import InfeasibleError, LayupError
+from plans.grasp.approach import PLANNING_MARGIN_M, ArmKeepout
 from plans.placement.anytime import SearchResult, anytime_search, layer1_sampler
 from plans.placement.exact import IK_CLEARANCE_M, ExactEvaluator, placement_spheres
 from plans.placement.layer1 import FeasibleSet, Layer1
@@ -108,6 +110,8 @@ class CellPlacement:
         dropped_locations: per grasping robot, the locations of the height band (no grasp
             plan) left out because the open jaw cannot approach them without touching the
             mold from any orientation of its cone.
+        grasp: what ``grasp_planner`` returned (``(problem, plan)``), when one planned the
+            grasps around the placed draping arm.
     """
 
     robots: tuple[RobotPlacement, ...]
@@ -115,6 +119,7 @@ class CellPlacement:
     min_base_distance_m: float
     prep_s: float
     dropped_locations: dict[str, int] = dataclasses.field(default_factory=dict)
+    grasp: tuple | None = None
 
     def robot(self, name: str) -> RobotPlacement:
         """The placement of the robot called ``name``."""
@@ -367,10 +372,164 @@ def tool_arm_clearance(
     return best, 0.5 * lever * float(tilts[1] - tilts[0])
 
 
+#: Starts tried per grasp location when its configuration comes too close to another arm.
+REPAIR_STARTS = 24
+#: Locations re-solved per stage that has none clear of the other arms (nearest to clear first).
+REPAIR_CANDIDATES = 4
+#: A re-solved configuration this much clearer than needed ends the search for one.
+REPAIR_MARGIN_M = 0.01
+
+
+def clear_arms(
+    ev: Evaluation,
+    evaluator: ExactEvaluator,
+    tool,
+    others: list[ArmKeepout],
+    collide: ArmCollision,
+    exhaustive: bool,
+    rng: np.random.Generator,
+    n_starts: int = REPAIR_STARTS,
+) -> Evaluation | None:
+    """Re-solve a grasping robot's locations with the elbow clear of the arms placed before.
+
+    The IK settles on one of the many arm configurations that reach a location, the one its
+    start leads to; on the built-in molds that one often put the grasping arm's elbow within
+    the clearance of the draping arm's while another start reached the same location well
+    clear. Each location that needs it is solved from ``n_starts`` other starts and takes the
+    clearest solution that meets every IK constraint and keeps every stage that passed
+    passing: with ``exhaustive`` (a grasp plan) every location too close in a stage it is used
+    in; otherwise, in each stage without a clear location, up to ``REPAIR_CANDIDATES`` of its
+    locations, nearest to clear first, until one is.
+
+    Returns:
+        The evaluation with those configurations if every stage then passes
+        (:meth:`ArmCollision.usable`), else None.
+    """
+    task = evaluator.task
+    Q = np.array(ev.q[0])
+    st = task.waypoint_stages
+    T = ev.placement.T_world_robot
+    need = collide.clearance_m
+    stages = list(range(int(st[:, 0].min()), int(st[:, 1].max()) + 1))
+
+    def gaps(q_rows: np.ndarray, rows: np.ndarray) -> dict[int, np.ndarray]:
+        """Per stage, each row's clearance to the other arms (inf where it is not used)."""
+        c, r = collide.world_spheres(tool, T, q_rows)
+        out = {}
+        for s in stages:
+            g = np.full(len(rows), math.inf)
+            used = (st[rows, 0] <= s) & (st[rows, 1] >= s)
+            if used.any():
+                pts = c[used].reshape(-1, 3)
+                rad = np.tile(r, int(used.sum()))
+                for o in others:
+                    gap = o.clearance(pts, rad, s, exact=True).reshape(int(used.sum()), -1)
+                    g[used] = np.minimum(g[used], gap.min(axis=1))
+            out[s] = g
+        return out
+
+    clr = gaps(Q, np.arange(len(Q)))
+    changes: dict[tuple[int, int], np.ndarray] = {}
+
+    def passing(s: int) -> bool:
+        used = (st[:, 0] <= s) & (st[:, 1] >= s)
+        good = clr[s][used] >= need
+        return bool(good.all() if exhaustive else good.any())
+
+    def improve(i: int, s: int) -> bool:
+        # Stages that pass now and would not without location i's clearance: keep them.
+        keep = []
+        for s2 in range(int(st[i, 0]), int(st[i, 1]) + 1):
+            if s2 != s and passing(s2) and clr[s2][i] >= need:
+                saved = clr[s2][i]
+                clr[s2][i] = -math.inf
+                if not passing(s2):
+                    keep.append(s2)
+                clr[s2][i] = saved
+        best_q, best = None, clr[s][i]
+        for res in evaluator.other_solutions(ev, 0, i, n_starts, rng):
+            if not res.success:
+                continue
+            g = gaps(res.q[None], np.array([i]))
+            if any(g[s2][0] < need for s2 in keep) or g[s][0] <= best:
+                continue
+            best_q, best, best_g = res.q, g[s][0], g
+            if best >= need + REPAIR_MARGIN_M:
+                break
+        if best_q is None:
+            return False
+        Q[i] = best_q
+        for s2 in stages:
+            clr[s2][i] = best_g[s2][0]
+        changes[(0, i)] = best_q
+        return best >= need
+
+    for s in stages:
+        if passing(s):
+            continue
+        used = np.flatnonzero((st[:, 0] <= s) & (st[:, 1] >= s))
+        if exhaustive:
+            for i in used[clr[s][used] < need]:
+                if not improve(int(i), s):
+                    return None
+        else:
+            order = used[np.argsort(-clr[s][used], kind="stable")][:REPAIR_CANDIDATES]
+            if not any(improve(int(i), s) for i in order):
+                return None
+    if not changes:
+        return None
+    fixed = evaluator.with_configurations(ev, changes)
+    Qf, stf = _configs(fixed, task)
+    c, r = collide.world_spheres(tool, T, Qf)
+    ok = collide.usable((c, r, stf), [_as_arm(o) for o in others], exhaustive)[0]
+    return fixed if ok else None
+
+
+def _as_arm(o: ArmKeepout) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return o.centres, o.radii, o.stages
+
+
 def _configs(ev: Evaluation, task: Task) -> tuple[np.ndarray, np.ndarray]:
     Q = np.concatenate(ev.q)
     ok = ~np.isnan(Q).any(axis=1)
     return Q[ok], task.waypoint_stages[ok]
+
+
+def _grasp_tasks(result, field, gripper, grasp_plan, keepout: ArmKeepout | None = None):
+    """Both grasping robots' tasks: ``(tasks, dropped locations per robot)``.
+
+    ``keepout``: the arms placed before, which the grasp tasks' orientations keep clear of
+    (:func:`plans.placement.tasks.grasp_task`).
+
+    Raises:
+        InfeasibleError: a planned location (or, without a plan, every location of the band)
+            cannot be approached without touching the mold.
+    """
+    tasks: dict[str, Task] = {}
+    dropped: dict[str, int] = {}
+    unreachable: list[str] = []
+    for r, name in ((0, "grasp1"), (1, "grasp2")):
+        locs = grasp_locations(result, r, grasp_plan)
+        task = grasp_task(locs, name, field, gripper, keepout=keepout)
+        bad = task.cone_clearance.impossible(IK_CLEARANCE_M)
+        if len(bad) and grasp_plan is not None:
+            # A planned location the gripper cannot reach without touching the mold fails
+            # wherever the robot stands: say which, now, rather than after a search.
+            unreachable.append(unreachable_grasp_message(name, task, locs, bad, field))
+            continue
+        if len(bad):
+            # Without a plan the locations are the band the grasp planner may choose from;
+            # those the open jaw cannot approach are no choice for it either.
+            keep = np.setdiff1d(np.arange(len(locs)), bad)
+            if not len(keep):
+                raise InfeasibleError(unreachable_grasp_message(name, task, locs, bad, field))
+            locs = [locs[i] for i in keep]
+            task = grasp_task(locs, name, field, gripper, keepout=keepout)
+        dropped[name] = int(len(bad))
+        tasks[name] = task
+    if unreachable:
+        raise InfeasibleError(" | ".join(unreachable))
+    return tasks, dropped
 
 
 def place_cell(
@@ -385,6 +544,7 @@ def place_cell(
     workers: int | None = None,
     keepout_m: float = 0.45,
     arm_clearance_m: float = 0.02,
+    grasp_planner: Callable[[ArmKeepout], tuple] | None = None,
 ) -> CellPlacement:
     """Place the draping robot and both grasping robots around a draped mold.
 
@@ -400,6 +560,10 @@ def place_cell(
         workers: processes per search (default: one per core, at most two).
         keepout_m: smallest distance between two base centres (m).
         arm_clearance_m: smallest clearance between spheres of two arms at any stage (m).
+        grasp_planner: plans the grasps once the draping robot stands, around its arm:
+            called with the arm as an :class:`ArmKeepout` (stage by stage, this clearance), it
+            returns ``(problem, plan)`` (:func:`plans.grasp.plan.plan_grasps`); the grasping
+            robots are then placed for that plan's locations. Not with ``grasp_plan``.
 
     Returns:
         The cell placement; every robot verified.
@@ -408,6 +572,8 @@ def place_cell(
         InfeasibleError: a robot has no verified placement; the message names the failing
             waypoints and constraints.
     """
+    if grasp_plan is not None and grasp_planner is not None:
+        raise LayupError("give a grasp plan or a grasp planner, not both")
     t0 = time.perf_counter()
     field = mold.distance_field()
     fp = mold.footprint
@@ -415,28 +581,9 @@ def place_cell(
     roller, gripper = placement_roller(), Gripper()
     tasks = {"drape": drape_task(result.paths, field, roller, speed_mps, force_n)}
     dropped: dict[str, int] = {}
-    unreachable: list[str] = []
-    for r, name in ((0, "grasp1"), (1, "grasp2")):
-        locs = grasp_locations(result, r, grasp_plan)
-        task = grasp_task(locs, name, field, gripper)
-        bad = task.cone_clearance.impossible(IK_CLEARANCE_M)
-        if len(bad) and grasp_plan is not None:
-            # A planned location the gripper cannot reach without touching the mold fails
-            # wherever the robot stands: say which, now, rather than after a search.
-            unreachable.append(unreachable_grasp_message(name, task, locs, bad, field))
-            continue
-        if len(bad):
-            # Without a plan the locations are the band the grasp planner may choose from;
-            # those the open jaw cannot approach are no choice for it either.
-            keep = np.setdiff1d(np.arange(len(locs)), bad)
-            if not len(keep):
-                raise InfeasibleError(unreachable_grasp_message(name, task, locs, bad, field))
-            locs = [locs[i] for i in keep]
-            task = grasp_task(locs, name, field, gripper)
-        dropped[name] = int(len(bad))
-        tasks[name] = task
-    if unreachable:
-        raise InfeasibleError(" | ".join(unreachable))
+    if grasp_planner is None:
+        grasp_tasks, dropped = _grasp_tasks(result, field, gripper, grasp_plan)
+        tasks |= grasp_tasks
     for t in tasks.values():
         check_capacity(t, cmap)
     sides = choose_sides(tasks["drape"], cmap, field, box, seed)
@@ -445,7 +592,20 @@ def place_cell(
     placed: list[RobotPlacement] = []
     clear = math.inf
     arms: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    planned = None
     for k, name in enumerate(("drape", "grasp1", "grasp2")):
+        if name not in tasks:
+            # The draping robot stands: plan the grasps around its arm, then place for them.
+            keepout = ArmKeepout(*arms[0], arm_clearance_m)
+            # The planner asks a margin on top, as it does of the mold (PLANNING_MARGIN_M).
+            planned = grasp_planner(ArmKeepout(*arms[0], arm_clearance_m + PLANNING_MARGIN_M))
+            grasp_plan = planned[1].to_json(planned[0])
+            t_tasks = time.perf_counter()
+            grasp_tasks, dropped = _grasp_tasks(result, field, gripper, grasp_plan, keepout)
+            for t in grasp_tasks.values():
+                check_capacity(t, cmap)
+            tasks |= grasp_tasks
+            prep_s += time.perf_counter() - t_tasks
         task = tasks[name]
         tool = roller if name == "drape" else gripper
         feasible = FeasibleSet(
@@ -476,18 +636,35 @@ def place_cell(
 
         exhaustive = grasp_plan is not None
         rejected: list[tuple[int, float]] = []
+        keepouts = [ArmKeepout(*o, arm_clearance_m) for o in arms]
 
         def accept(
-            ev: Evaluation, task=task, tool=tool, exhaustive=exhaustive, rejected=rejected
-        ) -> bool:
+            ev: Evaluation,
+            task=task,
+            tool=tool,
+            exhaustive=exhaustive,
+            rejected=rejected,
+            evaluator=evaluator,
+            k=k,
+            keepouts=keepouts,
+        ) -> bool | Evaluation:
             if not arms:
                 return True
             Q, st = _configs(ev, task)
             c, r = collide.world_spheres(tool, ev.placement.T_world_robot, Q)
             ok = collide.usable((c, r, st), arms, exhaustive)[0]
-            if not ok and collide.last_failure is not None:
-                rejected.append(collide.last_failure)
-            return ok
+            failure = collide.last_failure
+            if ok:
+                return True
+            if not task.continuous:
+                # The arm may reach the same grasp with its elbow elsewhere, clear of the rest.
+                rng = np.random.default_rng([seed, k, len(rejected)])
+                fixed = clear_arms(ev, evaluator, tool, keepouts, collide, exhaustive, rng)
+                if fixed is not None:
+                    return fixed
+            if failure is not None:
+                rejected.append(failure)
+            return False
 
         search = anytime_search(
             evaluator,
@@ -516,4 +693,4 @@ def place_cell(
         )
     xy = [p.evaluation.placement.xy for p in placed]
     base = min(float(np.linalg.norm(xy[i] - xy[j])) for i in range(3) for j in range(i + 1, 3))
-    return CellPlacement(tuple(placed), clear, base, prep_s, dropped)
+    return CellPlacement(tuple(placed), clear, base, prep_s, dropped, planned)

@@ -6,6 +6,7 @@ gives up on a sample after a failure budget. It never searches over placements.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Sequence
 
@@ -225,6 +226,59 @@ class ExactEvaluator:
             IkTarget(T_rw @ T, tcp, task.cone_rad, float(tilt))
             for T, tcp, tilt in zip(T_wp, a.T_flange_tcp, a.tilt_rad, strict=True)
         ]
+
+    def other_solutions(
+        self, ev: Evaluation, path: int, i: int, n_starts: int, rng: np.random.Generator
+    ):
+        """Solutions of waypoint ``i`` of a non-continuous ``path`` from other starts.
+
+        Yields every IK result (successful or not) from up to ``n_starts`` configurations of
+        the start table drawn by ``rng``: a 7-joint arm reaches one pose with many elbow
+        positions, and the start decides which one the IK settles on. For callers that need
+        a solution the IK's own start did not give (one clear of another arm).
+        """
+        if self.task.continuous:
+            raise LayupError("other solutions are only for waypoints reached on their own")
+        target = self.targets(ev.placement, path)[i]
+        ik = self._ik(ev.placement, path)
+        for j in rng.choice(len(self._table_q), size=min(n_starts, len(self._table_q)),
+                            replace=False):  # fmt: skip
+            yield ik.solve(target, self._table_q[j].copy())
+
+    def with_configurations(
+        self, ev: Evaluation, changes: dict[tuple[int, int], np.ndarray]
+    ) -> Evaluation:
+        """``ev`` with the configurations of some waypoints replaced (non-continuous tasks).
+
+        ``changes`` maps ``(path, waypoint)`` to a configuration the IK solved there under
+        every constraint; the manipulability and torque figures are recomputed.
+        """
+        task = self.task
+        if task.continuous:
+            raise LayupError("configurations are only replaced for waypoints reached on their own")
+        q_paths = [np.array(Q) for Q in ev.q]
+        for (k, i), q in changes.items():
+            q_paths[k][i] = q
+        min_sigma, torque_ratio = np.inf, 0.0
+        lim = self.robot.limits
+        for k, Q in enumerate(q_paths):
+            for i, q in enumerate(Q):
+                if np.isnan(q).any():
+                    continue
+                tcp = task.T_flange_tcp[k][i]
+                T, J = self.robot.kinematics(q, tcp)
+                min_sigma = min(min_sigma, manipulability_single(J))
+                F = np.zeros(6)
+                F[:3] = task.force_n * T[:3, 2]
+                tau = self.robot.gravity_torques(q) + J.T @ F
+                torque_ratio = max(torque_ratio, float(np.max(np.abs(tau) / lim.tau_max)))
+            Q.setflags(write=False)
+        return dataclasses.replace(
+            ev,
+            q=tuple(q_paths),
+            min_manipulability=float(min_sigma) if ev.solved else 0.0,
+            max_torque_ratio=torque_ratio,
+        )
 
     def _unjam(self, placement: Placement, k: int, targets: list[IkTarget], res):
         """Retry a stroke that failed with a joint on a limit from a flipped start.

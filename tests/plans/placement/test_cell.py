@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from plans.errors import InfeasibleError
+from plans.errors import InfeasibleError, LayupError
 from plans.placement.anytime import anytime_search, layer1_sampler
 from plans.placement.cell import ArmCollision, infeasible_message, place_cell
 from plans.placement.exact import ExactEvaluator
@@ -200,3 +200,101 @@ def test_tool_arm_clearance_bounds_every_configuration_and_sees_an_arm_in_the_wa
     # in a stage the other arm is not used, nothing is in the way
     arm_later = (arm[0], arm[1], np.array([[3, 3]]))
     assert np.isinf(tool_arm_clearance(task, Gripper(), [arm_later])[0]).all()
+
+
+def test_an_elbow_in_another_arms_way_is_moved_and_the_grasp_still_reached(
+    cell, mold_d, field_d, cmap
+):
+    """clear_arms re-solves a location with its elbow clear of an arm put where it was."""
+    from plans.grasp.approach import ArmKeepout
+    from plans.placement.cell import clear_arms
+    from plans.placement.tasks import grasp_locations, grasp_task
+    from plans.robot.tools import Gripper
+
+    _, _, result = mold_d
+    # One location of grasp1's band, at the placement the cell chose for grasp1.
+    task = grasp_task(grasp_locations(result, 0)[:1], "grasp1", field_d)
+    evaluator = ExactEvaluator(task, Gripper(), field_d, seed=1, cmap=cmap)
+    ev = evaluator.evaluate(cell.robot("grasp1").evaluation.placement)
+    assert ev.verified
+    col = ArmCollision(0.02)
+    T = ev.placement.T_world_robot
+    Q = np.array(ev.q[0])
+    c, r = col.world_spheres(Gripper(), T, Q)
+    st = task.waypoint_stages
+    # Another arm: a 3 cm sphere on the elbow (sphere 12, links 3-4), in the location's stages.
+    arm = (c[0, 12][None, None], np.array([0.03]), st.copy())
+    assert not col.usable((c, r, st), [arm], exhaustive=True)[0]
+    keep = [ArmKeepout(*arm, 0.02)]
+    fixed = clear_arms(ev, evaluator, Gripper(), keep, col, True, np.random.default_rng(0))
+    assert fixed is not None and fixed.verified and fixed.placement == ev.placement
+    q_new = fixed.q[0][0]
+    assert np.abs(q_new - Q[0]).max() > 0.1
+    # The same grasp pose (within the cone), now clear of the arm in every stage.
+    tcp = task.T_flange_tcp[0][0]
+    T_old = evaluator.robot.kinematics(Q[0], tcp)[0]
+    T_new = evaluator.robot.kinematics(q_new, tcp)[0]
+    assert np.linalg.norm(T_new[:3, 3] - T_old[:3, 3]) < 2e-3
+    assert abs(T_new[:3, 1] @ T_old[:3, 1]) > 0.999  # the jaw still along the edge
+    c_new, _ = col.world_spheres(Gripper(), T, fixed.q[0])
+    assert col.usable((c_new, r, st), [arm], exhaustive=True)[0]
+
+
+def test_accept_may_hand_back_another_evaluation_of_the_same_placement(small_task, field_d, box_d,
+                                                                      cmap):
+    import dataclasses
+
+    from plans.errors import LayupError
+    from plans.placement.types import Placement
+
+    ev = ExactEvaluator(small_task, placement_roller(), field_d, seed=0, cmap=cmap)
+    sampler = layer1_sampler(Layer1(small_task, cmap, field=field_d), FeasibleSet(box_d))
+    seen = []
+
+    def swap(e):
+        seen.append(e)
+        return dataclasses.replace(e, time_s=e.time_s + 1.0)
+
+    res = anytime_search(ev, sampler, 20.0, seed=0, workers=1, accept=swap)
+    assert res.accepted and res.best is not seen[-1]
+    assert res.best.time_s == seen[-1].time_s + 1.0
+    assert res.evaluations[-1] is res.best
+    elsewhere = Placement(9.0, 9.0, 0.0)
+    with pytest.raises(LayupError, match="another"):
+        anytime_search(ev, sampler, 20.0, seed=0, workers=1,
+                       accept=lambda e: dataclasses.replace(e, placement=elsewhere))
+
+
+@pytest.mark.slow
+def test_grasps_planned_around_the_draping_arm_give_a_verified_cell(cmap):
+    """The draping robot first, the grasp plan around its arm, the grasping robots for it."""
+    from plans.drape.result import drape_job
+    from plans.grasp.plan import grasp_planner
+    from plans.job import builtin_job
+
+    job = builtin_job("A")
+    mold, result = drape_job(job)
+    planner = grasp_planner(result, mold.distance_field(), job.material, time_limit_s=10.0)
+    cell = place_cell(mold, result, cmap, time_limit_s=30.0, seed=0,
+                      speed_mps=job.process.roller_speed_mps, force_n=job.process.drape_force_n,
+                      grasp_planner=planner)  # fmt: skip
+    assert all(r.evaluation.verified for r in cell.robots)
+    assert cell.min_arm_clearance_m >= 0.02
+    problem, plan = cell.grasp
+    assert problem.keepout is not None
+    doc = plan.to_json(problem)
+    for k, name in enumerate(("grasp1", "grasp2")):
+        stages = doc["robots_plan"][k]["stages"]
+        task = cell.robot(name).task
+        # The grasping robot reached exactly the planned locations, one per stage ...
+        np.testing.assert_allclose(task.T_mold_waypoints[0][:, :3, 3],
+                                   [s["location_m"] for s in stages], atol=1e-12)  # fmt: skip
+        # ... each one where the open jaw clears the mold and the draping arm in its stage.
+        for s in stages:
+            gp, stage = int(s["grasp_point"]), int(s["stage"])
+            loc = np.asarray(s["location_m"])
+            f = problem._frames[gp]
+            assert problem.jaw.reachable(loc[None], f[None, :, 0], f[None, :, 1],
+                                         keepout=problem.keepout, stage=stage)[0]  # fmt: skip
+    with pytest.raises(LayupError, match="not both"):
+        place_cell(mold, result, cmap, grasp_plan=doc, grasp_planner=planner)

@@ -34,12 +34,24 @@ def test_place_writes_three_verified_placements_and_a_picture(cached_small_map, 
     assert {p.name for p in out.iterdir()} == {"placements.json", "joint_paths.npz", "layout.png"}
 
 
+def test_plan_grasps_and_a_grasp_plan_together_exit_2(tmp_path, capsys):
+    plan = tmp_path / "grasp.json"
+    plan.write_text("{}")
+    out = tmp_path / "never"
+    argv = ["place", "--mold", "D", "--plan-grasps", "--grasp-plan", str(plan), "--out", str(out)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not both" in err[0]
+    assert not out.exists()
+
+
 @pytest.mark.parametrize(
     "argv",
     [
         ["place", "--mold", "D", "--time-limit", "-1"],
         ["place", "--mold", "D", "--grasp-plan", "/nonexistent/grasp.json"],
         ["place"],
+        ["place", "--mold", "D", "--plan-grasps", "--grasp-time-limit", "0"],
     ],
 )
 def test_bad_input_exits_2_with_one_line_and_writes_nothing(argv, tmp_path, capsys):
