@@ -255,8 +255,10 @@ class GraspProblem:
     def snap(self, yz: tuple[float, float]) -> tuple[float, float]:
         """The nearest lattice location inside the bounds."""
         s = self.settings
-        y = round(float(np.clip(yz[0], -s.y_range_m, s.y_range_m)) / s.step_m) * s.step_m
-        z = round(float(np.clip(yz[1], 0.0, s.max_height_m)) / s.step_m) * s.step_m
+        # Python's min and max, not np.clip: a million calls on mold E's keep-out plan, where
+        # np.clip's dispatch on scalars cost 17 s.
+        y = round(min(max(float(yz[0]), -s.y_range_m), s.y_range_m) / s.step_m) * s.step_m
+        z = round(min(max(float(yz[1]), 0.0), s.max_height_m) / s.step_m) * s.step_m
         return (round(y, 9), round(z, 9))
 
     def in_bounds(self, yz: tuple[float, float]) -> bool:
@@ -318,9 +320,11 @@ class GraspProblem:
         if key not in self._graspable:
             s = self.settings
             top = [self.snap((y, s.max_height_m)) for y in (0.0, s.y_range_m, -s.y_range_m)]
-            self._graspable[key] = bool(
-                self.reachable_many(gp, top, stage).any()
-                or self.reachable_many(gp, self._lattice(), stage).any()
+            lattice = self._lattice()
+            # The rest of the lattice a chunk at a time, up to the first reachable location.
+            chunks = (lattice[i : i + 128] for i in range(0, len(lattice), 128))
+            self._graspable[key] = bool(self.reachable_many(gp, top, stage).any()) or any(
+                self.reachable_many(gp, c, stage).any() for c in chunks
             )
         return self._graspable[key]
 
