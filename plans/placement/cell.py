@@ -11,7 +11,7 @@ import dataclasses
 import math
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -384,7 +384,7 @@ def clear_arms(
     ev: Evaluation,
     evaluator: ExactEvaluator,
     tool,
-    others: list[ArmKeepout],
+    others: Sequence[ArmKeepout],
     collide: ArmCollision,
     exhaustive: bool,
     rng: np.random.Generator,
@@ -592,16 +592,17 @@ def place_cell(
     placed: list[RobotPlacement] = []
     clear = math.inf
     arms: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    # The same arms as keep-outs (their cell grids are built once, on first use).
+    keepouts: list[ArmKeepout] = []
     planned = None
     for k, name in enumerate(("drape", "grasp1", "grasp2")):
         if name not in tasks:
             # The draping robot stands: plan the grasps around its arm, then place for them.
-            keepout = ArmKeepout(*arms[0], arm_clearance_m)
             # The planner asks a margin on top, as it does of the mold (PLANNING_MARGIN_M).
             planned = grasp_planner(ArmKeepout(*arms[0], arm_clearance_m + PLANNING_MARGIN_M))
             grasp_plan = planned[1].to_json(planned[0])
             t_tasks = time.perf_counter()
-            grasp_tasks, dropped = _grasp_tasks(result, field, gripper, grasp_plan, keepout)
+            grasp_tasks, dropped = _grasp_tasks(result, field, gripper, grasp_plan, keepouts[0])
             for t in grasp_tasks.values():
                 check_capacity(t, cmap)
             tasks |= grasp_tasks
@@ -636,7 +637,6 @@ def place_cell(
 
         exhaustive = grasp_plan is not None
         rejected: list[tuple[int, float]] = []
-        keepouts = [ArmKeepout(*o, arm_clearance_m) for o in arms]
 
         def accept(
             ev: Evaluation,
@@ -646,7 +646,7 @@ def place_cell(
             rejected=rejected,
             evaluator=evaluator,
             k=k,
-            keepouts=keepouts,
+            keepouts=tuple(keepouts),
         ) -> bool | Evaluation:
             if not arms:
                 return True
@@ -688,6 +688,7 @@ def place_cell(
             # Later arms must keep clear of the configurations this one may actually use.
             c, st = c[free], st[free]
         arms.append((c, r, st))
+        keepouts.append(ArmKeepout(c, r, st, arm_clearance_m))
         placed.append(
             RobotPlacement(name, task, ev, search, "roller" if name == "drape" else "gripper")
         )

@@ -227,6 +227,19 @@ class ExactEvaluator:
             for T, tcp, tilt in zip(T_wp, a.T_flange_tcp, a.tilt_rad, strict=True)
         ]
 
+    def _pose_figures(self, q: np.ndarray, T_flange_tcp: np.ndarray):
+        """``(T, J, manipulability, torque ratio)`` of a solved configuration at its TCP.
+
+        The torque ratio is the largest |tau| / tau_max under gravity and the task's force
+        along the TCP's z axis.
+        """
+        T, J = self.robot.kinematics(q, T_flange_tcp)
+        F = np.zeros(6)
+        F[:3] = self.task.force_n * T[:3, 2]
+        tau = self.robot.gravity_torques(q) + J.T @ F
+        ratio = float(np.max(np.abs(tau) / self.robot.limits.tau_max))
+        return T, J, manipulability_single(J), ratio
+
     def other_solutions(
         self, ev: Evaluation, path: int, i: int, n_starts: int, rng: np.random.Generator
     ):
@@ -260,18 +273,12 @@ class ExactEvaluator:
         for (k, i), q in changes.items():
             q_paths[k][i] = q
         min_sigma, torque_ratio = np.inf, 0.0
-        lim = self.robot.limits
         for k, Q in enumerate(q_paths):
             for i, q in enumerate(Q):
                 if np.isnan(q).any():
                     continue
-                tcp = task.T_flange_tcp[k][i]
-                T, J = self.robot.kinematics(q, tcp)
-                min_sigma = min(min_sigma, manipulability_single(J))
-                F = np.zeros(6)
-                F[:3] = task.force_n * T[:3, 2]
-                tau = self.robot.gravity_torques(q) + J.T @ F
-                torque_ratio = max(torque_ratio, float(np.max(np.abs(tau) / lim.tau_max)))
+                _, _, sigma, ratio = self._pose_figures(q, task.T_flange_tcp[k][i])
+                min_sigma, torque_ratio = min(min_sigma, sigma), max(torque_ratio, ratio)
             Q.setflags(write=False)
         return dataclasses.replace(
             ev,
@@ -405,14 +412,10 @@ class ExactEvaluator:
                 if r.success:
                     Q[i] = r.q
                     solved += 1
-                    T, J = self.robot.kinematics(r.q, targets[i].T_flange_tcp)
-                    min_sigma = min(min_sigma, manipulability_single(J))
+                    T, J, sigma, ratio = self._pose_figures(r.q, targets[i].T_flange_tcp)
+                    min_sigma, torque_ratio = min(min_sigma, sigma), max(torque_ratio, ratio)
                     if i == 0 or not task.continuous:
                         solved_poses.append((T @ invert(targets[i].T_flange_tcp), r.q))
-                    F = np.zeros(6)
-                    F[:3] = task.force_n * T[:3, 2]
-                    tau = self.robot.gravity_torques(r.q) + J.T @ F
-                    torque_ratio = max(torque_ratio, float(np.max(np.abs(tau) / lim.tau_max)))
                     if twists is not None:
                         qd = pinv_apply(J, twists[i])
                         speed_ratio = max(speed_ratio, float(np.max(np.abs(qd) / lim.qd_max)))

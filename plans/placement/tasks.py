@@ -372,8 +372,8 @@ def _keepout_clear(opts, spheres, keepout: ArmKeepout, locations) -> np.ndarray:
     ok = np.ones((n, m), dtype=bool)
     for i, loc in enumerate(locations):
         for stage in range(int(loc.stages[0]), int(loc.stages[1]) + 1):
-            gap = keepout.clearance(c[i].reshape(-1, 3), np.tile(spheres.radii, m), stage)
-            ok[i] &= (gap.reshape(m, -1) >= keepout.clearance_m).all(axis=1)
+            clear = keepout.clear(c[i].reshape(-1, 3), np.tile(spheres.radii, m), stage)
+            ok[i] &= clear.reshape(m, -1).all(axis=1)
     return ok
 
 

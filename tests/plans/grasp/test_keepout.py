@@ -53,8 +53,10 @@ def test_keepout_decides_the_clearance_exactly_and_gives_exact_gaps_below_it(arm
 
 @pytest.fixture(scope="module")
 def mold_d():
+    """Mold D's drape, distance field, grasp problem (no keep-out) and jaw approach."""
     mold, res = drape_job(builtin_job("D"))
-    return mold, res
+    field = mold.distance_field()
+    return res, field, GraspProblem(res, field), JawApproach(field)
 
 
 def _location(problem, gp, yz):
@@ -63,10 +65,7 @@ def _location(problem, gp, yz):
 
 
 def test_an_arm_at_a_location_blocks_it_in_its_stage_only(mold_d):
-    mold, res = mold_d
-    field = mold.distance_field()
-    problem = GraspProblem(res, field)
-    jaw = JawApproach(field)
+    res, field, problem, jaw = mold_d
     gp = problem.nodes_of(0, 1)[0]
     pos, ex, ey = _location(problem, gp, (0.0, 0.12))
     assert jaw.reachable(pos[None], ex[None], ey[None])[0]
@@ -88,10 +87,7 @@ def test_an_arm_at_a_location_blocks_it_in_its_stage_only(mold_d):
 
 
 def test_the_clear_tilt_keeps_tool_and_wrist_clear_of_mold_and_arm(mold_d):
-    mold, res = mold_d
-    field = mold.distance_field()
-    problem = GraspProblem(res, field)
-    jaw = JawApproach(field)
+    _, field, problem, jaw = mold_d
     gp = problem.nodes_of(0, 1)[0]
     pos, ex, ey = _location(problem, gp, (0.03, 0.10))
     T = jaw.frames(pos[None], ex[None], ey[None])
