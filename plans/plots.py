@@ -174,8 +174,12 @@ def plot_grasp_strip(mold: Mold, problem, plan, path: str | Path) -> None:
         ax.scatter(*x[free].T, s=3, c="tab:green", depthshade=False)
         if touching.any():
             ax.scatter(*x[touching].T, s=6, c="red", depthshade=False)
+        let_go = []
         for r, seq in enumerate(plan.robots):
             g = seq[k]
+            if g.nodes is None:  # the robot has let go of the ply
+                let_go.append(str(r + 1))
+                continue
             ax.scatter(*(g.location * 1e3), s=40, c="magenta", marker="o", depthshade=False)
             ax.text(*(g.location * 1e3), f" {r + 1}:{g.action[0]}", fontsize=6)
         ax.set_xlim(fp.u_min * 1e3, fp.u_max * 1e3)
@@ -184,8 +188,10 @@ def plot_grasp_strip(mold: Mold, problem, plan, path: str | Path) -> None:
         span = np.array([fp.u_max - fp.u_min, fp.v_max - fp.v_min, top])
         ax.set_box_aspect(span / span.max())
         ax.view_init(elev=25, azim=-60)
+        released = f", robot {' and '.join(let_go)} let go" if let_go else ""
         ax.set_title(
-            f"stage {c.stage}: E {c.energy_j * 1e3:.1f} mJ, touching {c.n_colliding}", fontsize=8
+            f"stage {c.stage}: E {c.energy_j * 1e3:.1f} mJ, touching {c.n_colliding}{released}",
+            fontsize=8,
         )
         ax.tick_params(labelsize=5)
     fig.suptitle(

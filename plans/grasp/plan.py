@@ -17,7 +17,7 @@ from pathlib import Path as FsPath
 import numpy as np
 
 from plans.grasp.approach import ArmKeepout
-from plans.grasp.problem import ROBOT_NAMES, GraspProblem, StageEval
+from plans.grasp.problem import RELEASE, ROBOT_NAMES, GraspProblem, StageEval
 from plans.grasp.search import Evaluator, NodeResult, RobotSearch, plan_robot
 
 log = logging.getLogger(__name__)
@@ -31,18 +31,20 @@ class StageGrasp:
 
     Attributes:
         stage: Stage (1-based).
-        gp: Grasp point index.
-        nodes: Its two ply nodes.
-        location: Grasp location in the mold frame (3,), m.
+        gp: Grasp point index, or :data:`plans.grasp.problem.RELEASE` (holding nothing).
+        nodes: Its two ply nodes (None when released).
+        location: Grasp location in the mold frame (3,), m (NaN when released).
         action: How the robot got here from the previous stage: ``grasp`` (first stage),
-            ``hold``, ``reposition`` (same grasp point, new location) or ``regrasp``.
+            ``hold``, ``reposition`` (same grasp point, new location), ``regrasp``,
+            ``release`` (lets go of the ply before this stage) or ``released`` (let go
+            before an earlier stage).
         energy_j: Energy of the robot's own plan at this stage, J.
         colliding_fraction: Its ``n_c / n_f``.
     """
 
     stage: int
     gp: int
-    nodes: tuple[tuple[int, int], tuple[int, int]]
+    nodes: tuple[tuple[int, int], tuple[int, int]] | None
     location: np.ndarray
     action: str
     energy_j: float
@@ -61,6 +63,7 @@ class CombinedStage:
         cost: Stage cost of the shared state.
         colliding: Mask of the colliding particles ``(rows, cols)``.
         positions: The ply state ``(rows, cols, 3)``, m.
+        max_strain: Largest link strain of the shared state.
     """
 
     stage: int
@@ -70,6 +73,7 @@ class CombinedStage:
     cost: float
     colliding: np.ndarray = field(repr=False)
     positions: np.ndarray = field(repr=False)
+    max_strain: float = 0.0
 
 
 @dataclass
@@ -93,12 +97,15 @@ class GraspPlan:
     problems: list[str]
 
     def counts(self, robot: int) -> dict:
-        """Regrasps and repositions of one robot."""
+        """Regrasps and repositions of one robot, and the stage it lets go before (or None)."""
         acts = [g.action for g in self.robots[robot]]
         return {
             "regrasps": acts.count("regrasp"),
             "repositions": acts.count("reposition"),
             "holds": acts.count("hold"),
+            "releases_at_stage": next(
+                (g.stage for g in self.robots[robot] if g.action == "release"), None
+            ),
         }
 
     def colliding_particles(self, partition: np.ndarray, robot: int | None = None) -> int:
@@ -151,9 +158,12 @@ class GraspPlan:
                 "stages": [
                     {
                         "stage": g.stage,
-                        "grasp_point": g.gp,
-                        "nodes": [list(g.nodes[0]), list(g.nodes[1])],
-                        "location_m": [round(float(v), 6) for v in g.location],
+                        # null while the robot has let go of the ply (actions release, released)
+                        "grasp_point": None if g.gp == RELEASE else g.gp,
+                        "nodes": None if g.nodes is None else [list(g.nodes[0]), list(g.nodes[1])],
+                        "location_m": None
+                        if g.gp == RELEASE
+                        else [round(float(v), 6) for v in g.location],
                         "energy_j": g.energy_j,
                         "colliding_fraction": g.colliding_fraction,
                         "action": g.action,
@@ -170,6 +180,7 @@ class GraspPlan:
                 "colliding_particles": c.n_colliding,
                 "tested_particles": c.n_tested,
                 "cost": c.cost,
+                "max_link_strain": round(c.max_strain, 5),
             }
             for c in self.combined
         ]
@@ -179,6 +190,8 @@ class GraspPlan:
             "collision_threshold_m": s.collision_threshold_m,
             "max_height_m": s.max_height_m,
             "step_m": s.step_m,
+            "max_link_strain": s.max_link_strain,
+            "allow_release": s.allow_release,
         }
         return out
 
@@ -188,10 +201,12 @@ class GraspPlan:
 
 
 def classify(seq: list[tuple[int, np.ndarray]]) -> list[str]:
-    """Action into each stage from the previous one (Fig. 13)."""
+    """Action into each stage from the previous one (Fig. 13), and letting go."""
     acts = []
     for k, (gp, loc) in enumerate(seq):
-        if k == 0:
+        if gp == RELEASE:
+            acts.append("released" if k and seq[k - 1][0] == RELEASE else "release")
+        elif k == 0:
             acts.append("grasp")
         elif gp != seq[k - 1][0]:
             acts.append("regrasp")
@@ -242,7 +257,7 @@ def plan_grasps(
                 StageGrasp(
                     stage=st,
                     gp=gp,
-                    nodes=problem.grasp_points[gp].nodes,
+                    nodes=None if gp == RELEASE else problem.grasp_points[gp].nodes,
                     location=loc,
                     action=act,
                     energy_j=own[st].energy_j,
@@ -259,9 +274,17 @@ def plan_grasps(
         ev_: StageEval
         combined.append(
             CombinedStage(
-                st, ev_.energy_j, ev_.n_colliding, ev_.n_tested, ev_.cost, ev_.colliding, pos
+                st, ev_.energy_j, ev_.n_colliding, ev_.n_tested, ev_.cost, ev_.colliding, pos,
+                ev_.max_strain,
             )
-        )
+        )  # fmt: skip
+        limit = problem.settings.max_link_strain
+        if ev_.max_strain > limit:
+            problems.append(
+                f"stage {st}: the grasps stretch the ply by {100 * ev_.max_strain:.1f} % "
+                f"(limit {100 * limit:.0f} %): no grasp left keeps it within the limit, and "
+                "letting go costs more; add stages or allow other edges"
+            )
         if ev_.n_colliding:
             reason = _why(problem, st, holds, ev_.colliding)
             problems.append(
@@ -306,19 +329,30 @@ def grasp_planner(
 def _candidates(searches, nominal, stage: int, k: int = 2) -> list[list[tuple]]:
     """Return the grasp pairs to try on the shared ply.
 
-    The nominal pair first, then the pairs of each robot's ``k`` best evaluated nodes.
+    The nominal pair first, then the pairs of each robot's ``k`` best evaluated nodes. A robot
+    whose nominal sequence lets go (:data:`RELEASE`) by this stage stays let go, and one that
+    holds on keeps holding: a sequence never picks the ply up again once released.
     """
     best = []
     for s in searches:
         nodes = sorted(s.evaluated.get(stage, {}).values(), key=lambda n: n.cost)[:k]
         nom = nominal[s.robot][stage]
-        best.append([nom] + [n for n in nodes if n.gp != nom.gp])
+        alt = [n for n in nodes if n.gp != nom.gp and n.gp != RELEASE]
+        best.append([nom] + ([] if nom.gp == RELEASE else alt))
     pairs = [[(a.gp, a.yz), (b.gp, b.yz)] for a in best[0][:k] for b in best[1][:k]]
     return pairs
 
 
 def _why(problem: GraspProblem, stage: int, holds, colliding: np.ndarray) -> str:
     s = problem.settings
+    released = [ROBOT_NAMES[r] for r, (gp, _) in enumerate(holds) if gp == RELEASE]
+    if released:
+        who = " and ".join(released)
+        return (
+            f"{who} let go of the ply by this stage: every grasp point left would have to "
+            f"stretch its flap beyond {100 * s.max_link_strain:.0f} % to lift it off the mold, "
+            "or costs more than the contact it saves (the flap is about to be rolled)"
+        )
     held = np.array([n for gp, _ in holds for n in problem.grasp_points[gp].nodes])
     rc = np.argwhere(colliding)
     far = np.hypot(rc[:, None, 0] - held[None, :, 0], rc[:, None, 1] - held[None, :, 1]).min(1)

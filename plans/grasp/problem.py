@@ -22,6 +22,14 @@ from plans.grasp.approach import JAW_CLEARANCE_M, PLANNING_MARGIN_M, ArmKeepout,
 from plans.material import Material
 
 ROBOT_NAMES = ("grasp1", "grasp2")
+#: The node "let go": the robot holds nothing in this stage and in every later one. Its
+#: location is NaN (no location).
+RELEASE = -1
+#: Stage cost added per unit of link strain beyond ``GraspSettings.max_link_strain``,
+#: relative to that limit: 1 % over the limit costs as much as a stage with every free
+#: particle on the mold. A graded penalty, not an infinite one, so a location search that
+#: starts on a stretched ply can still walk back into the limit.
+STRAIN_PENALTY = 100.0
 
 
 @dataclass(frozen=True)
@@ -50,6 +58,16 @@ class GraspSettings:
         jaw_check: Only consider locations the open jaw of the gripper can approach without
             touching the mold (:mod:`plans.grasp.approach`, the test the grasping robots'
             placement applies). Off, the search is the paper's, over the whole lattice.
+        max_link_strain: Largest strain of a ply link (its length over the mesh link, minus
+            one) a grasp may cause. Prepreg barely stretches along its fibres, the mesh's
+            links; the spring model prices a stretch only by its energy, so without a bound
+            the last stages, where a short flap must reach a location the jaw can approach,
+            were held at up to 190 % strain (mold D). A state beyond the bound costs
+            ``STRAIN_PENALTY`` per unit of relative excess. Ordinary holds stay below 2 %.
+        allow_release: Let a robot let go of the ply (the node :data:`RELEASE`) and hold
+            nothing from that stage on, as a technician does once the flap left is too short
+            to hold: the last stages' free strip is then priced lying where it falls.
+            Off, a robot holds a grasp point in every stage, as in the paper.
     """
 
     w_energy: float = 0.4
@@ -65,6 +83,8 @@ class GraspSettings:
     max_local_steps: int = 60
     probe_fractions: tuple[float, ...] = (1.0 / 3.0, 2.0 / 3.0, 1.0)
     jaw_check: bool = True
+    max_link_strain: float = 0.03
+    allow_release: bool = True
 
     def __post_init__(self) -> None:
         w = (self.w_energy, self.w_collision, self.w_regrasp)
@@ -72,6 +92,8 @@ class GraspSettings:
             raise JobError(f"grasp weights must be >= 0 and sum to 1; got {w}")
         if not (self.step_m > 0 and self.max_height_m > 0 and self.y_range_m >= 0):
             raise JobError("grasp search needs step_m > 0, max_height_m > 0, y_range_m >= 0")
+        if not self.max_link_strain > 0:
+            raise JobError(f"max_link_strain must be > 0; got {self.max_link_strain:g}")
         f = self.probe_fractions
         if not f or any(not 0.0 < x <= 1.0 for x in f) or list(f) != sorted(set(f)):
             raise JobError(
@@ -92,6 +114,7 @@ class StageEval:
         n_tested: Free particles tested for contact (``n_f``).
         converged: Whether the partial-drape solve converged.
         colliding: Mask of colliding particles ``(rows, cols)``.
+        max_strain: Largest link strain of the state (length over mesh link, minus one).
     """
 
     cost: float
@@ -100,6 +123,7 @@ class StageEval:
     n_tested: int
     converged: bool
     colliding: np.ndarray = field(repr=False)
+    max_strain: float = 0.0
 
     @property
     def colliding_fraction(self) -> float:
@@ -162,7 +186,7 @@ class GraspProblem:
         self._graspable: dict[tuple[int, int | None], bool] = {}
         for robot in (GRASP1, GRASP2):
             for s in range(1, self.n_stages + 1):
-                if not self.nodes_of(robot, s):
+                if self.nodes_of(robot, s) in ([], [RELEASE]):
                     avail = [g for g in self.grasp_points if g.robot == robot and g.available(s)]
                     clear_of_mold = keepout is not None and any(
                         self._any_reachable(g.index, None) for g in avail
@@ -185,12 +209,18 @@ class GraspProblem:
 
     # --- grasp points and locations ------------------------------------------------------
     def nodes_of(self, robot: int, stage: int) -> list[int]:
-        """Indices of the grasp points ``robot`` may hold during ``stage`` (the graph's nodes)."""
-        return [
+        """The graph's nodes of ``robot`` in ``stage``.
+
+        The grasp points it may hold then, and :data:`RELEASE` last when letting go is allowed.
+        """
+        nodes = [
             g.index
             for g in self.grasp_points
             if g.robot == robot and g.available(stage) and self._any_reachable(g.index, stage)
         ]
+        if self.settings.allow_release:
+            nodes.append(RELEASE)
+        return nodes
 
     def _frame(self, g) -> np.ndarray:
         """Columns X (along the edge), Y (horizontal, out of the ply), Z (up) at a grasp point."""
@@ -216,8 +246,13 @@ class GraspProblem:
         ey /= np.linalg.norm(ey)
         return np.column_stack([ex, ey, [0.0, 0.0, 1.0]])
 
-    def location(self, gp: int, yz: tuple[float, float]) -> np.ndarray:
-        """Grasp location (mold frame, m) of grasp point ``gp`` at lattice offsets ``(y, z)``."""
+    def location(self, gp: int, yz: tuple[float, float] | None) -> np.ndarray:
+        """Grasp location (mold frame, m) of grasp point ``gp`` at lattice offsets ``(y, z)``.
+
+        NaN for :data:`RELEASE`.
+        """
+        if gp == RELEASE:
+            return np.full(3, np.nan)
         f = self._frames[gp]
         return self.grasp_points[gp].position + yz[0] * f[:, 1] + yz[1] * f[:, 2]
 
@@ -231,26 +266,57 @@ class GraspProblem:
         return c - half, c + half
 
     def heuristic_start(self, robot: int, stage: int, gp: int, z: float) -> tuple[float, float]:
-        """Return a start location at height ``z`` for the location search.
+        """Return a start location at height ``z`` (or lower) for the location search.
 
-        Y is chosen so the flap from the nearest held particle to the gripper is ``slack`` of
-        its length along the ply (taut flaps stretch, slack ones lie down on the mold); a
-        location the open jaw cannot reach is replaced by the nearest one it can.
+        The flap must reach the gripper from every held particle without stretching: a
+        location ``l`` is within ``slack`` of the ply's length from each fixed particle ``j``,
+        ``|l - x_j| <= slack * d_j * link`` with ``d_j`` the distance along the mesh from the
+        grasp point. At height ``z`` each such bound allows an interval of Y; the start is the
+        outermost Y inside all of them (the flap nearly taut: slack flaps lie down on the mold).
+        Where no Y satisfies them all at ``z``, the height is lowered a lattice step at a time
+        until one does (a short flap cannot be lifted high); a location the open jaw cannot
+        reach is replaced by the nearest one it can.
+
+        Bounding only by the nearest held particle, as before, put mold B's starts where the
+        flap stretched 45-170 % (pulled against the far side of a ring of conformed particles)
+        while locations 5 cm back held it at 0.4 %; under the strain bound such starts rank
+        their grasp points last.
         """
+        return self.nearest_reachable(gp, self.slack_start(robot, stage, gp, z), stage)
+
+    def slack_start(self, robot: int, stage: int, gp: int, z: float) -> tuple[float, float]:
+        """:meth:`heuristic_start` before the jaw's test and the lattice: ``(y, z)``, m."""
         fixed = self.fixed_mask(robot, stage)
         g = self.grasp_points[gp]
         rr, cc = np.nonzero(fixed)
         (ra, ca), (rb, cb) = g.nodes
-        d_mat = np.hypot(rr - 0.5 * (ra + rb), cc - 0.5 * (ca + cb))
-        k = int(np.argmin(d_mat))
-        anchor = self.nodes[rr[k], cc[k]]
-        reach = self.settings.slack * d_mat[k] * self.link_m
+        reach = self.settings.slack * self.link_m * np.hypot(rr - 0.5 * (ra + rb),
+                                                             cc - 0.5 * (ca + cb))  # fmt: skip
         f = self._frames[gp]
-        q = g.position + z * f[:, 2] - anchor
-        qy = float(q @ f[:, 1])
-        disc = qy * qy - float(q @ q) + reach * reach
-        y = -qy + math.sqrt(disc) if disc >= 0 else -qy
-        return self.nearest_reachable(gp, (y, z), stage)
+        base = g.position - self.nodes[rr, cc]  # (m, 3)
+        by = base @ f[:, 1]
+        bz = base @ f[:, 2]
+        b2 = np.einsum("ij,ij->i", base, base)
+        step = self.settings.step_m
+        y = 0.0
+        for zk in np.arange(float(z), -0.5 * step, -step):
+            # q_j = base_j + zk ez: |q_j + y ey|^2 <= reach_j^2, a quadratic in y.
+            qy = by  # ey is horizontal and ez vertical: q_j . ey does not depend on zk
+            q2 = b2 + 2.0 * zk * bz + zk * zk
+            disc = qy * qy - q2 + reach * reach
+            if (disc < 0).any():
+                continue
+            root = np.sqrt(disc)
+            lo, hi = float((-qy - root).max()), float((-qy + root).min())
+            if lo <= hi:
+                y, z = hi, float(zk)
+                break
+        else:
+            # Even at the mold no location keeps every bound: the closest approach to the
+            # nearest held particle, as tight as the flap allows.
+            k = int(np.argmin(reach))
+            y, z = float(-by[k]), 0.0
+        return y, z
 
     def snap(self, yz: tuple[float, float]) -> tuple[float, float]:
         """The nearest lattice location inside the bounds."""
@@ -388,10 +454,15 @@ class GraspProblem:
         holds: list[tuple[int, tuple[float, float]]],
         warm: SolveResult | np.ndarray | None = None,
     ) -> SolveResult:
-        """Solve the ply state of ``stage`` with grasp points held at lattice locations."""
+        """Solve the ply state of ``stage`` with grasp points held at lattice locations.
+
+        :data:`RELEASE` entries hold nothing.
+        """
         fixed = self.fixed_mask(robot, stage).copy()
         targets = self.nodes.copy()
         for gp, yz in holds:
+            if gp == RELEASE:
+                continue
             a, b = self.grasp_points[gp].nodes
             pa, pb = self.grasp_targets(gp, yz)
             fixed[a] = fixed[b] = True
@@ -408,8 +479,16 @@ class GraspProblem:
         dz = (state.positions[..., 2] - self.nodes[..., 2]) * free
         return b.spring_j + b.shear_j + b.bending_j + float(dz.sum()) * self.particle_weight_n
 
+    def max_strain(self, x: np.ndarray) -> float:
+        """Largest link strain of ply state ``x`` ``(rows, cols, 3)``: length / link - 1."""
+        d = max(
+            float(np.einsum("ijk,ijk->ij", a, a).max()) if a.size else 0.0
+            for a in (x[:, 1:] - x[:, :-1], x[1:] - x[:-1])
+        )
+        return math.sqrt(d) / self.link_m - 1.0
+
     def price(self, robot: int | None, stage: int, state: SolveResult) -> StageEval:
-        """The stage term of Eq. 3 for a solved state."""
+        """The stage term of Eq. 3 for a solved state, plus the strain bound's penalty."""
         s = self.settings
         x = state.positions
         free = ~state.fixed
@@ -424,9 +503,12 @@ class GraspProblem:
         n_c, n_f = int(colliding.sum()), int(tested.sum())
         cost = s.w_energy * energy / self.energy_ref_j / self.n_stages
         cost += s.w_collision * (n_c / n_f if n_f else 0.0)
+        strain = self.max_strain(x)
+        if strain > s.max_link_strain:
+            cost += STRAIN_PENALTY * (strain / s.max_link_strain - 1.0)
         if not state.converged:
             cost = math.inf  # an unconverged state is not a state of the ply; never choose it
-        return StageEval(cost, energy, n_c, n_f, state.converged, colliding)
+        return StageEval(cost, energy, n_c, n_f, state.converged, colliding, strain)
 
     def energy_gradient(self, state: SolveResult, holds: list[tuple[int, tuple]]) -> np.ndarray:
         """Gradient of the stage's energy cost term over each hold's (Y, Z), shape ``(k, 2)``.
@@ -450,6 +532,23 @@ class GraspProblem:
         return sign * s.w_energy / self.energy_ref_j / self.n_stages * out
 
     def transition_cost(self, loc_a: np.ndarray, loc_b: np.ndarray) -> float:
-        """``w3 * ||l_a - l_b|| / d_ref``: the regrasp term of Eq. 3 between two stages."""
+        """``w3 * ||l_a - l_b|| / d_ref``: the regrasp term of Eq. 3 between two stages.
+
+        Letting go (a NaN location, :data:`RELEASE`) costs nothing; a released ply is not
+        picked up again (infinite).
+        """
+        if math.isnan(loc_b[0]):
+            return 0.0
+        if math.isnan(loc_a[0]):
+            return math.inf
         s = self.settings
         return s.w_regrasp * float(np.linalg.norm(loc_a - loc_b)) / s.regrasp_ref_m
+
+    def transition_costs(self, loc_a: np.ndarray, loc_b: np.ndarray) -> np.ndarray:
+        """:meth:`transition_cost` between broadcast arrays of locations ``(..., 3)``."""
+        s = self.settings
+        a, b = np.asarray(loc_a, dtype=float), np.asarray(loc_b, dtype=float)
+        dist = np.linalg.norm(a - b, axis=-1)
+        let_go, released = np.isnan(b).any(axis=-1), np.isnan(a).any(axis=-1)
+        cost = s.w_regrasp * np.where(let_go | released, 0.0, dist) / s.regrasp_ref_m
+        return np.where(released & ~let_go, np.inf, cost)

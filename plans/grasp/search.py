@@ -23,7 +23,7 @@ import numpy as np
 from plans.drape import _kernel
 from plans.drape.solver import SolveResult
 from plans.errors import JobError
-from plans.grasp.problem import GraspProblem, StageEval
+from plans.grasp.problem import RELEASE, GraspProblem, StageEval
 
 YZ = tuple[float, float]
 
@@ -33,13 +33,13 @@ class Probe:
     """The ordering heuristic's look at one node: the better of two heights (PrioritizeNodes).
 
     Attributes:
-        gp: Grasp point index.
-        yz: The better start location.
+        gp: Grasp point index (or :data:`RELEASE`).
+        yz: The better start location (None for :data:`RELEASE`).
         cost: Its stage cost.
     """
 
     gp: int
-    yz: YZ
+    yz: YZ | None
     cost: float
 
 
@@ -49,9 +49,9 @@ class NodeResult:
 
     Attributes:
         stage: Stage (1-based).
-        gp: Grasp point index.
-        yz: Chosen lattice location (Y forward/back, Z height), m.
-        location: The location in the mold frame (3,), m.
+        gp: Grasp point index, or :data:`RELEASE` (the robot holds nothing).
+        yz: Chosen lattice location (Y forward/back, Z height), m; None when released.
+        location: The location in the mold frame (3,), m; NaN when released.
         cost: Stage cost at the location.
         energy_j: Ply energy there, J.
         n_colliding: Colliding free particles there.
@@ -59,11 +59,12 @@ class NodeResult:
         converged: Whether the chosen state's solve converged.
         solves: Partial-drape solves the search took.
         unconverged: Solves among them that did not converge.
+        max_strain: Largest link strain of the chosen state.
     """
 
     stage: int
     gp: int
-    yz: YZ
+    yz: YZ | None
     location: np.ndarray
     cost: float
     energy_j: float
@@ -72,6 +73,7 @@ class NodeResult:
     converged: bool
     solves: int
     unconverged: int
+    max_strain: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -151,6 +153,13 @@ class _Worker:
         """
         s0, u0 = self.solves, self.unconverged
         out: dict[int, Probe] = {}
+        if gp == RELEASE:
+            # Letting go has no location to search: one solve per stage, each from the last.
+            for stage in stages:
+                warm = self._warm(robot, stage - 1, None)
+                ev, _ = self._eval(robot, stage, [], warm=warm)
+                out[stage] = Probe(RELEASE, None, ev.cost)
+            return out, self.solves - s0, self.unconverged - u0
         below: dict[float, SolveResult] = {}
         for stage in stages:
             best: tuple[Probe, SolveResult] | None = None
@@ -185,6 +194,11 @@ class _Worker:
         """
         p = self.p
         s0, u0 = self.solves, self.unconverged
+        if gp == RELEASE:
+            ev, _ = self._eval(robot, stage, [])
+            return NodeResult(stage, RELEASE, None, p.location(RELEASE, None), ev.cost,
+                              ev.energy_j, ev.n_colliding, ev.n_tested, ev.converged,
+                              self.solves - s0, self.unconverged - u0, ev.max_strain)  # fmt: skip
         cur = p.snap(start)
         evals: dict[YZ, tuple[StageEval, SolveResult]] = {}
         evals[cur] = self._eval(robot, stage, [(gp, cur)])
@@ -240,6 +254,7 @@ class _Worker:
             converged=ev.converged,
             solves=self.solves - s0,
             unconverged=self.unconverged - u0,
+            max_strain=ev.max_strain,
         )
 
     def _slide(self, gp: int, stage: int, cur: YZ, d: tuple[float, float], grad) -> YZ:
@@ -266,13 +281,14 @@ class _Worker:
         Each candidate pair (the two robots' nominal grasps first, then pairs of their next
         best nodes of the stage) is simulated on the whole ply; while the best still touches
         the mold it is refined by coordinate descent of the stage cost over both locations,
-        on a coarse lattice and then the fine one.
+        on a coarse lattice and then the fine one; a robot that lets go (:data:`RELEASE`)
+        stays let go.
         """
         p = self.p
         s0 = self.solves
         evals: dict[tuple, tuple[StageEval, SolveResult]] = {}
         for holds in candidates:
-            key = tuple((gp, p.snap(yz)) for gp, yz in holds)
+            key = tuple((gp, None if gp == RELEASE else p.snap(yz)) for gp, yz in holds)
             if key not in evals:
                 evals[key] = self._eval(None, stage, list(key))
         cur = list(min(evals, key=lambda k: evals[k][0].cost))
@@ -286,6 +302,8 @@ class _Worker:
                 for k in range(len(cur)):
                     for dy, dz in ((0.0, step), (0.0, -step), (step, 0.0), (-step, 0.0)):
                         gp, yz = cur[k]
+                        if gp == RELEASE:
+                            break
                         nb = p.snap((yz[0] + dy, yz[1] + dz))
                         if nb == yz or not p.allowed(gp, nb, stage):
                             continue
@@ -487,7 +505,7 @@ def plan_robot(
     robot: int,
     evaluator: Evaluator,
     time_limit_s: float = 60.0,
-    patience: int = 2,
+    patience: int = 3,
 ) -> RobotSearch:
     """Our approach for one robot: PrioritizeNodes, GenInitialPath, then Algorithm 1.
 
@@ -496,9 +514,10 @@ def plan_robot(
     clear they are set again; the loop stops on the time limit, when every node has been
     evaluated, or after ``patience`` rounds of all stages without an improvement.
 
-    Measured on molds A-E (both robots): with a patience of 2 the cost is within 0.53 % of
-    brute force (mold C; 0 % on the others), with 3 it matches everywhere but evaluates
-    14-94 % more nodes (mold C: 97 instead of 50); with 1 it misses by 1.5-4.3 %.
+    Measured on molds A-E (both robots), under the strain bound and with letting go: with a
+    patience of 3 the cost matches brute force; with 2 it missed by 16 % on mold A (a grasp
+    point held over three stages, cheaper only in its repositions) and 2.2 % on C, for 10-60 %
+    fewer nodes. Before the strain bound, 2 had been within 0.53 %.
     """
     if not time_limit_s > 0:
         raise JobError(f"time limit must be positive; got {time_limit_s:g} s")
@@ -706,10 +725,15 @@ def _chain_may_pay(problem, robot: int, path: Path, s: int, res: NodeResult) -> 
             run += 1
             t += step
     extra = 0.0
-    for t in (s - 1, s + 1):
-        if t in by_stage:
-            extra += problem.transition_cost(by_stage[t].location, res.location)
-            extra -= problem.transition_cost(by_stage[t].location, by_stage[s].location)
+    here = by_stage[s].location
+    if s - 1 in by_stage:
+        before = by_stage[s - 1].location
+        extra += problem.transition_cost(before, res.location)
+        extra -= problem.transition_cost(before, here)
+    if s + 1 in by_stage:
+        after = by_stage[s + 1].location
+        extra += problem.transition_cost(res.location, after)
+        extra -= problem.transition_cost(here, after)
     return saving * (run + 1) > extra
 
 
@@ -722,9 +746,7 @@ def _transitions(problem, nodes: list[NodeResult], locs: list[np.ndarray]) -> np
     """Regrasp costs ``(len(nodes), len(locs))`` from evaluated nodes to locations."""
     a = np.array([n.location for n in nodes]).reshape(-1, 3)
     b = np.array(locs).reshape(-1, 3)
-    dist = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)
-    s = problem.settings
-    return s.w_regrasp * dist / s.regrasp_ref_m
+    return problem.transition_costs(a[:, None, :], b[None, :, :])
 
 
 def brute_force(problem: GraspProblem, robot: int, evaluator: Evaluator) -> RobotSearch:
@@ -765,9 +787,15 @@ def brute_force(problem: GraspProblem, robot: int, evaluator: Evaluator) -> Robo
 def random_initial_path(
     problem: GraspProblem, robot: int, evaluator: Evaluator, rng: np.random.Generator
 ) -> Path:
-    """Baseline of Table 3: a random node per stage, each given its location search."""
+    """Baseline of Table 3: a random grasp point per stage, each given its location search.
+
+    Never :data:`RELEASE`: the paper's random paths hold the ply throughout.
+    """
     stages = list(range(1, problem.n_stages + 1))
-    picks = {s: int(rng.choice(problem.nodes_of(robot, s))) for s in stages}
+    picks = {
+        s: int(rng.choice([g for g in problem.nodes_of(robot, s) if g != RELEASE]))
+        for s in stages
+    }
     s_ = problem.settings
     calls = [
         (gp, "search", (robot, s, gp, problem.heuristic_start(robot, s, gp, s_.max_height_m / 2.0)))

@@ -334,6 +334,8 @@ def grasp_locations(
         try:
             stages = plan["robots_plan"][robot]["stages"]
             for s in stages:
+                if s.get("location_m", ()) is None:
+                    continue  # the robot has let go of the ply by this stage
                 gp = gps[int(s["grasp_point"])]
                 ex, ey = _edge_frame(nodes, gp)
                 p = np.asarray(s["location_m"], dtype=float).reshape(3)

@@ -12,7 +12,7 @@ from plans.grasp.approach import (
     approach_frames,
 )
 from plans.grasp.plan import plan_grasps
-from plans.grasp.problem import GraspProblem, GraspSettings
+from plans.grasp.problem import RELEASE, GraspProblem, GraspSettings
 from plans.job import ExpertSpec, Job, MoldSpec, PlySpec, builtin_job
 from plans.placement.exact import IK_CLEARANCE_M
 from plans.placement.tasks import GraspLocation, grasp_task
@@ -84,6 +84,8 @@ def test_planned_locations_are_all_reachable_by_the_jaw():
     jaw = JawApproach(mold.distance_field(), clearance_m=JAW_CLEARANCE_M + PLANNING_MARGIN_M)
     for seq in plan.robots:
         for g in seq:
+            if g.gp == RELEASE:
+                continue  # let go: no location
             f = p._frames[g.gp]
             assert jaw.reachable(g.location[None], f[None, :, 0], f[None, :, 1])[0], g
 

@@ -6,7 +6,7 @@ import pytest
 from plans.drape.result import drape_job
 from plans.errors import InfeasibleError, JobError
 from plans.grasp.plan import classify, plan_grasps
-from plans.grasp.problem import GraspProblem, GraspSettings
+from plans.grasp.problem import RELEASE, STRAIN_PENALTY, GraspProblem, GraspSettings
 from plans.grasp.search import (
     Evaluator,
     _owners,
@@ -86,7 +86,14 @@ def test_plan_is_reproducible_and_classified(small):
     assert [g.gp for g in a.robots[0]] == [g.gp for g in b.robots[0]]
     np.testing.assert_allclose([g.location for g in a.robots[1]], [g.location for g in b.robots[1]])
     assert a.robots[0][0].action == "grasp"
-    assert {g.action for r in a.robots for g in r[1:]} <= {"hold", "reposition", "regrasp"}
+    allowed = {"hold", "reposition", "regrasp", "release", "released"}
+    assert {g.action for r in a.robots for g in r[1:]} <= allowed
+    for r in a.robots:
+        acts = [g.action for g in r]
+        if "release" in acts:  # let go once, and never picked up again
+            k = acts.index("release")
+            assert set(acts[k + 1 :]) <= {"released"}
+            assert all(g.nodes is None and np.isnan(g.location).all() for g in r[k:])
     summary = a.summary(small.partition)
     for key in (
         "name",
@@ -104,6 +111,8 @@ def test_plan_is_reproducible_and_classified(small):
 def test_classify():
     a, b = np.zeros(3), np.ones(3)
     assert classify([(1, a), (1, a), (1, b), (2, b)]) == ["grasp", "hold", "reposition", "regrasp"]
+    nan = np.full(3, np.nan)
+    assert classify([(1, a), (RELEASE, nan), (RELEASE, nan)]) == ["grasp", "release", "released"]
 
 
 def test_parallel_workers_give_the_same_plan_as_one(small):
@@ -189,3 +198,89 @@ def test_grasp_points_are_dealt_to_workers_by_their_probe_work(small):
     assert abs(load[0] - load[1]) <= max(count.values())  # greedy: within one chain
     assert _owners(small, 0, 2) == owner  # a function of the problem alone
     assert set(_owners(small, 0, 1).values()) == {0}
+
+
+def test_link_strain_is_measured_and_priced_beyond_the_limit(small):
+    p = small
+    x = p.nodes.copy()
+    assert p.max_strain(x) == pytest.approx(0.0, abs=1e-9)  # the draped ply is unstretched
+    x[0, 0] -= 0.25 * p.link_m * (x[0, 1] - x[0, 0]) / np.linalg.norm(x[0, 1] - x[0, 0])
+    assert p.max_strain(x) == pytest.approx(0.25, rel=1e-6)  # one link 25 % longer
+    # Pull a grasp point far out: the flap stretches, and the price says so.
+    gp = p.nodes_of(0, 3)[0]
+    state = p.solve(0, 3, [(gp, (0.06, 0.06))])
+    ev = p.price(0, 3, state)
+    assert ev.max_strain == pytest.approx(p.max_strain(state.positions))
+    loose = GraspProblem(p.result, p.field, settings=GraspSettings(
+        max_height_m=0.06, step_m=0.01, y_range_m=0.06, max_link_strain=10.0))  # fmt: skip
+    base = loose.price(0, 3, state).cost
+    if ev.max_strain > p.settings.max_link_strain:
+        excess = ev.max_strain / p.settings.max_link_strain - 1.0
+        assert ev.cost == pytest.approx(base + STRAIN_PENALTY * excess)
+    else:
+        assert ev.cost == pytest.approx(base)
+
+
+def test_letting_go_is_final_and_costs_nothing_to_do(small):
+    a, b, nan = np.zeros(3), np.array([0.1, 0.0, 0.0]), np.full(3, np.nan)
+    w = small.settings.w_regrasp / small.settings.regrasp_ref_m
+    assert small.transition_cost(a, b) == pytest.approx(0.1 * w)
+    assert small.transition_cost(a, nan) == 0.0  # letting go
+    assert small.transition_cost(nan, nan) == 0.0  # staying let go
+    assert small.transition_cost(nan, a) == math.inf  # never picked up again
+    many = small.transition_costs(np.array([a, nan])[:, None], np.array([b, nan])[None])
+    np.testing.assert_allclose(many, [[0.1 * w, 0.0], [math.inf, 0.0]])
+    assert RELEASE in small.nodes_of(0, 1)
+    held = GraspProblem(small.result, small.field, settings=GraspSettings(
+        max_height_m=0.06, step_m=0.01, y_range_m=0.06, allow_release=False))  # fmt: skip
+    assert RELEASE not in held.nodes_of(0, 1)
+
+
+def test_release_lowers_the_optimum_and_only_ends_a_sequence(small):
+    # Brute force with and without the option: letting go is one more node per stage, so the
+    # optimum can only fall; where it is taken, every later stage is let go too.
+    held = GraspProblem(small.result, small.field, settings=GraspSettings(
+        max_height_m=0.06, step_m=0.01, y_range_m=0.06, allow_release=False))  # fmt: skip
+    let_go = 0
+    for robot in (0, 1):
+        with Evaluator(small, workers=1) as ev:
+            free = brute_force(small, robot, ev)
+        with Evaluator(held, workers=1) as ev:
+            fixed = brute_force(held, robot, ev)
+        assert free.nodes_total == fixed.nodes_total + small.n_stages
+        assert free.path.cost <= fixed.path.cost + 1e-12
+        gps = [n.gp for n in free.path.nodes]
+        if RELEASE in gps:
+            assert set(gps[gps.index(RELEASE):]) == {RELEASE}
+            assert free.path.cost < fixed.path.cost
+            let_go += 1
+        assert all(n.gp == RELEASE or n.gp >= 0 for n in free.path.nodes)
+    # On this small sphere the last stages' flaps are too short to hold within the strain
+    # limit: both robots let go.
+    assert let_go == 2
+
+
+def test_heuristic_start_keeps_the_flap_within_reach_of_every_held_particle(small):
+    p = small
+    s = p.settings
+    checked = 0
+    for robot in (0, 1):
+        for stage in range(1, p.n_stages + 1):
+            fixed = p.fixed_mask(robot, stage)
+            rr, cc = np.nonzero(fixed)
+            for gp in [g for g in p.nodes_of(robot, stage) if g != RELEASE]:
+                (ra, ca), (rb, cb) = p.grasp_points[gp].nodes
+                reach = s.slack * p.link_m * np.hypot(rr - 0.5 * (ra + rb), cc - 0.5 * (ca + cb))
+                for z in (0.02, s.max_height_m):
+                    y, z_start = p.slack_start(robot, stage, gp, z)
+                    assert z_start <= z + 1e-12  # lowered where the flap is short, never raised
+                    f = p._frames[gp]
+                    loc = p.grasp_points[gp].position + y * f[:, 1] + z_start * f[:, 2]
+                    d = np.linalg.norm(loc - p.nodes[rr, cc], axis=1)
+                    if z_start > 0.0 or (d <= reach + 1e-9).all():
+                        assert (d <= reach + 1e-9).all()
+                        checked += 1
+                    # the search starts there, or at the nearest location the jaw reaches
+                    yz = p.heuristic_start(robot, stage, gp, z)
+                    assert p.reachable(gp, yz, stage)
+    assert checked > 10

@@ -284,9 +284,10 @@ def test_grasps_planned_around_the_draping_arm_give_a_verified_cell(cmap):
     assert problem.keepout is not None
     doc = plan.to_json(problem)
     for k, name in enumerate(("grasp1", "grasp2")):
-        stages = doc["robots_plan"][k]["stages"]
+        # Stages after the robot let go of the ply have no location to reach.
+        stages = [s for s in doc["robots_plan"][k]["stages"] if s["location_m"] is not None]
         task = cell.robot(name).task
-        # The grasping robot reached exactly the planned locations, one per stage ...
+        # The grasping robot reached exactly the planned locations, one per stage held ...
         np.testing.assert_allclose(task.T_mold_waypoints[0][:, :3, 3],
                                    [s["location_m"] for s in stages], atol=1e-12)  # fmt: skip
         # ... each one where the open jaw clears the mold and the draping arm in its stage.
