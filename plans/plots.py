@@ -217,6 +217,11 @@ def plot_grasp_energy(problem, plan, path: str | Path) -> None:
             label=f"grasp{r + 1} (own partition)",
         )
     ax[0].plot(stages, [c.energy_j * 1e3 for c in plan.combined], "k.-", label="shared ply")
+    for r, seq in enumerate(plan.robots):
+        let_go = next((g.stage for g in seq if g.nodes is None), None)
+        if let_go is not None:
+            ax[0].axvline(let_go - 0.5 + 0.04 * r, color=_ROBOT_COLOURS[r], ls=":", lw=1.2,
+                          label=f"grasp{r + 1} lets go")  # fmt: skip
     ax[0].set_xlabel("stage")
     ax[0].set_ylabel("energy (mJ)")
     ax[0].set_title("ply energy by stage")

@@ -40,6 +40,7 @@ class StageGrasp:
             before an earlier stage).
         energy_j: Energy of the robot's own plan at this stage, J.
         colliding_fraction: Its ``n_c / n_f``.
+        max_strain: Its largest link strain.
     """
 
     stage: int
@@ -49,6 +50,7 @@ class StageGrasp:
     action: str
     energy_j: float
     colliding_fraction: float
+    max_strain: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -166,6 +168,7 @@ class GraspPlan:
                         else [round(float(v), 6) for v in g.location],
                         "energy_j": g.energy_j,
                         "colliding_fraction": g.colliding_fraction,
+                        "max_link_strain": round(g.max_strain, 5),
                         "action": g.action,
                     }
                     for g in self.robots[r]
@@ -264,6 +267,7 @@ def plan_grasps(
                     colliding_fraction=own[st].n_colliding / own[st].n_tested
                     if own[st].n_tested
                     else 0.0,
+                    max_strain=own[st].max_strain,
                 )
                 for st, (gp, loc), act in zip(stages, seq, acts, strict=True)
             ]

@@ -56,5 +56,14 @@ def test_grasp_on_a_small_job(capsys, tmp_path):
         assert r["cost"] <= r["initial_cost"]
     plan = json.loads((tmp_path / "o" / "grasp.json").read_text())
     assert len(plan["robots_plan"][0]["stages"]) == 3
+    limit = plan["settings"]["max_link_strain"]
+    for robot in plan["robots_plan"]:
+        for st in robot["stages"]:
+            if st["action"] in ("release", "released"):
+                # let go: nothing to hold, nothing for the placement to reach
+                assert st["grasp_point"] is None and st["location_m"] is None
+            else:
+                assert len(st["location_m"]) == 3 and st["max_link_strain"] <= limit
+    assert all(c["max_link_strain"] <= limit for c in plan["combined"])
     for name in ("grasp.png", "energy.png", "drape.png", "drape.npz"):
         assert (tmp_path / "o" / name).stat().st_size > 1000

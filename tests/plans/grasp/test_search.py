@@ -161,6 +161,8 @@ def test_stages_that_leave_no_grasp_point_are_an_error():
 def test_weights_must_sum_to_one():
     with pytest.raises(JobError, match="sum to 1"):
         GraspSettings(w_energy=0.5, w_collision=0.5, w_regrasp=0.5)
+    with pytest.raises(JobError, match="max_link_strain"):
+        GraspSettings(max_link_strain=0.0)
 
 
 def test_energy_gradient_matches_finite_differences_of_solves(small):
