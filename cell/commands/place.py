@@ -158,6 +158,8 @@ def _print(s: dict) -> None:
         f"arm-arm clearance {1e3 * s['min_arm_clearance_m']:.0f} mm, bases at least "
         f"{s['min_base_distance_m']:.2f} m apart"
     )
+    for failed in s.get("retries", []):
+        print(f"placed again after: {failed}")
     if "grasp" in s:
         g = s["grasp"]
         print(

@@ -311,8 +311,10 @@ def grasp_planner(
     """A planner for ``plans.placement.cell.place_cell(grasp_planner=...)``.
 
     Called with the arms placed before the grasping robots (the draping arm, stage by stage),
-    it plans both robots' grasps where the open jaw clears the mold and those arms, and
-    returns ``(problem, plan)``.
+    and optionally the bearings the grasping robots will stand at (by robot index, rad: each
+    then holds the ply on its own side, :class:`GraspProblem`'s ``sides``), it plans both
+    robots' grasps where the open jaw clears the mold and those arms, and returns
+    ``(problem, plan)``.
 
     Args:
         result: The drape result.
@@ -323,8 +325,11 @@ def grasp_planner(
         settings: Grasp search settings (:class:`plans.grasp.problem.GraspSettings`).
     """
 
-    def plan(keepout: ArmKeepout) -> tuple[GraspProblem, GraspPlan]:
-        problem = GraspProblem(result, mold_field, material, settings, keepout=keepout)
+    def plan(
+        keepout: ArmKeepout, sides: dict[int, float] | None = None
+    ) -> tuple[GraspProblem, GraspPlan]:
+        problem = GraspProblem(result, mold_field, material, settings, keepout=keepout,
+                               sides=sides)  # fmt: skip
         return problem, plan_grasps(problem, time_limit_s, workers)
 
     return plan

@@ -143,6 +143,9 @@ class GraspProblem:
         keepout: Arms placed before the grasping robots (the draping arm); a location is only
             reachable in a stage when the jaw's clear orientation also keeps clear of them
             as they are in that stage. Needs the jaw check.
+        sides: Bearings (rad, mold frame, from the ply's centre) of where each grasping robot
+            will stand, by robot index; a robot then holds only grasp points on its side of
+            the ply (the half-plane facing its bearing). None: anywhere on its partition.
 
     Raises:
         InfeasibleError: a stage leaves a robot without any grasp point.
@@ -156,6 +159,7 @@ class GraspProblem:
         settings: GraspSettings | None = None,
         solve_options: SolveOptions | None = None,
         keepout: ArmKeepout | None = None,
+        sides: dict[int, float] | None = None,
     ):
         self.result = result
         self.field = field
@@ -182,12 +186,43 @@ class GraspProblem:
         if keepout is not None and self.jaw is None:
             raise JobError("a keep-out around other arms needs the jaw check (jaw_check=True)")
         self.keepout = keepout
+        self.sides = dict(sides) if sides is not None else None
+        centre = self.nodes.reshape(-1, 3)[:, :2].mean(axis=0)
+        self._on_side: dict[int, set[int]] = {}
+        for r in (GRASP1, GRASP2):
+            b = None if self.sides is None else self.sides.get(r)
+            u = None if b is None else np.array([math.cos(b), math.sin(b)])
+            self._on_side[r] = {
+                g.index
+                for g in self.grasp_points
+                if u is None or float((g.position[:2] - centre) @ u) >= 0.0
+            }
         self._reach: dict[tuple[int, tuple[float, float], int | None], bool] = {}
         self._graspable: dict[tuple[int, int | None], bool] = {}
+        #: Per robot, the first stage from which it must let go: in the cell (a keep-out or
+        #: sides given) a stage whose grasp points the draping arm or the robot's side rule
+        #: out leaves it only :data:`RELEASE`, from then on. Without them such a stage is an
+        #: error, as is one in which the robot never held the ply.
+        self.forced_release: dict[int, int] = {}
         for robot in (GRASP1, GRASP2):
             for s in range(1, self.n_stages + 1):
                 if self.nodes_of(robot, s) in ([], [RELEASE]):
-                    avail = [g for g in self.grasp_points if g.robot == robot and g.available(s)]
+                    in_cell = keepout is not None or self.sides is not None
+                    on_edges = any(g.robot == robot and g.available(s) for g in self.grasp_points)
+                    if in_cell and on_edges and s > 1 and self.settings.allow_release:
+                        self.forced_release[robot] = s
+                        break
+                    avail = [
+                        g
+                        for g in self.grasp_points
+                        if g.robot == robot and g.available(s) and g.index in self._on_side[robot]
+                    ]
+                    side = (
+                        f" on its side of the ply (facing "
+                        f"{math.degrees(self.sides[robot]):.0f} deg)"
+                        if self.sides is not None and robot in self.sides
+                        else ""
+                    )
                     clear_of_mold = keepout is not None and any(
                         self._any_reachable(g.index, None) for g in avail
                     )
@@ -201,8 +236,8 @@ class GraspProblem:
                         "grasp points left without touching the mold, at any location of the "
                         "search box; allow other edges (expert.grasp_edges) or use other stages"
                         if avail
-                        else "every grasp point on its edges is conformed by then; use fewer "
-                        "stages, allow more edges (expert.grasp_edges) or move the partition"
+                        else f"every grasp point on its edges{side} is conformed by then; use "
+                        "fewer stages, allow more edges (expert.grasp_edges) or move the partition"
                     )
                     raise InfeasibleError(f"stage {s} leaves no grasp point for "
                                           f"{ROBOT_NAMES[robot]}: {why}")  # fmt: skip
@@ -211,15 +246,23 @@ class GraspProblem:
     def nodes_of(self, robot: int, stage: int) -> list[int]:
         """The graph's nodes of ``robot`` in ``stage``.
 
-        The grasp points it may hold then, and :data:`RELEASE` last when letting go is allowed.
+        The grasp points it may hold then, and :data:`RELEASE` last when letting go is allowed
+        and the stage is not the first (alone from the stage on which it must let go,
+        :attr:`forced_release`).
         """
+        forced = getattr(self, "forced_release", {}).get(robot)
+        if forced is not None and stage >= forced:
+            return [RELEASE]
         nodes = [
             g.index
             for g in self.grasp_points
-            if g.robot == robot and g.available(stage) and self._any_reachable(g.index, stage)
+            if g.robot == robot
+            and g.available(stage)
+            and g.index in self._on_side[robot]
+            and self._any_reachable(g.index, stage)
         ]
-        if self.settings.allow_release:
-            nodes.append(RELEASE)
+        if self.settings.allow_release and stage > 1:
+            nodes.append(RELEASE)  # let go of a ply it held: not before the first stage
         return nodes
 
     def _frame(self, g) -> np.ndarray:

@@ -8,6 +8,7 @@ IK or map queries of its own beyond the collision check between arms.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import time
 from collections import Counter
@@ -35,6 +36,8 @@ from plans.robot.model import Iiwa14
 from plans.robot.tcp_assignment import flange_poses
 from plans.robot.tools import Gripper
 
+log = logging.getLogger(__name__)
+
 # Bearings (rad) from the mold centre of each robot's side: draping robot in front (-y),
 # grasp1 behind on the -x half it holds, grasp2 behind on the +x half. Behind, not level with
 # the mold's centre: the draping arm sweeps the front corners, where a grasping arm standing
@@ -44,7 +47,47 @@ SIDES = {"drape": -np.pi / 2, "grasp1": np.deg2rad(145.0), "grasp2": np.deg2rad(
 # front, each still on the side of the half it holds. For a mold whose drape paths face +y
 # (mold F's vertical face), where a draping arm in front would reach over the whole mold.
 SIDES_MIRRORED = {name: -bearing for name, bearing in SIDES.items()}
+# For a ply split into front (-y, grasp1) and back (+y, grasp2) halves, as the expert splits a
+# ply longer along x: the grasping robot holding the half on the draping robot's side stands
+# at the -x end, the other opposite the draping robot. With SIDES, mold B's grasp1 reached
+# from behind over the mold to the front edge, across the draping arm rolling the seed, and
+# its elbow came within 19-20 mm of it from every start. Tried after SIDES, not instead (a
+# layout both B and E, the two front/back splits, end up in, with each grasping robot holding
+# the ply on its own side of it).
+END_SIDES = {"drape": -np.pi / 2, "grasp1": np.pi, "grasp2": np.pi / 2}
 SECTOR_HALF_WIDTH = np.deg2rad(30.0)
+#: Margins (m) on the arm-arm clearance with which the grasps are planned around the draping
+#: arm, tried in turn. The keep-out guards the gripper and wrist only; a wider one leaves the
+#: rest of a grasping arm room to pass the draping arm (mold B's cell needs 20 mm).
+GRASP_PLANNING_MARGINS_M = (PLANNING_MARGIN_M, 0.02)
+
+
+def _attempt_label(attempt: tuple[dict[str, float], float | None]) -> str:
+    """``grasp1 at 145 deg, grasp2 at 35 deg, keep-out margin 5 mm`` for failure messages."""
+    sides, margin = attempt
+    where = ", ".join(f"{n} at {np.degrees(sides[n]):.0f} deg" for n in ("grasp1", "grasp2"))
+    return where if margin is None else f"{where}, keep-out margin {margin * 1e3:.0f} mm"
+
+
+def layouts_after(sides: dict[str, float], result) -> list[dict[str, float]]:
+    """The layouts to try, ``sides`` first, for the grasping robots' partition of ``result``.
+
+    A ply split front/back (its grasping robots' grasp points centred apart along y more than
+    along x) also gets :data:`END_SIDES`, with the draping robot where ``sides`` has it: the
+    robot holding the half on its side at the -x end, the other opposite it.
+    """
+    gps = result.expert.grasp_points
+    cen = [np.mean([g.position[:2] for g in gps if g.robot == r], axis=0) for r in (0, 1)]
+    d = cen[1] - cen[0]
+    if not abs(d[1]) > abs(d[0]):
+        return [sides]
+    front = "grasp1" if d[1] > 0 else "grasp2"  # the robot holding the -y half
+    back = "grasp2" if front == "grasp1" else "grasp1"
+    if sides["drape"] < 0:  # draping robot in front: the front half's robot at the end
+        end = {"drape": sides["drape"], front: np.pi, back: np.pi / 2}
+    else:
+        end = {"drape": sides["drape"], back: np.pi, front: -np.pi / 2}
+    return [sides, end]
 
 
 def choose_sides(task: Task, cmap: CapabilityMap, field, box, seed: int = 0) -> dict[str, float]:
@@ -112,6 +155,9 @@ class CellPlacement:
             mold from any orientation of its cone.
         grasp: what ``grasp_planner`` returned (``(problem, plan)``), when one planned the
             grasps around the placed draping arm.
+        layout: the bearings (rad) of the sectors the robots were placed in, and with a
+            grasp planner ``keepout_margin_m``, the margin its keep-out had.
+        retries: the layouts and margins that failed before this one (labels), in order.
     """
 
     robots: tuple[RobotPlacement, ...]
@@ -120,6 +166,8 @@ class CellPlacement:
     prep_s: float
     dropped_locations: dict[str, int] = dataclasses.field(default_factory=dict)
     grasp: tuple | None = None
+    layout: dict[str, float] = dataclasses.field(default_factory=dict)
+    retries: tuple[str, ...] = ()
 
     def robot(self, name: str) -> RobotPlacement:
         """The placement of the robot called ``name``."""
@@ -140,6 +188,13 @@ class CellPlacement:
             "min_base_distance_m": round(self.min_base_distance_m, 4),
             "prep_s": round(self.prep_s, 3),
             "dropped_locations": dict(self.dropped_locations),
+            "layout": {
+                (f"{k[:-2]}_mm" if k.endswith("_m") else f"{k}_bearing_deg"): round(
+                    float(v) * 1e3 if k.endswith("_m") else float(np.degrees(v)), 2
+                )
+                for k, v in self.layout.items()
+            },
+            "retries": list(self.retries),
         }
 
 
@@ -561,8 +616,9 @@ def place_cell(
         keepout_m: smallest distance between two base centres (m).
         arm_clearance_m: smallest clearance between spheres of two arms at any stage (m).
         grasp_planner: plans the grasps once the draping robot stands, around its arm:
-            called with the arm as an :class:`ArmKeepout` (stage by stage, this clearance), it
-            returns ``(problem, plan)`` (:func:`plans.grasp.plan.plan_grasps`); the grasping
+            called with the arm as an :class:`ArmKeepout` (stage by stage, this clearance plus
+            a margin) and the grasping robots' bearings ``{0: grasp1, 1: grasp2}`` (rad), it
+            returns ``(problem, plan)`` (:func:`plans.grasp.plan.grasp_planner`); the grasping
             robots are then placed for that plan's locations. Not with ``grasp_plan``.
 
     Returns:
@@ -595,103 +651,161 @@ def place_cell(
     # The same arms as keep-outs (their cell grids are built once, on first use).
     keepouts: list[ArmKeepout] = []
     planned = None
-    for k, name in enumerate(("drape", "grasp1", "grasp2")):
-        if name not in tasks:
-            # The draping robot stands: plan the grasps around its arm, then place for them.
-            # The planner asks a margin on top, as it does of the mold (PLANNING_MARGIN_M).
-            planned = grasp_planner(ArmKeepout(*arms[0], arm_clearance_m + PLANNING_MARGIN_M))
-            grasp_plan = planned[1].to_json(planned[0])
-            t_tasks = time.perf_counter()
-            grasp_tasks, dropped = _grasp_tasks(result, field, gripper, grasp_plan, keepouts[0])
-            for t in grasp_tasks.values():
-                check_capacity(t, cmap)
-            tasks |= grasp_tasks
-            prep_s += time.perf_counter() - t_tasks
-        task = tasks[name]
-        tool = roller if name == "drape" else gripper
-        feasible = FeasibleSet(
-            box,
-            sector=(sides[name], SECTOR_HALF_WIDTH),
-            keepout=tuple((p.evaluation.placement.x_m, p.evaluation.placement.y_m) for p in placed),
-            keepout_m=keepout_m,
-        )
-        evaluator = ExactEvaluator(task, tool, field, seed=seed + k, cmap=cmap)
-        if arms and grasp_plan is not None:
-            # A planned location whose gripper comes too close to an arm placed earlier at
-            # every tilt of its cone fails wherever this robot stands: say so now.
-            best, slack = tool_arm_clearance(task, tool, arms)
-            bad = np.flatnonzero(best + slack < arm_clearance_m)
-            if len(bad):
-                others = ", ".join(p.name for p in placed)
-                where = "; ".join(
-                    f"location {i + 1} (stage {task.waypoint_stages[i][0]}): "
-                    + (f"{best[i] * 1e3:.0f} mm" if best[i] >= 0.0 else "overlapping")
-                    for i in bad[:4]
-                )
-                raise InfeasibleError(
-                    f"{name}: at {len(bad)} of {task.n_waypoints} planned grasp locations the "
-                    f"gripper comes closer to the {others} arm than {arm_clearance_m * 1e3:.0f} "
-                    f"mm in that stage at every tilt of its approach cone, wherever the robot "
-                    f"stands ({where}); the grasp plan must hold the ply elsewhere there"
-                )
+    # With a grasp planner, the grasping robots may be placed again after a failure: in the
+    # other layout of a front/back split, then with the grasps planned around a wider
+    # keep-out (GRASP_PLANNING_MARGINS_M). The draping robot stands as placed; the grasps are
+    # planned once per margin and layout (each robot holds the ply on its side).
+    attempts = [(sides, None)]
+    if grasp_planner is not None:
+        attempts = [
+            (lay, m) for m in GRASP_PLANNING_MARGINS_M for lay in layouts_after(sides, result)
+        ]
+    plans: dict[tuple, tuple | InfeasibleError] = {}
+    failures: list[str] = []
+    first = ""
+    names = ("drape", "grasp1", "grasp2")
+    attempt = k = 0
+    while k < len(names):
+        name = names[k]
+        sides, margin = attempts[attempt]
+        try:
+            if name not in tasks:
+                # The draping robot stands: plan the grasps around its arm, then place for
+                # them. The planner asks a margin on top, as it does of the mold
+                # (PLANNING_MARGIN_M). A plan that fails is not asked again for another layout.
+                # Each grasping robot holds the ply on its own side of it.
+                bearings = {0: sides["grasp1"], 1: sides["grasp2"]}
+                key = (margin, bearings[0], bearings[1])
+                if key not in plans:
+                    keepout = ArmKeepout(*arms[0], arm_clearance_m + margin)
+                    try:
+                        plans[key] = grasp_planner(keepout, bearings)
+                    except InfeasibleError as exc:
+                        plans[key] = exc
+                if isinstance(plans[key], InfeasibleError):
+                    raise plans[key]
+                planned = plans[key]
+                grasp_plan = planned[1].to_json(planned[0])
+                t_tasks = time.perf_counter()
+                grasp_tasks, dropped = _grasp_tasks(result, field, gripper, grasp_plan,
+                                                    keepouts[0])  # fmt: skip
+                for t in grasp_tasks.values():
+                    check_capacity(t, cmap)
+                tasks |= grasp_tasks
+                prep_s += time.perf_counter() - t_tasks
+            task = tasks[name]
+            tool = roller if name == "drape" else gripper
+            feasible = FeasibleSet(
+                box,
+                sector=(sides[name], SECTOR_HALF_WIDTH),
+                keepout=tuple(
+                    (p.evaluation.placement.x_m, p.evaluation.placement.y_m) for p in placed
+                ),
+                keepout_m=keepout_m,
+            )
+            evaluator = ExactEvaluator(task, tool, field, seed=seed + k, cmap=cmap)
+            if arms and grasp_plan is not None:
+                # A planned location whose gripper comes too close to an arm placed earlier at
+                # every tilt of its cone fails wherever this robot stands: say so now.
+                best, slack = tool_arm_clearance(task, tool, arms)
+                bad = np.flatnonzero(best + slack < arm_clearance_m)
+                if len(bad):
+                    others = ", ".join(p.name for p in placed)
+                    where = "; ".join(
+                        f"location {i + 1} (stage {task.waypoint_stages[i][0]}): "
+                        + (f"{best[i] * 1e3:.0f} mm" if best[i] >= 0.0 else "overlapping")
+                        for i in bad[:4]
+                    )
+                    raise InfeasibleError(
+                        f"{name}: at {len(bad)} of {task.n_waypoints} planned grasp locations "
+                        f"the gripper comes closer to the {others} arm than "
+                        f"{arm_clearance_m * 1e3:.0f} mm in that stage at every tilt of its "
+                        f"approach cone, wherever the robot stands ({where}); the grasp plan "
+                        "must hold the ply elsewhere there"
+                    )
 
-        exhaustive = grasp_plan is not None
-        rejected: list[tuple[int, float]] = []
+            exhaustive = grasp_plan is not None
+            rejected: list[tuple[int, float]] = []
 
-        def accept(
-            ev: Evaluation,
-            task=task,
-            tool=tool,
-            exhaustive=exhaustive,
-            rejected=rejected,
-            evaluator=evaluator,
-            k=k,
-            keepouts=tuple(keepouts),
-        ) -> bool | Evaluation:
-            if not arms:
-                return True
+            def accept(
+                ev: Evaluation,
+                task=task,
+                tool=tool,
+                exhaustive=exhaustive,
+                rejected=rejected,
+                evaluator=evaluator,
+                k=k,
+                keepouts=tuple(keepouts),
+            ) -> bool | Evaluation:
+                if not arms:
+                    return True
+                Q, st = _configs(ev, task)
+                c, r = collide.world_spheres(tool, ev.placement.T_world_robot, Q)
+                ok = collide.usable((c, r, st), arms, exhaustive)[0]
+                failure = collide.last_failure
+                if ok:
+                    return True
+                if not task.continuous:
+                    # The arm may reach the same grasp with its elbow elsewhere, clear of the rest.
+                    rng = np.random.default_rng([seed, k, len(rejected)])
+                    fixed = clear_arms(ev, evaluator, tool, keepouts, collide, exhaustive, rng)
+                    if fixed is not None:
+                        return fixed
+                if failure is not None:
+                    rejected.append(failure)
+                return False
+
+            search = anytime_search(
+                evaluator,
+                layer1_sampler(Layer1(task, cmap, field=field), feasible),
+                time_limit_s,
+                seed=seed + 101 * k,
+                workers=workers,
+                accept=accept,
+            )
+            if not search.accepted:
+                msg = infeasible_message(name, search, task, time_limit_s)
+                if rejected:
+                    msg = (
+                        arm_rejection_message(name, rejected, placed, arm_clearance_m) + "; " + msg
+                    )
+                raise InfeasibleError(msg)
+            ev = search.best
             Q, st = _configs(ev, task)
             c, r = collide.world_spheres(tool, ev.placement.T_world_robot, Q)
-            ok = collide.usable((c, r, st), arms, exhaustive)[0]
-            failure = collide.last_failure
-            if ok:
-                return True
-            if not task.continuous:
-                # The arm may reach the same grasp with its elbow elsewhere, clear of the rest.
-                rng = np.random.default_rng([seed, k, len(rejected)])
-                fixed = clear_arms(ev, evaluator, tool, keepouts, collide, exhaustive, rng)
-                if fixed is not None:
-                    return fixed
-            if failure is not None:
-                rejected.append(failure)
-            return False
-
-        search = anytime_search(
-            evaluator,
-            layer1_sampler(Layer1(task, cmap, field=field), feasible),
-            time_limit_s,
-            seed=seed + 101 * k,
-            workers=workers,
-            accept=accept,
-        )
-        if not search.accepted:
-            msg = infeasible_message(name, search, task, time_limit_s)
-            if rejected:
-                msg = arm_rejection_message(name, rejected, placed, arm_clearance_m) + "; " + msg
-            raise InfeasibleError(msg)
-        ev = search.best
-        Q, st = _configs(ev, task)
-        c, r = collide.world_spheres(tool, ev.placement.T_world_robot, Q)
-        if arms:
-            _, free, worst = collide.usable((c, r, st), arms, exhaustive)
-            clear = min(clear, worst)
-            # Later arms must keep clear of the configurations this one may actually use.
-            c, st = c[free], st[free]
-        arms.append((c, r, st))
-        keepouts.append(ArmKeepout(c, r, st, arm_clearance_m))
-        placed.append(
-            RobotPlacement(name, task, ev, search, "roller" if name == "drape" else "gripper")
-        )
+            if arms:
+                _, free, worst = collide.usable((c, r, st), arms, exhaustive)
+                clear = min(clear, worst)
+                # Later arms must keep clear of the configurations this one may actually use.
+                c, st = c[free], st[free]
+            arms.append((c, r, st))
+            keepouts.append(ArmKeepout(c, r, st, arm_clearance_m))
+            placed.append(
+                RobotPlacement(name, task, ev, search, "roller" if name == "drape" else "gripper")
+            )
+        except InfeasibleError as exc:
+            failed = f"{_attempt_label(attempts[attempt])}: {name} has no verified placement"
+            if name == "drape" or attempt + 1 >= len(attempts):
+                if failures:
+                    # The first attempt's reason (default layout and margin) in full.
+                    tried = "; ".join([*failures[1:], failed])
+                    raise InfeasibleError(f"{first} (placed again, failed too: {tried})") from None
+                raise
+            if not failures:
+                first = f"{exc} [{_attempt_label(attempts[0])}]"
+            failures.append(failed)
+            log.info("%s; trying %s", failures[-1], _attempt_label(attempts[attempt + 1]))
+            attempt += 1
+            del placed[1:], arms[1:], keepouts[1:]
+            clear = math.inf
+            for n in ("grasp1", "grasp2"):
+                tasks.pop(n, None)
+            k = 1
+            continue
+        k += 1
     xy = [p.evaluation.placement.xy for p in placed]
     base = min(float(np.linalg.norm(xy[i] - xy[j])) for i in range(3) for j in range(i + 1, 3))
-    return CellPlacement(tuple(placed), clear, base, prep_s, dropped, planned)
+    layout = dict(sides) if margin is None else {**sides, "keepout_margin_m": margin}
+    return CellPlacement(
+        tuple(placed), clear, base, prep_s, dropped, planned, layout, tuple(failures)
+    )

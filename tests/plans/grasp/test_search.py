@@ -232,7 +232,8 @@ def test_letting_go_is_final_and_costs_nothing_to_do(small):
     assert small.transition_cost(nan, a) == math.inf  # never picked up again
     many = small.transition_costs(np.array([a, nan])[:, None], np.array([b, nan])[None])
     np.testing.assert_allclose(many, [[0.1 * w, 0.0], [math.inf, 0.0]])
-    assert RELEASE in small.nodes_of(0, 1)
+    assert RELEASE in small.nodes_of(0, 2)
+    assert RELEASE not in small.nodes_of(0, 1)  # a robot grasps the ply before it lets go
     held = GraspProblem(small.result, small.field, settings=GraspSettings(
         max_height_m=0.06, step_m=0.01, y_range_m=0.06, allow_release=False))  # fmt: skip
     assert RELEASE not in held.nodes_of(0, 1)
@@ -249,7 +250,7 @@ def test_release_lowers_the_optimum_and_only_ends_a_sequence(small):
             free = brute_force(small, robot, ev)
         with Evaluator(held, workers=1) as ev:
             fixed = brute_force(held, robot, ev)
-        assert free.nodes_total == fixed.nodes_total + small.n_stages
+        assert free.nodes_total == fixed.nodes_total + small.n_stages - 1
         assert free.path.cost <= fixed.path.cost + 1e-12
         gps = [n.gp for n in free.path.nodes]
         if RELEASE in gps:
@@ -286,3 +287,20 @@ def test_heuristic_start_keeps_the_flap_within_reach_of_every_held_particle(smal
                     yz = p.heuristic_start(robot, stage, gp, z)
                     assert p.reachable(gp, yz, stage)
     assert checked > 10
+
+
+def test_each_robot_holds_the_ply_on_its_own_side_when_told_where_it_stands(small):
+    # The small ply is split into -x and +x halves; robots standing in front (-90 deg) and
+    # behind (+90 deg) keep the grasp points of their half on their side.
+    p = GraspProblem(small.result, small.field, settings=small.settings,
+                     sides={0: -math.pi / 2, 1: math.pi / 2})  # fmt: skip
+    centre = p.nodes.reshape(-1, 3)[:, :2].mean(axis=0)
+    for robot, sign in ((0, -1.0), (1, 1.0)):
+        seen = set()
+        for stage in range(1, p.n_stages + 1):
+            gps = [g for g in p.nodes_of(robot, stage) if g != RELEASE]
+            assert gps, stage
+            seen |= set(gps)
+            assert all(sign * (p.grasp_points[g].position[1] - centre[1]) >= 0 for g in gps)
+        everywhere = {g for st in range(1, p.n_stages + 1) for g in small.nodes_of(robot, st)}
+        assert seen < everywhere - {RELEASE}  # its grasp points on the far side are left out

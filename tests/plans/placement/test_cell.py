@@ -5,7 +5,16 @@ import pytest
 
 from plans.errors import InfeasibleError, LayupError
 from plans.placement.anytime import anytime_search, layer1_sampler
-from plans.placement.cell import ArmCollision, infeasible_message, place_cell
+from plans.placement.cell import (
+    END_SIDES,
+    GRASP_PLANNING_MARGINS_M,
+    SIDES,
+    SIDES_MIRRORED,
+    ArmCollision,
+    infeasible_message,
+    layouts_after,
+    place_cell,
+)
 from plans.placement.exact import ExactEvaluator
 from plans.placement.layer1 import FeasibleSet, Layer1
 from plans.placement.tasks import drape_task, placement_roller
@@ -299,3 +308,46 @@ def test_grasps_planned_around_the_draping_arm_give_a_verified_cell(cmap):
                                          keepout=problem.keepout, stage=stage)[0]  # fmt: skip
     with pytest.raises(LayupError, match="not both"):
         place_cell(mold, result, cmap, grasp_plan=doc, grasp_planner=planner)
+
+
+def _split(c1, c2):
+    """A drape result whose grasping robots' grasp points are centred at c1 and c2 (x, y)."""
+    from types import SimpleNamespace
+
+    gps = [SimpleNamespace(robot=r, position=np.array([*c, 0.1])) for r, c in ((0, c1), (1, c2))]
+    return SimpleNamespace(expert=SimpleNamespace(grasp_points=gps))
+
+
+def test_a_front_back_split_also_tries_the_grasping_robot_at_the_end():
+    # Left/right halves (molds A, C, D, F): the default layouts only.
+    assert layouts_after(SIDES, _split((-0.2, 0.0), (0.2, 0.01))) == [SIDES]
+    # Front/back halves (B, E): the front half's robot at the -x end when the draping robot
+    # stands in front, the other opposite it; with the draping robot behind, the back
+    # half's robot at the end and the front half's in front.
+    front_back = _split((0.0, -0.1), (0.01, 0.1))
+    assert layouts_after(SIDES, front_back) == [SIDES, END_SIDES]
+    behind = layouts_after(SIDES_MIRRORED, front_back)[1]
+    assert behind == {"drape": SIDES_MIRRORED["drape"], "grasp1": -np.pi / 2, "grasp2": np.pi}
+    # grasp1 holding the back half: the roles follow the halves, not the names.
+    swapped = layouts_after(SIDES, _split((0.0, 0.1), (0.0, -0.1)))[1]
+    assert swapped == {"drape": SIDES["drape"], "grasp1": np.pi / 2, "grasp2": np.pi}
+
+
+def test_a_grasp_planner_that_fails_is_asked_again_with_a_wider_keepout(cmap, mold_d):
+    job, mold, result = mold_d
+    asked = []
+
+    def planner(keepout, sides):
+        assert sides == {0: np.deg2rad(145.0), 1: np.deg2rad(35.0)}  # mold D's layout
+        asked.append(keepout.clearance_m)
+        raise InfeasibleError(f"no grasps clear by {keepout.clearance_m * 1e3:.0f} mm")
+
+    with pytest.raises(InfeasibleError) as err:
+        place_cell(mold, result, cmap, time_limit_s=10.0, seed=0, grasp_planner=planner,
+                   speed_mps=job.process.roller_speed_mps, force_n=job.process.drape_force_n)
+    # Once per margin (mold D has one layout), widest last.
+    assert asked == pytest.approx([0.02 + m for m in GRASP_PLANNING_MARGINS_M])
+    msg = str(err.value)
+    assert msg.startswith("no grasps clear by 25 mm [grasp1 at 145 deg, grasp2 at 35 deg, keep-out "
+                          "margin 5 mm] (placed again, failed too: grasp1 at 145 deg")  # fmt: skip
+    assert msg.endswith("keep-out margin 20 mm: grasp1 has no verified placement)")
