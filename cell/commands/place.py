@@ -38,22 +38,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--grasp-plan",
         metavar="grasp.json",
-        help="grasp locations from a plan written by 'layup grasp' (default: every grasp "
-        "point over the height band the grasp planner searches)",
+        help="grasp locations from a plan written by 'layup grasp' (default: plan the grasps "
+        "once the draping robot stands, --plan-grasps)",
     )
     p.add_argument(
         "--plan-grasps",
         action="store_true",
-        help="plan the grasps once the draping robot stands, where the grippers clear its arm, "
-        "and place the grasping robots for that plan; also writes grasp.json, grasp.png and "
-        "energy.png",
+        help="plan the grasps once the draping robot stands, where the grippers clear its arm "
+        "and each holds the ply on its side, and place the grasping robots for that plan; also "
+        "writes grasp.json, grasp.png and energy.png (the default)",
+    )
+    p.add_argument(
+        "--band",
+        action="store_true",
+        help="no grasp plan: place the grasping robots for every grasp point of their partition "
+        "over the height band the grasp planner searches (faster; a ply split front/back, as "
+        "on molds B and E, has no such cell)",
     )
     p.add_argument(
         "--grasp-time-limit",
         type=float,
         default=20.0,
         metavar="S",
-        help="with --plan-grasps: time limit of each grasping robot's search, s (default 20)",
+        help="when planning the grasps: time limit of each grasping robot's search, s (default 20)",
     )
     p.add_argument("--seed", type=int, default=0, metavar="N", help="random seed (default 0)")
     p.set_defaults(func=run)
@@ -71,8 +78,9 @@ def run(args: argparse.Namespace) -> int:
         raise LayupError(f"--time-limit must be positive, not {args.time_limit:g}")
     if args.grasp_plan is not None and not Path(args.grasp_plan).is_file():
         raise LayupError(f"--grasp-plan '{args.grasp_plan}' is not a file")
-    if args.grasp_plan is not None and args.plan_grasps:
-        raise LayupError("give --grasp-plan or --plan-grasps, not both")
+    if sum((args.grasp_plan is not None, args.plan_grasps, args.band)) > 1:
+        raise LayupError("give one of --grasp-plan, --plan-grasps and --band, not more")
+    plan_grasps = args.grasp_plan is None and not args.band
     if not args.grasp_time_limit > 0:
         raise LayupError(f"--grasp-time-limit must be positive, not {args.grasp_time_limit:g}")
     from cell.commands.grasp import write_outputs
@@ -99,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
         grasp_planner=grasp_planner(
             result, mold.distance_field(), job.material, args.grasp_time_limit
         )
-        if args.plan_grasps
+        if plan_grasps
         else None,
     )
     out = Path(args.out) if args.out else Path("out") / job.name

@@ -19,7 +19,9 @@ def cached_small_map(cmap, tmp_path, monkeypatch):
 def test_place_writes_three_verified_placements_and_a_picture(cached_small_map, tmp_path,
                                                               capsys):
     out = tmp_path / "out"
-    code = main(["place", "--mold", "D", "--json", "--out", str(out), "--seed", "3"])
+    # --band: the grasping robots for the whole height band, no grasp plan (the default
+    # plans one; the demo's test runs that path).
+    code = main(["place", "--mold", "D", "--band", "--json", "--out", str(out), "--seed", "3"])
     assert code == 0
     s = json.loads(capsys.readouterr().out)
     for name in ("drape", "grasp1", "grasp2"):
@@ -41,7 +43,7 @@ def test_plan_grasps_and_a_grasp_plan_together_exit_2(tmp_path, capsys):
     argv = ["place", "--mold", "D", "--plan-grasps", "--grasp-plan", str(plan), "--out", str(out)]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "not both" in err[0]
+    assert len(err) == 1 and "not more" in err[0]
     assert not out.exists()
 
 
@@ -52,6 +54,7 @@ def test_plan_grasps_and_a_grasp_plan_together_exit_2(tmp_path, capsys):
         ["place", "--mold", "D", "--grasp-plan", "/nonexistent/grasp.json"],
         ["place"],
         ["place", "--mold", "D", "--plan-grasps", "--grasp-time-limit", "0"],
+        ["place", "--mold", "D", "--band", "--plan-grasps"],
     ],
 )
 def test_bad_input_exits_2_with_one_line_and_writes_nothing(argv, tmp_path, capsys):
@@ -60,3 +63,18 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(argv, tmp_path, caps
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("layup place: error:")
     assert not out.exists()
+
+
+@pytest.mark.slow
+def test_place_plans_the_grasps_by_default(cached_small_map, tmp_path, capsys):
+    out = tmp_path / "out"
+    code = main(["place", "--mold", "A", "--json", "--out", str(out), "--grasp-time-limit", "10"])
+    assert code == 0
+    s = json.loads(capsys.readouterr().out)
+    assert all(r["verified"] for r in s["robots"].values())
+    assert s["grasp"]["stages"] == 4 and s["layout"]["keepout_margin_mm"] == 5.0
+    assert {"grasp.json", "grasp.png", "energy.png", "placements.json"} <= {
+        p.name for p in out.iterdir()
+    }
+    saved = json.loads((out / "placements.json").read_text())
+    assert saved["layout"] == s["layout"] and saved["retries"] == s["retries"]
