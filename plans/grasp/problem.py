@@ -250,7 +250,7 @@ class GraspProblem:
         and the stage is not the first (alone from the stage on which it must let go,
         :attr:`forced_release`).
         """
-        forced = getattr(self, "forced_release", {}).get(robot)
+        forced = self.forced_release.get(robot)
         if forced is not None and stage >= forced:
             return [RELEASE]
         nodes = [
@@ -342,15 +342,15 @@ class GraspProblem:
         b2 = np.einsum("ij,ij->i", base, base)
         step = self.settings.step_m
         y = 0.0
+        # q_j = base_j + zk ez: |q_j + y ey|^2 <= reach_j^2 is a quadratic in y whose
+        # linear term, q_j . ey = by_j, does not depend on zk (ey horizontal, ez vertical).
+        disc0 = by * by - b2 + reach * reach
         for zk in np.arange(float(z), -0.5 * step, -step):
-            # q_j = base_j + zk ez: |q_j + y ey|^2 <= reach_j^2, a quadratic in y.
-            qy = by  # ey is horizontal and ez vertical: q_j . ey does not depend on zk
-            q2 = b2 + 2.0 * zk * bz + zk * zk
-            disc = qy * qy - q2 + reach * reach
+            disc = disc0 - 2.0 * zk * bz - zk * zk
             if (disc < 0).any():
                 continue
             root = np.sqrt(disc)
-            lo, hi = float((-qy - root).max()), float((-qy + root).min())
+            lo, hi = float((-by - root).max()), float((-by + root).min())
             if lo <= hi:
                 y, z = hi, float(zk)
                 break
