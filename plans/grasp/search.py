@@ -15,7 +15,7 @@ import math
 import multiprocessing as mp
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -26,6 +26,9 @@ from plans.errors import JobError
 from plans.grasp.problem import RELEASE, GraspProblem, StageEval
 
 YZ = tuple[float, float]
+#: A node's probe states: ``(holds, stage evaluation, state)`` per location solved, the state
+#: without its predictor (it is rebuilt where it is used).
+Seeds = tuple[tuple[tuple, StageEval, SolveResult], ...]
 
 
 @dataclass(frozen=True)
@@ -114,7 +117,7 @@ class _Worker:
         Chaining from the very last solution (not from, say, the centre of the search) lets
         the solver predict the new state from that solution's factorised Hessian, which takes
         a handful of Newton steps instead of a dozen or more. ``warm`` overrides that start
-        (the probes' same height one stage before); a memoised location is never re-solved.
+        (the probes' choice of starts); a memoised location is never re-solved.
         """
         key = (robot, stage, tuple(holds))
         hit = self.memo.get(key)
@@ -138,18 +141,22 @@ class _Worker:
 
     def probe(
         self, robot: int, gp: int, stages: list[int], heights: list[float]
-    ) -> tuple[dict[int, Probe], int, int]:
+    ) -> tuple[dict[int, Probe], dict[int, Seeds], int, int]:
         """PrioritizeNodes for one grasp point: each of its stages at each height, the best kept.
 
-        The stages run in order, each height's solve starting from the same height's state in
-        the stage before (one more row conformed: the held flap barely changes). Measured on
-        molds B and C, that takes 25-30 % fewer Newton steps than a cold start, which in turn
-        took fewer than starting from the height below. In the first stage the lowest height
-        starts cold and the others from the height below (there, 2-15 % fewer steps in all
-        than cold starts on molds A, B and D). Afterwards the warm-start cache of each stage
-        holds the best height's state, the one its location search starts from.
+        The stages run in order. Each solve starts from the lower-energy of two states: the
+        same height's one stage before (one more row conformed: the held flap barely changes)
+        and this stage's at the height below (the same mask, so with the first-order
+        predictor); the first height of the first stage starts cold. Neither is best
+        everywhere: in mold A's last stages the state one stage before took 30-35 Newton steps
+        on average, the height below 17. Choosing by energy took 25-53 % fewer steps on molds
+        A-E than always the stage before; adding a cold start to the choice took more (it
+        often has the lowest energy, but then needs its soft-spring continuation).
+        Afterwards the warm-start cache of each stage holds the best height's state, the one
+        its location search starts from.
 
-        Returns the probes per stage and the solves (and unconverged ones among them).
+        Returns the probes per stage, the seeds of each stage's location search (every state
+        solved there, see :meth:`search`), and the solves (and unconverged ones among them).
         """
         s0, u0 = self.solves, self.unconverged
         out: dict[int, Probe] = {}
@@ -159,27 +166,64 @@ class _Worker:
                 warm = self._warm(robot, stage - 1, None)
                 ev, _ = self._eval(robot, stage, [], warm=warm)
                 out[stage] = Probe(RELEASE, None, ev.cost)
-            return out, self.solves - s0, self.unconverged - u0
-        below: dict[float, SolveResult] = {}
+            seeds = {st: self._seeds(robot, st, [()]) for st in stages}
+            return out, seeds, self.solves - s0, self.unconverged - u0
+        before: dict[float, SolveResult] = {}  # each height's state one stage before
+        seeds: dict[int, Seeds] = {}
         for stage in stages:
             best: tuple[Probe, SolveResult] | None = None
+            lower: SolveResult | None = None  # this stage's state at the height below
+            tried: list[tuple] = []
             for z in heights:
                 yz = self.p.heuristic_start(robot, stage, gp, z)
-                ev, state = self._eval(robot, stage, [(gp, yz)], warm=below.get(z))
+                tried.append(((gp, yz),))
+                starts = [w for w in (before.get(z), lower) if w is not None]
+                ev, state = self._eval(robot, stage, [(gp, yz)], warm=starts or None)
                 if state.converged:
-                    below[z] = replace(state, predictor=None)  # another mask: no predictor
+                    before[z] = replace(state, predictor=None)  # another mask: no predictor
+                    lower = state
                 else:
-                    below.pop(z, None)
+                    before.pop(z, None)
                 if best is None or ev.cost < best[0].cost:
                     best = (Probe(gp, yz, ev.cost), state)
             assert best is not None
             out[stage] = best[0]
-            if best[1].converged:
-                self.cache[(robot, stage, gp)] = best[1]
-        return out, self.solves - s0, self.unconverged - u0
+            seeds[stage] = self._seeds(robot, stage, tried)
+        return out, seeds, self.solves - s0, self.unconverged - u0
 
-    def search(self, robot: int, stage: int, gp: int, start: YZ) -> NodeResult:
+    def _seeds(self, robot: int, stage: int, holds: list[tuple]) -> Seeds:
+        """The memoised evaluations of ``holds`` in ``stage``, each once, in order."""
+        keys = list(dict.fromkeys(holds))
+        return tuple((h, *self.memo[(robot, stage, h)]) for h in keys)
+
+    def _plant(self, robot: int, stage: int, gp: int, start: YZ | None, seeds: Seeds) -> None:
+        """Take a node's probe states as if this worker had solved them (see :meth:`search`).
+
+        The start's state (or, when it did not converge, the last one that did) becomes the
+        grasp point's warm start, with its predictor rebuilt.
+        """
+        warm = None
+        for holds, ev, state in seeds:
+            self.memo[(robot, stage, holds)] = (ev, state)
+            if state.converged:
+                warm = state
+        start_key = () if gp == RELEASE else ((gp, start),)
+        hit = self.memo.get((robot, stage, start_key))
+        if hit is not None and hit[1].converged:
+            warm = hit[1]
+        key = (robot, stage, None if gp == RELEASE else gp)
+        if warm is None:
+            self.cache.pop(key, None)
+        else:
+            self.cache[key] = self.p.solver.with_predictor(warm)
+
+    def search(
+        self, robot: int, stage: int, gp: int, start: YZ | None, seeds: Seeds = ()
+    ) -> NodeResult:
         """Location assignment: gradient-guided descent over the Y/Z lattice from ``start``.
+
+        ``seeds`` are the node's probe states (from :meth:`probe`, on whichever worker): the
+        search takes them as its own, so it runs the same on any worker.
 
         At each location the analytic gradient of the energy term (the gripper's reaction,
         :meth:`GraspProblem.energy_gradient`) ranks the four lattice moves; the last successful
@@ -193,6 +237,8 @@ class _Worker:
         more Newton steps.
         """
         p = self.p
+        if seeds:
+            self._plant(robot, stage, gp, start, seeds)
         s0, u0 = self.solves, self.unconverged
         if gp == RELEASE:
             ev, _ = self._eval(robot, stage, [])
@@ -342,12 +388,13 @@ def _call(method: str, args: tuple):
 
 
 class Evaluator:
-    """Runs worker calls on ``workers`` processes, each routing key always on the same one.
+    """Runs worker calls on ``workers`` processes.
 
-    The key is a grasp point's owner (see :func:`_owners`) for its probes and searches, and
-    the stage for the combined plan. Routing a key to a fixed worker keeps that worker's
-    warm starts for it, and makes the
-    results the same from run to run for a given number of workers.
+    A call either carries everything it depends on (the probes, and the location searches
+    with their seeds: :meth:`map` with ``any_worker``), and then goes to whichever worker is
+    free, or it builds on an earlier call's warm starts (the combined plan's states), and then
+    its routing key sends it to the same worker every time. Either way a plan is the same
+    from run to run and for any number of workers.
     """
 
     def __init__(self, problem: GraspProblem, workers: int | None = None):
@@ -369,12 +416,37 @@ class Evaluator:
                 for _ in range(self.n)
             ]
 
-    def map(self, calls: list[tuple[int, str, tuple]]) -> list:
-        """Run ``(routing key, method, args)`` calls; results in the same order."""
+    def map(self, calls: list[tuple[int, str, tuple]], any_worker: bool = False) -> list:
+        """Run ``(routing key, method, args)`` calls; results in the same order.
+
+        With ``any_worker`` the keys are ignored: each call goes, in order, to the first
+        worker that is free (put the longest calls first).
+        """
         if self._local is not None:
             return [getattr(self._local, m)(*a) for _, m, a in calls]
-        futures = [self._pools[s % self.n].submit(_call, m, a) for s, m, a in calls]
-        return [f.result() for f in futures]
+        if not any_worker:
+            futures = [self._pools[s % self.n].submit(_call, m, a) for s, m, a in calls]
+            return [f.result() for f in futures]
+        results: list = [None] * len(calls)
+        running: dict[Future, tuple[int, int]] = {}  # future -> (call index, worker)
+        todo = iter(enumerate(calls))
+        idle = list(range(self.n))
+        while True:
+            while idle:
+                nxt = next(todo, None)
+                if nxt is None:
+                    break
+                i, (_, m, a) = nxt
+                w = idle.pop(0)
+                running[self._pools[w].submit(_call, m, a)] = (i, w)
+            if not running:
+                return results
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for f in sorted(done, key=lambda f: running[f][1]):
+                i, w = running.pop(f)
+                results[i] = f.result()
+                idle.append(w)
+            idle.sort()
 
     def close(self) -> None:
         """Stop the workers."""
@@ -457,31 +529,15 @@ class RobotSearch:
     evaluated: dict[int, dict[int, NodeResult]] = field(default_factory=dict, repr=False)
 
 
-def _owners(problem: GraspProblem, robot: int, n: int) -> dict[int, int]:
-    """Routing key of each grasp point's calls, balancing their probe work over ``n`` workers.
-
-    A grasp point's probes, location searches and warm starts all live on one worker; the
-    points are dealt out by their number of stages, longest first, to the least loaded. The
-    keys depend only on the problem, so every run of it routes the same way.
-    """
-    stages = range(1, problem.n_stages + 1)
-    count: dict[int, int] = {}
-    for st in stages:
-        for gp in problem.nodes_of(robot, st):
-            count[gp] = count.get(gp, 0) + 1
-    load = [0] * max(1, n)
-    owner = {}
-    for gp in sorted(count, key=lambda g: (-count[g], g)):
-        k = min(range(len(load)), key=lambda i: (load[i], i))
-        owner[gp] = k
-        load[k] += count[gp]
-    return owner
-
-
 def _probe_all(
-    problem, ev: Evaluator, robot: int, owner: dict[int, int]
-) -> tuple[dict[int, list[Probe]], int, int]:
-    """PrioritizeNodes over all stages: ``(probes per stage, solves, unconverged solves)``."""
+    problem, ev: Evaluator, robot: int
+) -> tuple[dict[int, list[Probe]], dict[tuple[int, int], Seeds], int, int]:
+    """PrioritizeNodes over all stages.
+
+    Returns the probes per stage, the seeds of each node ``(stage, grasp point)``, and the
+    solves (and unconverged ones among them). A grasp point's stages are one call (each
+    stage's solves start from the stage before); the longest chains go first.
+    """
     s = problem.settings
     heights = [f * s.max_height_m for f in s.probe_fractions]
     stages = list(range(1, problem.n_stages + 1))
@@ -489,11 +545,12 @@ def _probe_all(
     for st in stages:
         for gp in problem.nodes_of(robot, st):
             chains.setdefault(gp, []).append(st)
-    calls = [(owner[gp], "probe", (robot, gp, sts, heights)) for gp, sts in chains.items()]
-    out = ev.map(calls)
-    by_gp = {gp: r[0] for gp, r in zip(chains, out, strict=True)}
+    order = sorted(chains, key=lambda g: (-len(chains[g]), g))
+    out = ev.map([(0, "probe", (robot, gp, chains[gp], heights)) for gp in order], any_worker=True)
+    by_gp = {gp: r[0] for gp, r in zip(order, out, strict=True)}
+    seeds = {(st, gp): r[1][st] for gp, r in zip(order, out, strict=True) for st in r[1]}
     probes = {st: [by_gp[gp][st] for gp in problem.nodes_of(robot, st)] for st in stages}
-    return probes, sum(r[1] for r in out), sum(r[2] for r in out)
+    return probes, seeds, sum(r[2] for r in out), sum(r[3] for r in out)
 
 
 def _solves(results) -> tuple[int, int]:
@@ -523,19 +580,21 @@ def plan_robot(
         raise JobError(f"time limit must be positive; got {time_limit_s:g} s")
     t0 = time.perf_counter()
     stages = list(range(1, problem.n_stages + 1))
-    owner = _owners(problem, robot, evaluator.n)
-    probes, n_probe_solves, n_probe_unconv = _probe_all(problem, evaluator, robot, owner)
+    probes, seeds, n_probe_solves, n_probe_unconv = _probe_all(problem, evaluator, robot)
     queue = {s: sorted(probes[s], key=lambda pr: pr.cost) for s in stages}
     heuristic = {s: {pr.gp: pr for pr in probes[s]} for s in stages}
     nodes_total = sum(len(probes[s]) for s in stages)
 
-    def search_calls(picks: dict[int, Probe]):
-        return [(owner[pr.gp], "search", (robot, s, pr.gp, pr.yz)) for s, pr in picks.items()]
+    def search(picks: dict[int, Probe]) -> list[NodeResult]:
+        calls = [
+            (0, "search", (robot, s, pr.gp, pr.yz, seeds[(s, pr.gp)])) for s, pr in picks.items()
+        ]
+        return evaluator.map(calls, any_worker=True)
 
     first = _initial_picks(problem, probes)  # GenInitialPath
     for st, pr in first.items():
         queue[st].remove(pr)
-    results = evaluator.map(search_calls(first))
+    results = search(first)
     evaluated = {s: {r.gp: r} for s, r in zip(stages, results, strict=True)}
     path = best_path(problem, evaluated)
     initial = path.cost
@@ -561,7 +620,7 @@ def plan_robot(
             flags = {st: True for st in stages}
             continue
         picks = {s: queue[s].pop(0) for s in active}
-        results = evaluator.map(search_calls(picks))
+        results = search(picks)
         a, b = _solves(results)
         solves, unconv = solves + a, unconv + b
         improved_any = False
@@ -756,12 +815,13 @@ def brute_force(problem: GraspProblem, robot: int, evaluator: Evaluator) -> Robo
     """
     t0 = time.perf_counter()
     stages = list(range(1, problem.n_stages + 1))
-    owner = _owners(problem, robot, evaluator.n)
-    probes, n_probe_solves, n_probe_unconv = _probe_all(problem, evaluator, robot, owner)
+    probes, seeds, n_probe_solves, n_probe_unconv = _probe_all(problem, evaluator, robot)
     calls = [
-        (owner[pr.gp], "search", (robot, s, pr.gp, pr.yz)) for s in stages for pr in probes[s]
+        (0, "search", (robot, s, pr.gp, pr.yz, seeds[(s, pr.gp)]))
+        for s in stages
+        for pr in probes[s]
     ]
-    results = evaluator.map(calls)
+    results = evaluator.map(calls, any_worker=True)
     evaluated: dict[int, dict[int, NodeResult]] = {s: {} for s in stages}
     for r in results:
         evaluated[r.stage][r.gp] = r

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -118,6 +119,48 @@ def test_warm_start_converges_in_a_few_steps_to_the_cold_answer():
     # A warm start from a state that is not the last solution (no cached factor) also works.
     other = solver.solve(fixed, targets, warm=cold.positions)
     assert other.converged and other.energy_j == pytest.approx(first.energy_j, rel=1e-6)
+
+
+def test_a_rebuilt_predictor_warm_starts_as_well_as_the_solve_own():
+    # A result sent to another process loses its factorised Hessian; with_predictor rebuilds it.
+    model, fixed, targets, (c0, c1) = held_ply()
+    solver = DrapeSolver(model)
+    first = solver.solve(fixed, targets)
+    assert first.predictor is not None
+    bare = replace(first, predictor=None)
+    rebuilt = solver.with_predictor(bare)
+    assert rebuilt.predictor is not None
+    assert np.abs(rebuilt.predictor[0]).max() <= 1e-4 * model.particle_weight_n  # at rest
+    moved = targets.copy()
+    moved[-1, c0:c1, 2] += 0.01
+    own = solver.solve(fixed, moved, warm=first)
+    again = solver.solve(fixed, moved, warm=rebuilt)
+    spread = solver.solve(fixed, moved, warm=bare)
+    assert own.converged and again.converged and spread.converged
+    assert again.energy_j == pytest.approx(own.energy_j, rel=1e-9)
+    assert again.iterations <= own.iterations + 1
+    assert again.iterations < spread.iterations  # the predictor is what saves the steps
+    # Nothing to rebuild for an unconverged state.
+    short = solver.solve(fixed, targets, max_iter=1)
+    assert solver.with_predictor(short) is short
+
+
+def test_a_choice_of_starts_takes_the_lowest_energy_one():
+    model, fixed, targets, (c0, c1) = held_ply()
+    solver = DrapeSolver(model)
+    first = solver.solve(fixed, targets)
+    moved = targets.copy()
+    moved[-1, c0:c1, 2] += 0.01
+    flat = model.rest_positions()  # the unsagged flat ply: far from the new minimum
+    chosen = solver.solve(fixed, moved, warm=[flat, first])
+    direct = solver.solve(fixed, moved, warm=first)
+    assert chosen.start == "warm"
+    assert chosen.iterations == direct.iterations
+    assert chosen.energy_j == pytest.approx(direct.energy_j, rel=1e-12)
+    # None in the list is the cold start; alone it is a cold solve.
+    assert solver.solve(fixed, moved, warm=[None]).start == "cold"
+    with pytest.raises(JobError, match="no start"):
+        solver.solve(fixed, moved, warm=[])
 
 
 def test_a_solve_cut_short_says_it_did_not_converge():

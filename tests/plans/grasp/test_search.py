@@ -9,7 +9,7 @@ from plans.grasp.plan import classify, plan_grasps
 from plans.grasp.problem import RELEASE, STRAIN_PENALTY, GraspProblem, GraspSettings
 from plans.grasp.search import (
     Evaluator,
-    _owners,
+    _Worker,
     best_path,
     brute_force,
     path_cost,
@@ -188,18 +188,20 @@ def test_energy_gradient_matches_finite_differences_of_solves(small):
     assert np.allclose(grad, fd, rtol=2e-3, atol=1e-4 * np.abs(grad).max())
 
 
-def test_grasp_points_are_dealt_to_workers_by_their_probe_work(small):
-    stages = range(1, small.n_stages + 1)
-    count = {}
-    for st in stages:
-        for gp in small.nodes_of(0, st):
-            count[gp] = count.get(gp, 0) + 1
-    owner = _owners(small, 0, 2)
-    assert set(owner) == set(count) and set(owner.values()) == {0, 1}
-    load = [sum(c for gp, c in count.items() if owner[gp] == k) for k in (0, 1)]
-    assert abs(load[0] - load[1]) <= max(count.values())  # greedy: within one chain
-    assert _owners(small, 0, 2) == owner  # a function of the problem alone
-    assert set(_owners(small, 0, 1).values()) == {0}
+def test_a_node_searches_the_same_on_a_worker_that_did_not_probe_it(small):
+    # The search takes the node's probe states as seeds, so whichever worker is free can run
+    # it: the result must not depend on what that worker solved before.
+    heights = [f * small.settings.max_height_m for f in small.settings.probe_fractions]
+    gp = small.nodes_of(0, 2)[0]
+    stages = [st for st in range(1, small.n_stages + 1) if gp in small.nodes_of(0, st)]
+    prober, other = _Worker(small), _Worker(small)
+    probes, seeds, solves, _ = prober.probe(0, gp, stages, heights)
+    assert solves > 0 and set(seeds) == set(stages)
+    st = stages[-1]
+    here = prober.search(0, st, gp, probes[st].yz, seeds[st])
+    there = other.search(0, st, gp, probes[st].yz, seeds[st])
+    assert (there.yz, there.cost, there.solves) == (here.yz, here.cost, here.solves)
+    assert there.solves > 0  # it did search, from the planted start
 
 
 def test_link_strain_is_measured_and_priced_beyond_the_limit(small):
