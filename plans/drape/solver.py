@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
-from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -441,39 +440,6 @@ class DrapeSolver:
         energy_at(a_best)
         return e_best
 
-    def _start(self, plan: _MaskPlan, fixed_f, targets_f, warm) -> tuple[np.ndarray, str]:
-        """The start guess from ``warm`` (None: cold), and ``"warm"`` or ``"cold"``."""
-        if warm is None:
-            return self._cold(plan, targets_f), "cold"
-        prev, pred = warm, None
-        if isinstance(warm, SolveResult):
-            prev = warm.positions
-            if warm.predictor is not None and np.array_equal(warm.fixed.reshape(-1), fixed_f):
-                pred = warm.predictor
-        return self._warm(plan, targets_f, prev, pred), "warm"
-
-    def _choose(self, plan: _MaskPlan, fixed_f, targets_f, cands) -> tuple[np.ndarray, str]:
-        """The candidate start with the lowest energy.
-
-        A start's energy costs one evaluation (a cold one, its sag search: a few dozen), a
-        Newton step several. Which start converges fastest differs from solve to solve: in the
-        grasp search's probes, the state one stage before at the same height, the state at the
-        height below on the same mask, or a cold start; taking the lowest energy of the three
-        took 24-36 % fewer Newton steps than always the first (molds A-D), and the stiff
-        springs make energy a fair guide: a start that stretches links is far from the minimum.
-        """
-        if not cands:
-            raise JobError("no start to choose from: pass warm=None for a cold start")
-        best: tuple[float, np.ndarray, str] | None = None
-        for warm in cands:
-            x, start = self._start(plan, fixed_f, targets_f, warm)
-            e = self._energy0(plan, x) if plan.nf else 0.0
-            e = e if np.isfinite(e) else np.inf
-            if best is None or e < best[0]:
-                best = (e, x, start)
-        assert best is not None
-        return best[1], best[2]
-
     def _warm(
         self, plan: _MaskPlan, targets_f: np.ndarray, prev: np.ndarray, predictor=None
     ) -> np.ndarray:
@@ -696,7 +662,7 @@ class DrapeSolver:
         fixed: np.ndarray,
         targets: np.ndarray,
         *,
-        warm: np.ndarray | SolveResult | Sequence[np.ndarray | SolveResult | None] | None = None,
+        warm: np.ndarray | SolveResult | None = None,
         max_iter: int | None = None,
     ) -> SolveResult:
         """Find the equilibrium of the free particles.
@@ -708,9 +674,7 @@ class DrapeSolver:
                 particles are their prescribed positions (other entries are ignored).
             warm: A previous state ``(rows, cols, 3)`` (or its result) to start from; the move
                 of the fixed particles since then is spread smoothly over the free ones. A cold
-                start uses :meth:`initial_guess`. A list or tuple of such starts (None
-                meaning the cold one) is a choice: the solve starts from the one with the
-                lowest energy, the first of equals (see :meth:`_choose`).
+                start uses :meth:`initial_guess`.
             max_iter: Overrides ``options.max_iter``.
 
         Returns:
@@ -881,10 +845,17 @@ class DrapeSolver:
         t0 = time.perf_counter()
         fixed_f, targets_f = self._check(fixed, targets)
         plan = self._plan(fixed_f)
-        if isinstance(warm, (list, tuple)):
-            x, start = self._choose(plan, fixed_f, targets_f, warm)
+        if warm is not None:
+            prev, pred = warm, None
+            if isinstance(warm, SolveResult):
+                prev = warm.positions
+                if warm.predictor is not None and np.array_equal(warm.fixed.reshape(-1), fixed_f):
+                    pred = warm.predictor
+            x = self._warm(plan, targets_f, prev, pred)
+            start = "warm"
         else:
-            x, start = self._start(plan, fixed_f, targets_f, warm)
+            x = self._cold(plan, targets_f)
+            start = "cold"
         opts = self.options
         limit = opts.max_iter if max_iter is None else int(max_iter)
         gtol = opts.gtol_rel * self.model.particle_weight_n

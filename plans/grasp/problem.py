@@ -495,11 +495,11 @@ class GraspProblem:
         robot: int | None,
         stage: int,
         holds: list[tuple[int, tuple[float, float]]],
-        warm: SolveResult | np.ndarray | list | None = None,
+        warm: SolveResult | np.ndarray | None = None,
     ) -> SolveResult:
         """Solve the ply state of ``stage`` with grasp points held at lattice locations.
 
-        :data:`RELEASE` entries hold nothing. ``warm`` is as in :meth:`DrapeSolver.solve`.
+        :data:`RELEASE` entries hold nothing.
         """
         fixed = self.fixed_mask(robot, stage).copy()
         targets = self.nodes.copy()

@@ -117,7 +117,7 @@ class _Worker:
         Chaining from the very last solution (not from, say, the centre of the search) lets
         the solver predict the new state from that solution's factorised Hessian, which takes
         a handful of Newton steps instead of a dozen or more. ``warm`` overrides that start
-        (the probes' choice of starts); a memoised location is never re-solved.
+        (the probes' same height one stage before); a memoised location is never re-solved.
         """
         key = (robot, stage, tuple(holds))
         hit = self.memo.get(key)
@@ -144,16 +144,18 @@ class _Worker:
     ) -> tuple[dict[int, Probe], dict[int, Seeds], int, int]:
         """PrioritizeNodes for one grasp point: each of its stages at each height, the best kept.
 
-        The stages run in order. Each solve starts from the lower-energy of two states: the
-        same height's one stage before (one more row conformed: the held flap barely changes)
-        and this stage's at the height below (the same mask, so with the first-order
-        predictor); the first height of the first stage starts cold. Neither is best
-        everywhere: in mold A's last stages the state one stage before took 30-35 Newton steps
-        on average, the height below 17. Choosing by energy took 25-53 % fewer steps on molds
-        A-E than always the stage before; adding a cold start to the choice took more (it
-        often has the lowest energy, but then needs its soft-spring continuation).
-        Afterwards the warm-start cache of each stage holds the best height's state, the one
-        its location search starts from.
+        The stages run in order, each height's solve starting from the same height's state in
+        the stage before (one more row conformed: the held flap barely changes). Measured on
+        molds B and C, that takes 25-30 % fewer Newton steps than a cold start, which in turn
+        took fewer than starting from the height below. In the first stage the lowest height
+        starts cold and the others from the height below (there, 2-15 % fewer steps in all
+        than cold starts on molds A, B and D).
+
+        Starting each solve from the lower-energy of the state one stage before and the state
+        at the height below took 25-53 % fewer Newton steps on molds A-E, but it is not kept:
+        where the two settle in different equilibria, the continuation through the stages found
+        the cheaper one every time (12 of mold C's 251 nodes, none the other way; its optimum
+        rose 1.4 %).
 
         Returns the probes per stage, the seeds of each stage's location search (every state
         solved there, see :meth:`search`), and the solves (and unconverged ones among them).
@@ -172,16 +174,13 @@ class _Worker:
         seeds: dict[int, Seeds] = {}
         for stage in stages:
             best: tuple[Probe, SolveResult] | None = None
-            lower: SolveResult | None = None  # this stage's state at the height below
             tried: list[tuple] = []
             for z in heights:
                 yz = self.p.heuristic_start(robot, stage, gp, z)
                 tried.append(((gp, yz),))
-                starts = [w for w in (before.get(z), lower) if w is not None]
-                ev, state = self._eval(robot, stage, [(gp, yz)], warm=starts or None)
+                ev, state = self._eval(robot, stage, [(gp, yz)], warm=before.get(z))
                 if state.converged:
                     before[z] = replace(state, predictor=None)  # another mask: no predictor
-                    lower = state
                 else:
                     before.pop(z, None)
                 if best is None or ev.cost < best[0].cost:

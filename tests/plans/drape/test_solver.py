@@ -145,24 +145,6 @@ def test_a_rebuilt_predictor_warm_starts_as_well_as_the_solve_own():
     assert solver.with_predictor(short) is short
 
 
-def test_a_choice_of_starts_takes_the_lowest_energy_one():
-    model, fixed, targets, (c0, c1) = held_ply()
-    solver = DrapeSolver(model)
-    first = solver.solve(fixed, targets)
-    moved = targets.copy()
-    moved[-1, c0:c1, 2] += 0.01
-    flat = model.rest_positions()  # the unsagged flat ply: far from the new minimum
-    chosen = solver.solve(fixed, moved, warm=[flat, first])
-    direct = solver.solve(fixed, moved, warm=first)
-    assert chosen.start == "warm"
-    assert chosen.iterations == direct.iterations
-    assert chosen.energy_j == pytest.approx(direct.energy_j, rel=1e-12)
-    # None in the list is the cold start; alone it is a cold solve.
-    assert solver.solve(fixed, moved, warm=[None]).start == "cold"
-    with pytest.raises(JobError, match="no start"):
-        solver.solve(fixed, moved, warm=[])
-
-
 def test_a_solve_cut_short_says_it_did_not_converge():
     model, fixed, targets, _ = held_ply()
     res = DrapeSolver(model).solve(fixed, targets, max_iter=1)
