@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
@@ -113,8 +113,8 @@ class SolveResult:
         message: Why the solve stopped.
         n_free: Number of free particles.
         predictor: What a warm start from this state on the same mask needs for the
-            first-order predictor: the free gradient and the factorised Hessian at the
-            solution (None when the solve did not converge). It is held by the result, not by
+            first-order predictor: the factorised Hessian of the last Newton step (None when
+            the solve did not converge). It is held by the result, not by
             the solver, so a warm start does not depend on what the solver did in between.
     """
 
@@ -441,8 +441,19 @@ class DrapeSolver:
         return e_best
 
     def _warm(
-        self, plan: _MaskPlan, targets_f: np.ndarray, prev: np.ndarray, predictor=None
+        self,
+        plan: _MaskPlan,
+        targets_f: np.ndarray,
+        prev: np.ndarray,
+        predictor=None,
+        solved: bool = False,
     ) -> np.ndarray:
+        """The start from ``prev`` with the fixed particles moved to their targets.
+
+        When ``prev`` is a solution on this mask (``solved``, or its ``predictor`` given), the
+        free particles move by the equilibrium's first-order response to that move; otherwise
+        the move is spread harmonically.
+        """
         x = np.array(prev, dtype=float).reshape(-1, 3)
         if x.shape != targets_f.shape or not np.isfinite(x).all():
             raise JobError(
@@ -452,24 +463,38 @@ class DrapeSolver:
         if not (plan.nf and np.any(delta)):
             x[plan.fixed_idx] = targets_f[plan.fixed_idx]
             return x
-        if predictor is not None:
-            # The warm state is a solution on this mask with its factorised Hessian: move
-            # the free particles by the equilibrium's first-order response
-            # dx_f = -H_ff^-1 H_fc dx_c, with H_fc dx_c a directional difference of the gradient.
-            g_sol, lu = predictor
-            x_sol = x
-            eps = 1e-6 / max(float(np.abs(delta).max()), 1e-12)
-            probe = x_sol.copy()
-            probe[plan.fixed_idx] += eps * delta
-            g_probe = self._kern(plan, probe, 1, spring_scale=1.0)[1]
-            coupling = (g_probe[plan.free_dofs] - g_sol) / eps
-            x[plan.free_idx] += lu.solve(-coupling).reshape(-1, 3)
-        else:
+        if not (predictor is not None or solved) or not self._predict(plan, x, delta, predictor):
             # Spread the fixed particles' move smoothly instead of stretching the links next to
             # them; Newton then starts close to the new minimum.
             x[plan.free_idx] += plan.harmonic(delta)
         x[plan.fixed_idx] = targets_f[plan.fixed_idx]
         return x
+
+    def _predict(self, plan: _MaskPlan, x: np.ndarray, delta: np.ndarray, predictor) -> bool:
+        """Move the free particles of the solution ``x`` (in place) by its first-order response.
+
+        That is ``dx_f = -H_ff^-1 H_fc dx_c`` for the fixed particles' move ``dx_c = delta``,
+        with ``H_fc dx_c`` a directional difference of the gradient. ``H_ff`` is factorised in
+        ``predictor``, or else here from the exact Hessian at ``x``. Returns False when that
+        Hessian does not factorise (not positive definite).
+
+        Both gradients of the difference leave the contact penalty out: it acts on free
+        particles alone. Taking the solution's total gradient instead, as before, put the
+        penalty's force over the difference step into the coupling, a start thousands of
+        newtons out of balance wherever the ply touched.
+        """
+        if predictor is None:
+            predictor = plan.factor(self._evaluate2(plan, x)[2])
+            if predictor is None:
+                return False
+        eps = 1e-6 / max(float(np.abs(delta).max()), 1e-12)
+        moved = x.copy()
+        moved[plan.fixed_idx] += eps * delta
+        g_here = self._kern(plan, x, 1, spring_scale=1.0)[1]
+        g_moved = self._kern(plan, moved, 1, spring_scale=1.0)[1]
+        coupling = (g_moved - g_here)[plan.free_dofs] / eps
+        x[plan.free_idx] += predictor.solve(-coupling).reshape(-1, 3)
+        return True
 
     # -- evaluation on the free particles -------------------------------------------------------
 
@@ -686,26 +711,6 @@ class DrapeSolver:
         with single_threaded_blas():
             return self._solve(fixed, targets, warm, max_iter)
 
-    def with_predictor(self, result: SolveResult) -> SolveResult:
-        """``result`` with the first-order predictor of a warm start on its mask, made afresh.
-
-        The predictor (the free gradient and the factorised exact Hessian at the state) is
-        large and does not travel with a result sent to another process; this rebuilds it with
-        one Hessian evaluation and factorisation. The result itself is returned when it did not
-        converge or its exact Hessian is not positive definite (a warm start from it then
-        spreads the fixed particles' move harmonically, as without a predictor).
-        """
-        if not result.converged or result.n_free == 0:
-            return result
-        fixed_f = result.fixed.reshape(-1)
-        plan = self._plan(fixed_f)
-        with single_threaded_blas():
-            _, g, data, _ = self._evaluate2(plan, result.positions.reshape(-1, 3))
-            fac = plan.factor(data)
-        if fac is None:
-            return result
-        return replace(result, predictor=(g, fac))
-
     def _strained(self, plan: _MaskPlan, x: np.ndarray) -> bool:
         """Whether a start guess is far from equilibrium and worth a continuation.
 
@@ -846,12 +851,15 @@ class DrapeSolver:
         fixed_f, targets_f = self._check(fixed, targets)
         plan = self._plan(fixed_f)
         if warm is not None:
-            prev, pred = warm, None
+            prev, pred, solved = warm, None, False
             if isinstance(warm, SolveResult):
                 prev = warm.positions
-                if warm.predictor is not None and np.array_equal(warm.fixed.reshape(-1), fixed_f):
+                if np.array_equal(warm.fixed.reshape(-1), fixed_f):
                     pred = warm.predictor
-            x = self._warm(plan, targets_f, prev, pred)
+                    # A solution on this mask that lost its factor (sent from another
+                    # process): the predictor is rebuilt from the state.
+                    solved = warm.converged
+            x = self._warm(plan, targets_f, prev, pred, solved)
             start = "warm"
         else:
             x = self._cold(plan, targets_f)
@@ -885,7 +893,7 @@ class DrapeSolver:
             if not converged and it >= limit:
                 message = f"not converged after {it} Newton steps (max force {gnorm:.3g} N)"
             if converged and lu is not None:
-                predictor = (g.copy(), lu)
+                predictor = lu
         pos = x.reshape(*self.model.shape, 3)
         bd = self._breakdown(x)
         if opts.contact is not None and plan.nf:

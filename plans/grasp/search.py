@@ -27,7 +27,7 @@ from plans.grasp.problem import RELEASE, GraspProblem, StageEval
 
 YZ = tuple[float, float]
 #: A node's probe states: ``(holds, stage evaluation, state)`` per location solved, the state
-#: without its predictor (it is rebuilt where it is used).
+#: without its predictor (the solver rebuilds it where it is used).
 Seeds = tuple[tuple[tuple, StageEval, SolveResult], ...]
 
 
@@ -155,7 +155,10 @@ class _Worker:
         at the height below took 25-53 % fewer Newton steps on molds A-E, but it is not kept:
         where the two settle in different equilibria, the continuation through the stages found
         the cheaper one every time (12 of mold C's 251 nodes, none the other way; its optimum
-        rose 1.4 %).
+        rose 1.4 %). Moving the free particles by the state's first-order response (with the
+        new mask's Hessian at it) instead of the harmonic spread took 11-33 % fewer Newton
+        steps, but 26 of mold E's 392 nodes then settled elsewhere (18 cheaper, 8 dearer), its
+        optimum rose 0.4 %, and mold A's wall time did not change.
 
         Returns the probes per stage, the seeds of each stage's location search (every state
         solved there, see :meth:`search`), and the solves (and unconverged ones among them).
@@ -199,7 +202,8 @@ class _Worker:
         """Take a node's probe states as if this worker had solved them (see :meth:`search`).
 
         The start's state (or, when it did not converge, the last one that did) becomes the
-        grasp point's warm start, with its predictor rebuilt.
+        grasp point's warm start; the solver rebuilds its predictor (the factorised Hessian,
+        too big to send) from the state.
         """
         warm = None
         for holds, ev, state in seeds:
@@ -214,7 +218,7 @@ class _Worker:
         if warm is None:
             self.cache.pop(key, None)
         else:
-            self.cache[key] = self.p.solver.with_predictor(warm)
+            self.cache[key] = warm
 
     def search(
         self, robot: int, stage: int, gp: int, start: YZ | None, seeds: Seeds = ()

@@ -121,28 +121,23 @@ def test_warm_start_converges_in_a_few_steps_to_the_cold_answer():
     assert other.converged and other.energy_j == pytest.approx(first.energy_j, rel=1e-6)
 
 
-def test_a_rebuilt_predictor_warm_starts_as_well_as_the_solve_own():
-    # A result sent to another process loses its factorised Hessian; with_predictor rebuilds it.
+def test_a_state_without_its_factor_warm_starts_by_its_first_order_response():
+    # A result sent to another process loses its factorised Hessian (the predictor); the
+    # solver then factorises the Hessian at the state and predicts as with its own.
     model, fixed, targets, (c0, c1) = held_ply()
     solver = DrapeSolver(model)
     first = solver.solve(fixed, targets)
     assert first.predictor is not None
     bare = replace(first, predictor=None)
-    rebuilt = solver.with_predictor(bare)
-    assert rebuilt.predictor is not None
-    assert np.abs(rebuilt.predictor[0]).max() <= 1e-4 * model.particle_weight_n  # at rest
     moved = targets.copy()
     moved[-1, c0:c1, 2] += 0.01
     own = solver.solve(fixed, moved, warm=first)
-    again = solver.solve(fixed, moved, warm=rebuilt)
-    spread = solver.solve(fixed, moved, warm=bare)
+    again = solver.solve(fixed, moved, warm=bare)
+    spread = solver.solve(fixed, moved, warm=first.positions)  # positions only: no response
     assert own.converged and again.converged and spread.converged
     assert again.energy_j == pytest.approx(own.energy_j, rel=1e-9)
     assert again.iterations <= own.iterations + 1
-    assert again.iterations < spread.iterations  # the predictor is what saves the steps
-    # Nothing to rebuild for an unconverged state.
-    short = solver.solve(fixed, targets, max_iter=1)
-    assert solver.with_predictor(short) is short
+    assert again.iterations < spread.iterations
 
 
 def test_a_solve_cut_short_says_it_did_not_converge():
@@ -180,6 +175,34 @@ def test_contact_penalty_keeps_the_free_ply_off_the_mold():
     assert res.positions[..., 2].min() > 0.001
     assert res.breakdown.contact_j > 0.0
     assert res.energy_j == pytest.approx(res.breakdown.total_j)
+
+
+def test_the_warm_start_predictor_leaves_the_contact_penalty_out_of_the_coupling():
+    # A ribbon resting on a table, one support raised 1 mm. With the penalty's force taken
+    # into the coupling, the predicted start was 18 N out of balance, worse than spreading the
+    # move (0.06 N), and took 23 Newton steps; the response proper starts at 0.02 N.
+    model, fixed, targets = hanging_ribbon(0.38, Material(), cols=21, link_m=0.02)
+    targets[..., 2] = 0.03
+    options = SolveOptions(contact=ContactPenalty(Plane(), clearance_m=0.002, stiffness_n_m=500.0))
+    solver = DrapeSolver(model, options)
+    rest = solver.solve(fixed, targets)
+    assert rest.converged and rest.predictor is not None and rest.breakdown.contact_j > 0.0
+    raised = targets.copy()
+    raised[:, -1, 2] += 0.001
+    ff, tf = solver._check(fixed, raised)
+    plan = solver._plan(ff)
+
+    def force(start):
+        return float(np.abs(solver._evaluate1(plan, start)[1]).max())
+
+    predicted = force(solver._warm(plan, tf, rest.positions, rest.predictor))
+    spread = force(solver._warm(plan, tf, rest.positions))
+    assert predicted < 0.5 * spread
+    warm = solver.solve(fixed, raised, warm=rest)
+    other = solver.solve(fixed, raised, warm=rest.positions)
+    assert warm.converged and other.converged
+    assert warm.iterations < other.iterations
+    assert warm.energy_j == pytest.approx(other.energy_j, rel=1e-6)
 
 
 def test_bad_input_is_refused_with_a_clear_error():
