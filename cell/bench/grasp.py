@@ -2,6 +2,8 @@
 
 Per mold and robot, in one run: brute force (every node), ours (Algorithm 1), the cost of a
 random initial path and of the heuristic's initial path, each with a fresh set of workers.
+Every row also carries ``reference_s``, the time of a fixed one-core workload averaged over the
+start and the end of the run, to compare runs made at different machine speeds.
 """
 
 from __future__ import annotations
@@ -60,6 +62,26 @@ def _cpu_s() -> float:
     return time.process_time() + ch.ru_utime + ch.ru_stime
 
 
+def reference_s() -> float:
+    """Seconds of a fixed workload on one core: mold A's grasp1 probes, in this process.
+
+    The targets are absolute times, and a shared machine runs the same code up to half again
+    as slowly from one hour to the next; a run's times are read against its own reference.
+    """
+    from plans.drape.result import drape_job
+    from plans.grasp.problem import GraspProblem
+    from plans.grasp.search import Evaluator, _probe_all
+    from plans.job import builtin_job
+
+    job = builtin_job("A")
+    mold, result = drape_job(job)
+    problem = GraspProblem(result, mold.distance_field(), job.material)
+    with Evaluator(problem, 1) as ev:
+        t0 = time.perf_counter()
+        _probe_all(problem, ev, 0)
+        return time.perf_counter() - t0
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the comparison and print it."""
     from plans.drape.result import drape_job
@@ -72,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
     if unknown:
         raise LayupError(f"bench grasp covers molds A-E (the paper's Table 2); not {unknown[0]}")
     rows = []
+    ref_before = reference_s()
     for name in molds:
         job = builtin_job(name)
         mold, result = drape_job(job)
@@ -119,6 +142,9 @@ def run(args: argparse.Namespace) -> int:
                     "paper_optimal": p3[2],
                 }
             )
+    ref = round(0.5 * (ref_before + reference_s()), 3)
+    for r in rows:
+        r["reference_s"] = ref
     if args.json:
         print(json.dumps(rows))
         return 0
@@ -163,5 +189,9 @@ def run(args: argparse.Namespace) -> int:
             f"{r['random_initial_cost']:.3f} [{r['paper_random_initial']:.2f}]",
             f"{r['heuristic_initial_cost']:.3f} [{r['paper_heuristic_initial']:.2f}]",
         )
-    Console(width=200).print(t)
+    console = Console(width=200)
+    console.print(t)
+    console.print(
+        f"reference workload (mold A's grasp1 probes on one core, before and after): {ref:.2f} s"
+    )
     return 0

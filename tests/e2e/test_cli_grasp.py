@@ -1,5 +1,7 @@
 import json
 
+import pytest
+
 from cell.cli import main
 
 
@@ -37,6 +39,22 @@ def test_stages_that_leave_no_grasp_point(capsys, tmp_path):
 def test_bench_grasp_rejects_unknown_molds(capsys):
     code, _, err = run(capsys, "bench", "grasp", "--molds", "A,Q")
     assert code == 2 and "not Q" in err
+
+
+@pytest.mark.slow
+def test_bench_grasp_rows_compare_ours_with_brute_force(capsys):
+    code, out, err = run(capsys, "bench", "grasp", "--molds", "A", "--json")
+    assert code == 0, err
+    rows = json.loads(out)
+    assert [r["robot"] for r in rows] == ["grasp1", "grasp2"]
+    for r in rows:
+        assert r["mold"] == "A"
+        assert r["our_nodes"] < r["bf_nodes"]
+        assert r["our_cost"] <= 1.01 * r["bf_cost"]
+        assert r["heuristic_initial_cost"] < r["random_initial_cost"]
+        assert 0.0 < r["our_time_s"] and 0.0 < r["bf_time_s"]
+        # One reference for the whole run, to read its times against.
+        assert r["reference_s"] == rows[0]["reference_s"] > 0.0
 
 
 def test_grasp_on_a_small_job(capsys, tmp_path):
