@@ -324,9 +324,16 @@ def test_a_device_fault_present_at_connection_refuses_configure(make_heater, sim
     assert h.state is State.UNCONFIGURED
 
 
-def test_concurrent_callers_each_get_their_own_answer(heater, sim):
+def test_concurrent_callers_each_get_their_own_answer(make_heater, sim):
     from concurrent.futures import ThreadPoolExecutor
 
+    # Four threads share one link with the simulator's: on a loaded machine a round trip took
+    # longer than the default 0.1 s (3 of 4 full-suite runs failed). This test is about whose
+    # answer each caller gets, not how fast: the timeout is 2 s here (and the supervision
+    # period, which must be longer, 3 s).
+    heater = make_heater(response_timeout_s=2.0, heartbeat_period_s=3.0)
+    heater.configure()
+    heater.activate()
     heater.set_setpoint(33.0)
 
     def reads(_):
