@@ -445,11 +445,10 @@ class Evaluator:
             if not running:
                 return results
             done, _ = wait(running, return_when=FIRST_COMPLETED)
-            for f in sorted(done, key=lambda f: running[f][1]):
+            for f in done:
                 i, w = running.pop(f)
                 results[i] = f.result()
                 idle.append(w)
-            idle.sort()
 
     def close(self) -> None:
         """Stop the workers."""
