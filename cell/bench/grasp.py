@@ -89,6 +89,8 @@ def run(args: argparse.Namespace) -> int:
     from plans.grasp.search import Evaluator, brute_force, plan_robot, random_initial_path
     from plans.job import builtin_job
 
+    if args.workers is not None and args.workers < 1:
+        raise LayupError(f"--workers must be at least 1, not {args.workers}")
     molds = [m.strip() for m in args.molds.split(",") if m.strip()]
     unknown = [m for m in molds if m not in PAPER_TABLE2]
     if unknown:

@@ -41,6 +41,11 @@ def test_bench_grasp_rejects_unknown_molds(capsys):
     assert code == 2 and "not Q" in err
 
 
+def test_bench_grasp_rejects_no_workers(capsys):
+    code, out, err = run(capsys, "bench", "grasp", "--molds", "A", "--workers", "0")
+    assert code == 2 and "--workers must be at least 1" in err and not out
+
+
 @pytest.mark.slow
 def test_bench_grasp_rows_compare_ours_with_brute_force(capsys):
     code, out, err = run(capsys, "bench", "grasp", "--molds", "A", "--json")
