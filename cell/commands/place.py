@@ -22,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Drape the job, then place the draping robot (every drape path verified by "
         "constrained IK) and both grasping robots (every grasp location verified), with base "
         "keep-outs and no arm-arm collision at any stage. Writes DIR/placements.json "
-        "(T_world_robot per robot), DIR/joint_paths.npz and DIR/layout.png; with "
+        "(T_mold_robot per robot), DIR/joint_paths.npz and DIR/layout.png; with "
         "--plan-grasps also the grasp plan made around the placed draping arm.",
     )
     add_job_arguments(p)

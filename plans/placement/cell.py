@@ -290,17 +290,17 @@ class ArmCollision:
         self.clearance_m = clearance_m
         self._models: dict[str, object] = {}
 
-    def world_spheres(
-        self, tool, T_world_robot: np.ndarray, Q: np.ndarray
+    def mold_spheres(
+        self, tool, T_mold_robot: np.ndarray, Q: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Sphere centres (n, m, 3) in the world and radii (m,) of an arm at every row of Q."""
+        """Sphere centres (n, m, 3) in the mold frame and radii (m,) of an arm at every row of Q."""
         key = type(tool).__name__
         model = self._models.get(key)
         if model is None:
             model = placement_spheres(Iiwa14(payload=tool.payload), tool)
             self._models[key] = model
         c = model.centers_batch(Q)
-        c = c @ T_world_robot[:3, :3].T + T_world_robot[:3, 3]
+        c = c @ T_mold_robot[:3, :3].T + T_mold_robot[:3, 3]
         return c, model.spheres.radii
 
     def clearances(
@@ -463,13 +463,13 @@ def clear_arms(
     task = evaluator.task
     Q = np.array(ev.q[0])
     st = task.waypoint_stages
-    T = ev.placement.T_world_robot
+    T = ev.placement.T_mold_robot
     need = collide.clearance_m
     stages = list(range(int(st[:, 0].min()), int(st[:, 1].max()) + 1))
 
     def gaps(q_rows: np.ndarray, rows: np.ndarray) -> dict[int, np.ndarray]:
         """Per stage, each row's clearance to the other arms (inf where it is not used)."""
-        c, r = collide.world_spheres(tool, T, q_rows)
+        c, r = collide.mold_spheres(tool, T, q_rows)
         out = {}
         for s in stages:
             g = np.full(len(rows), math.inf)
@@ -535,7 +535,7 @@ def clear_arms(
         return None
     fixed = evaluator.with_configurations(ev, changes)
     Qf, stf = _configs(fixed, task)
-    c, r = collide.world_spheres(tool, T, Qf)
+    c, r = collide.mold_spheres(tool, T, Qf)
     ok = collide.usable((c, r, stf), [_as_arm(o) for o in others], exhaustive)[0]
     return fixed if ok else None
 
@@ -740,7 +740,7 @@ def place_cell(
                 if not arms:
                     return True
                 Q, st = _configs(ev, task)
-                c, r = collide.world_spheres(tool, ev.placement.T_world_robot, Q)
+                c, r = collide.mold_spheres(tool, ev.placement.T_mold_robot, Q)
                 ok = collide.usable((c, r, st), arms, exhaustive)[0]
                 failure = collide.last_failure
                 if ok:
@@ -772,7 +772,7 @@ def place_cell(
                 raise InfeasibleError(msg)
             ev = search.best
             Q, st = _configs(ev, task)
-            c, r = collide.world_spheres(tool, ev.placement.T_world_robot, Q)
+            c, r = collide.mold_spheres(tool, ev.placement.T_mold_robot, Q)
             if arms:
                 _, free, worst = collide.usable((c, r, st), arms, exhaustive)
                 clear = min(clear, worst)

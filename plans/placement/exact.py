@@ -71,7 +71,7 @@ class ExactEvaluator:
     Args:
         task: what the robot must do.
         tool: its end effector (roller or gripper); sets payload and collision spheres.
-        field: the mold's distance field (mold frame = world frame).
+        field: the mold's distance field (mold frame).
         sequence: how the IK applies the constraints (Table 7).
         max_failures: stop a sample after this many failed waypoints (the paper: two).
         settings: IK settings; by default the task's force, delta = 0.01 and a 3 mm fork
@@ -163,7 +163,7 @@ class ExactEvaluator:
             self.settings,
             self.spheres if self.field is not None else None,
             self.field,
-            placement.T_world_robot,
+            placement.T_mold_robot,
             sequence=self.sequence,
             seed=np.random.default_rng([self.seed, k]),
         )
@@ -173,7 +173,7 @@ class ExactEvaluator:
 
         ``alternative`` takes the task's alternative frames and TCPs of the path.
         """
-        T_rw = placement.T_robot_world
+        T_rm = placement.T_robot_mold
         if alternative:
             T_wp = self.task.alternatives[0][path]
             tcps = self.task.alternatives[1][path]
@@ -181,7 +181,7 @@ class ExactEvaluator:
             T_wp = self.task.T_mold_waypoints[path]
             tcps = self.task.T_flange_tcp[path]
         return [
-            IkTarget(T_rw @ T, tcp, self.task.cone_rad)
+            IkTarget(T_rm @ T, tcp, self.task.cone_rad)
             for T, tcp in zip(T_wp, tcps, strict=True)
         ]
 
@@ -208,7 +208,7 @@ class ExactEvaluator:
         T_c, tilts = task.tcp_candidates, task.cone_tilts
         n, m = len(T_wp), len(T_c) * len(tilts)
         T_f = flange_poses(T_wp, T_c, tilts).reshape(n * m, 4, 4)
-        T_b = np.einsum("ij,njk->nik", placement.T_robot_world, T_f)
+        T_b = np.einsum("ij,njk->nik", placement.T_robot_mold, T_f)
         reached = np.asarray(self.cmap.accepts(T_b)).reshape(n, m)
         margin = self.cmap.shell_margin(T_b).reshape(n, m)
         edge = np.clip((SHELL_MARGIN_M - margin) / SHELL_MARGIN_M, 0.0, 1.0)
@@ -219,11 +219,11 @@ class ExactEvaluator:
         )
         if np.allclose(a.T_flange_tcp, T_own):
             return None
-        T_rw = placement.T_robot_world
+        T_rm = placement.T_robot_mold
         # The IK aims at the tilt the assignment found reachable: the cone's centre may lie
         # outside the arm's reach where a tilted orientation of the same TCP does not.
         return [
-            IkTarget(T_rw @ T, tcp, task.cone_rad, float(tilt))
+            IkTarget(T_rm @ T, tcp, task.cone_rad, float(tilt))
             for T, tcp, tilt in zip(T_wp, a.T_flange_tcp, a.tilt_rad, strict=True)
         ]
 

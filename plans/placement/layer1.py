@@ -161,7 +161,7 @@ _ARM_OPTIONS = 6
 
 
 def arm_clear(
-    cmap: CapabilityMap, field, T_world_robot: np.ndarray, T_base_flange: np.ndarray
+    cmap: CapabilityMap, field, T_mold_robot: np.ndarray, T_base_flange: np.ndarray
 ) -> np.ndarray:
     """Whether some elbow swivel keeps the upper arm and forearm off the mold, per pose (n,).
 
@@ -175,8 +175,8 @@ def arm_clear(
 
     Args:
         cmap: the capability map (its :class:`ArmBounds` give the arm's geometry).
-        field: the mold's distance field (mold frame = world frame).
-        T_world_robot: base pose of each query (n, 4, 4).
+        field: the mold's distance field (mold frame).
+        T_mold_robot: base pose of each query (n, 4, 4).
         T_base_flange: flange pose of each query in its base frame (n, 4, 4).
     """
     b = cmap.bounds
@@ -217,7 +217,7 @@ def arm_clear(
             pts.append(P0 + t * (P1 - P0))
             rad.append(r)
     P = np.stack(pts, axis=2)  # (n, s, k, 3) in the base frame
-    R, p = T_world_robot[:, :3, :3], T_world_robot[:, :3, 3]
+    R, p = T_mold_robot[:, :3, :3], T_mold_robot[:, :3, 3]
     P_w = np.einsum("nij,nskj->nski", R, P) + p[:, None, None]
     dist = np.asarray(field.distance(P_w.reshape(-1, 3)), dtype=float).reshape(P.shape[:3])
     clear = np.all(dist - np.array(rad) >= -_ARM_SLACK_M, axis=2) & swing_ok
@@ -299,13 +299,13 @@ class Layer1:
         V = np.atleast_2d(V)
         w, o = self._valid.shape
         n = len(V)
-        T_rw = _robot_world(V)  # (n, 4, 4)
+        T_rm = _robot_mold(V)  # (n, 4, 4)
         valid = np.broadcast_to(self._valid, (n, w, o))
         flat = valid.reshape(-1)
         # Only the collision-free options, as one batched product (einsum is slow here).
         opts = self._options_flat  # (w * o, 4, 4)
         keep = self._valid.reshape(-1)
-        T = (T_rw[:, None] @ opts[None, keep]).reshape(-1, 4, 4)
+        T = (T_rm[:, None] @ opts[None, keep]).reshape(-1, 4, 4)
         ok = np.zeros(n * w * o, dtype=bool)
         deep = np.zeros(n * w * o, dtype=bool)
         sigma = np.zeros(n * w * o)
@@ -359,9 +359,9 @@ class Layer1:
         kk, rr, oo = np.nonzero(pick)
         if not len(kk):
             return np.zeros(n)
-        T_wr = np.stack([Placement.from_vector(v).T_world_robot for v in V])
-        T_rw = _robot_world(V)
-        T_f = T_rw[kk] @ self._options[rows[rr], oo]
+        T_wr = np.stack([Placement.from_vector(v).T_mold_robot for v in V])
+        T_rm = _robot_mold(V)
+        T_f = T_rm[kk] @ self._options[rows[rr], oo]
         clear = arm_clear(self.cmap, self.field, T_wr[kk], T_f)
         free = np.zeros(sub.shape[:2], dtype=bool)
         np.logical_or.at(free, (kk, rr), clear)
@@ -468,8 +468,8 @@ class Layer1:
         return [(Placement.from_vector(v), s) for v, s in ranked]
 
 
-def _robot_world(V: np.ndarray) -> np.ndarray:
-    """``Placement.T_robot_world`` of placement vectors (n, 4), batched: (n, 4, 4)."""
+def _robot_mold(V: np.ndarray) -> np.ndarray:
+    """``Placement.T_robot_mold`` of placement vectors (n, 4), batched: (n, 4, 4)."""
     c, s = np.cos(V[:, 2]), np.sin(V[:, 2])
     T = np.zeros((len(V), 4, 4))
     T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, s, -s, c

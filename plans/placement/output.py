@@ -25,12 +25,12 @@ COLOURS = {"drape": "tab:red", "grasp1": "tab:blue", "grasp2": "tab:green"}
 
 
 def save_placements(cell: CellPlacement, path: str | Path) -> None:
-    """Write ``placements.json``: ``T_world_robot`` (4x4, m) and figures for every robot."""
+    """Write ``placements.json``: ``T_mold_robot`` (4x4, m) and figures for every robot."""
     out = {
-        "frame": "world = mold frame (mold at the origin, z up, table top at z = 0), metres",
+        "frame": "mold frame (mold at the origin, z up, table top at z = 0), metres",
         **cell.summary(),
-        "T_world_robot": {
-            r.name: np.round(r.evaluation.placement.T_world_robot, 9).tolist()
+        "T_mold_robot": {
+            r.name: np.round(r.evaluation.placement.T_mold_robot, 9).tolist()
             for r in cell.robots
         },
     }
@@ -40,14 +40,14 @@ def save_placements(cell: CellPlacement, path: str | Path) -> None:
 def save_joint_paths(cell: CellPlacement, path: str | Path) -> None:
     """Write the verified joint paths: ``<robot>_path_<k>`` arrays (n_k, 7) in rad.
 
-    Also each robot's ``T_world_robot``, the stages of its waypoints and, per path, which of
+    Also each robot's ``T_mold_robot``, the stages of its waypoints and, per path, which of
     the task's frame variants was solved.
     """
     arrays = {}
     for r in cell.robots:
         for k, Q in enumerate(r.evaluation.q):
             arrays[f"{r.name}_path_{k}"] = np.asarray(Q)
-        arrays[f"{r.name}_T_world_robot"] = r.evaluation.placement.T_world_robot
+        arrays[f"{r.name}_T_mold_robot"] = r.evaluation.placement.T_mold_robot
         arrays[f"{r.name}_waypoint_stages"] = r.task.waypoint_stages
         # 1 where a stroke was solved with the roller turned half a turn (task alternatives),
         # 2 (3) where with TCPs assigned for the placement (on the turned frames); the TCPs

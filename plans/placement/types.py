@@ -15,14 +15,15 @@ from plans.errors import LayupError
 
 @dataclass(frozen=True)
 class Placement:
-    """A robot base standing on the floor or table: ``T_world_robot`` from (x, y, yaw, z).
+    """A robot base standing on the floor or table: ``T_mold_robot`` from (x, y, yaw, z).
 
-    The world frame is the mold frame (mold at the origin, z up, table top at z = 0).
+    Poses are in the mold frame (mold at the origin, z up, table top at z = 0); where the
+    mold stands in a real cell (``T_world_mold``) is registration's business.
 
     Attributes:
-        x_m: base position along world x (m).
-        y_m: base position along world y (m).
-        yaw_rad: rotation of the base about world z (rad), wrapped to [-pi, pi).
+        x_m: base position along the mold frame's x (m).
+        y_m: base position along the mold frame's y (m).
+        yaw_rad: rotation of the base about the mold frame's z (rad), wrapped to [-pi, pi).
         z_m: base height (m); 0 puts the base on the table top.
     """
 
@@ -41,8 +42,8 @@ class Placement:
         object.__setattr__(self, "yaw_rad", wrapped)
 
     @property
-    def T_world_robot(self) -> np.ndarray:
-        """The base pose in the world (4, 4)."""
+    def T_mold_robot(self) -> np.ndarray:
+        """The base pose in the mold frame (4, 4)."""
         c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
         T = np.eye(4)
         T[:2, :2] = [[c, -s], [s, c]]
@@ -50,9 +51,9 @@ class Placement:
         return T
 
     @property
-    def T_robot_world(self) -> np.ndarray:
-        """The world in the base frame (4, 4): maps world points into base coordinates."""
-        T = self.T_world_robot
+    def T_robot_mold(self) -> np.ndarray:
+        """The mold frame in the base frame (4, 4): maps mold points into base coordinates."""
+        T = self.T_mold_robot
         out = np.eye(4)
         out[:3, :3] = T[:3, :3].T
         out[:3, 3] = -T[:3, :3].T @ T[:3, 3]

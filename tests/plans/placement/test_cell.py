@@ -50,14 +50,14 @@ def test_the_arm_check_sees_two_arms_in_one_place():
     col = ArmCollision(0.02)
     Q = np.zeros((1, 7))
     T = np.eye(4)
-    a = (*col.world_spheres(Gripper(), T, Q), np.array([[1, 3]]))
+    a = (*col.mold_spheres(Gripper(), T, Q), np.array([[1, 3]]))
     T2 = np.eye(4)
     T2[0, 3] = 0.05
-    b = (*col.world_spheres(Gripper(), T2, Q), np.array([[2, 2]]))
+    b = (*col.mold_spheres(Gripper(), T2, Q), np.array([[2, 2]]))
     assert col.clearances(a, b, 2)[0] < 0.0
     assert np.isinf(col.clearances(a, b, 3)[0])  # b is not there in stage 3
     T2[0, 3] = 3.0
-    far = (*col.world_spheres(Gripper(), T2, Q), np.array([[2, 2]]))
+    far = (*col.mold_spheres(Gripper(), T2, Q), np.array([[2, 2]]))
     assert np.isinf(col.clearances(a, far, 2)[0]) or col.clearances(a, far, 2)[0] > 2.0
     assert not col.usable(a, [b], exhaustive=True)[0]
     assert col.usable(a, [far], exhaustive=True)[0]
@@ -97,8 +97,8 @@ def test_cell_files_are_written(cell, mold_d, tmp_path):
     save_joint_paths(cell, tmp_path / "q.npz")
     plot_layout(mold, result, cell, tmp_path / "l.png")
     data = json.loads((tmp_path / "p.json").read_text())
-    T = np.array(data["T_world_robot"]["drape"])
-    assert np.allclose(T, cell.robot("drape").evaluation.placement.T_world_robot)
+    T = np.array(data["T_mold_robot"]["drape"])
+    assert np.allclose(T, cell.robot("drape").evaluation.placement.T_mold_robot)
     assert set(data["robots"]) == {"drape", "grasp1", "grasp2"}
     with np.load(tmp_path / "q.npz") as z:
         Q = z["drape_path_0"]
@@ -227,9 +227,9 @@ def test_an_elbow_in_another_arms_way_is_moved_and_the_grasp_still_reached(
     ev = evaluator.evaluate(cell.robot("grasp1").evaluation.placement)
     assert ev.verified
     col = ArmCollision(0.02)
-    T = ev.placement.T_world_robot
+    T = ev.placement.T_mold_robot
     Q = np.array(ev.q[0])
-    c, r = col.world_spheres(Gripper(), T, Q)
+    c, r = col.mold_spheres(Gripper(), T, Q)
     st = task.waypoint_stages
     # Another arm: a 3 cm sphere on the elbow (sphere 12, links 3-4), in the location's stages.
     arm = (c[0, 12][None, None], np.array([0.03]), st.copy())
@@ -245,7 +245,7 @@ def test_an_elbow_in_another_arms_way_is_moved_and_the_grasp_still_reached(
     T_new = evaluator.robot.kinematics(q_new, tcp)[0]
     assert np.linalg.norm(T_new[:3, 3] - T_old[:3, 3]) < 2e-3
     assert abs(T_new[:3, 1] @ T_old[:3, 1]) > 0.999  # the jaw still along the edge
-    c_new, _ = col.world_spheres(Gripper(), T, fixed.q[0])
+    c_new, _ = col.mold_spheres(Gripper(), T, fixed.q[0])
     assert col.usable((c_new, r, st), [arm], exhaustive=True)[0]
 
 

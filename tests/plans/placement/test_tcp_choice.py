@@ -77,13 +77,13 @@ def test_guided_tcps_avoid_orientations_the_map_rejects(cmap, small_task, field_
         guided += 1
         T_wp = small_task.T_mold_waypoints[k]
         T_f = flange_poses(T_wp, small_task.tcp_candidates, tilts)  # (n, k, t, 4, 4)
-        T_b = np.einsum("ij,nktjl->nktil", side.T_robot_world, T_f)
+        T_b = np.einsum("ij,nktjl->nktil", side.T_robot_mold, T_f)
         any_ok = cmap.accepts(T_b.reshape(-1, 4, 4)).reshape(T_f.shape[:3]).any(axis=(1, 2))
         for i, (t, ok) in enumerate(zip(tg, any_ok, strict=True)):
             if not ok:
                 continue
             T_c = flange_poses(T_wp[i : i + 1], t.T_flange_tcp[None], tilts).reshape(-1, 4, 4)
-            assert cmap.accepts(np.einsum("ij,njk->nik", side.T_robot_world, T_c)).any()
+            assert cmap.accepts(np.einsum("ij,njk->nik", side.T_robot_mold, T_c)).any()
     assert guided > 0
 
 
