@@ -22,6 +22,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "cell.commands.demo",
     "cell.commands.grasp",
     "cell.commands.place",
+    "cell.commands.plan",
     "cell.commands.capability",
     "cell.commands.bench",
     "cell.commands.cell_check",

@@ -1,0 +1,103 @@
+"""A timeline as knots (t, q, qd) and the cubic Hermite interpolation the robots run them by.
+
+The HAL and the emulator interpolate a trajectory's knots by cubic Hermite segments; knots
+taken every :data:`KNOT_S` from the planned motion make that interpolation the motion itself
+(within micro-radians, measured by :func:`reconstruction_error`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from plans.motion.legs import Piece
+
+#: Knot spacing of moving pieces (s). Standing still needs its two ends only.
+KNOT_S = 0.01
+#: Knots closer than this are merged, the switch of a profile kept (s).
+MIN_GAP_S = 1e-3
+
+
+def piece_times(piece: Piece, step_s: float) -> np.ndarray:
+    """Knot times within a piece (from its start), both ends included.
+
+    At most ``step_s`` apart, and at every time where the piece's highest derivative
+    switches (a stroke's grid points, a Ruckig profile's phases), so that no cubic segment
+    spans a switch: the interpolation's acceleration then stays that of the motion.
+    """
+    if piece.kind == "dwell":
+        return np.array([0.0, piece.duration_s])
+    n = max(1, int(np.ceil(piece.duration_s / step_s - 1e-9)))
+    t = np.linspace(0.0, piece.duration_s, n + 1)
+    switches = piece.switch_times()
+    switches = switches[(switches > MIN_GAP_S) & (switches < piece.duration_s - MIN_GAP_S)]
+    if len(switches):
+        # A regular knot next to a switch goes: a cubic over a few microseconds is
+        # ill-conditioned, and the switch is the knot that matters.
+        j = np.searchsorted(switches, t)
+        near = np.minimum(np.abs(t - switches[np.clip(j - 1, 0, len(switches) - 1)]),
+                          np.abs(t - switches[np.clip(j, 0, len(switches) - 1)]))  # fmt: skip
+        keep = near > MIN_GAP_S
+        keep[0] = keep[-1] = True
+        t = np.union1d(t[keep], switches)
+        t = t[np.concatenate([[True], np.diff(t) > 1e-9])]
+    return t
+
+
+def timeline_knots(
+    pieces: list[tuple[float, int, Piece]], step_s: float = KNOT_S
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Knots ``(t (n,), q (n, 7), qd (n, 7))`` of back-to-back pieces on the shared clock.
+
+    Pieces meet at rest, so the knot at each join is taken once.
+    """
+    ts, qs, qds = [], [], []
+    for t0, _, p in pieces:
+        t = piece_times(p, step_s)
+        q, qd, _ = p.at(t)
+        if ts:
+            t, q, qd = t[1:], q[1:], qd[1:]
+        ts.append(t0 + t)
+        qs.append(q)
+        qds.append(qd)
+    return np.concatenate(ts), np.concatenate(qs), np.concatenate(qds)
+
+
+def hermite(
+    t_k: np.ndarray, q_k: np.ndarray, qd_k: np.ndarray, t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The cubic Hermite interpolation of knots at times ``t`` (m,): q, qd, qdd, qddd (m, d).
+
+    The same curve :func:`sim.trajectory.sample_hermite` follows; times outside the knots
+    are clamped to the ends.
+    """
+    t_k, q_k, qd_k = np.asarray(t_k, float), np.asarray(q_k, float), np.asarray(qd_k, float)
+    t = np.clip(np.asarray(t, float), t_k[0], t_k[-1])
+    i = np.clip(np.searchsorted(t_k, t, side="right") - 1, 0, len(t_k) - 2)
+    h = (t_k[i + 1] - t_k[i])[:, None]
+    s = (t - t_k[i])[:, None] / h
+    p0, p1, v0, v1 = q_k[i], q_k[i + 1], qd_k[i] * h, qd_k[i + 1] * h
+    s2, s3 = s * s, s * s * s
+    q = (2 * s3 - 3 * s2 + 1) * p0 + (s3 - 2 * s2 + s) * v0 + (-2 * s3 + 3 * s2) * p1 \
+        + (s3 - s2) * v1  # fmt: skip
+    dq = (6 * s2 - 6 * s) * p0 + (3 * s2 - 4 * s + 1) * v0 + (-6 * s2 + 6 * s) * p1 \
+        + (3 * s2 - 2 * s) * v1  # fmt: skip
+    ddq = (12 * s - 6) * p0 + (6 * s - 4) * v0 + (6 - 12 * s) * p1 + (6 * s - 2) * v1
+    dddq = 12 * p0 + 6 * v0 - 12 * p1 + 6 * v1
+    return q, dq / h, ddq / h**2, np.broadcast_to(dddq / h**3, q.shape)
+
+
+def reconstruction_error(
+    pieces: list[tuple[float, int, Piece]],
+    knots: tuple[np.ndarray, np.ndarray, np.ndarray],
+    dt_s: float = 1e-3,
+) -> float:
+    """Largest joint difference (rad) between the planned motion and its knots' interpolation."""
+    worst = 0.0
+    for t0, _, p in pieces:
+        if p.kind == "dwell" or p.duration_s <= 0.0:
+            continue
+        t = np.arange(0.0, p.duration_s, dt_s)
+        q, _, _ = p.at(t)
+        qh, _, _, _ = hermite(*knots, t0 + t)
+        worst = max(worst, float(np.abs(q - qh).max()))
+    return worst

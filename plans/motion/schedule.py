@@ -1,0 +1,672 @@
+"""One schedule for the three robots of a placed cell, on one clock (Sec. 4.1, 6.2).
+
+Per stage, the grasping robots first do what the grasp plan says (grasp, hold, reposition,
+regrasp, release) while the draping robot waits at a safe pose off the ply; then the draping
+robot rolls the stage's strokes while they hold. Motions between strokes lift off along the
+surface normal, move over and descend, as Ruckig legs checked against the mold.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from plans.errors import InfeasibleError, LayupError
+from plans.motion.legs import Piece, dwell, leg
+from plans.motion.limits import MotionLimits
+from plans.motion.stroke import TimedStroke, densify_stroke, time_stroke
+from plans.placement.exact import ExactEvaluator, placement_spheres
+from plans.placement.tasks import placement_roller
+from plans.robot.ik import IkTarget
+from plans.robot.model import Iiwa14
+from plans.robot.tools import Gripper
+
+#: Lift of the roller off the surface before moving between strokes, along the normal (m).
+LIFT_M = 0.03
+#: How far the gripper backs out of the ply edge along its approach axis (m).
+RETREAT_M = 0.06
+#: Height above the mold's highest point that motions go over when the direct way is blocked (m).
+OVER_M = (0.08, 0.16)
+#: The draping robot's wait pose: this far outside the mold's footprint towards its base and
+#: this high above the mold's top (m).
+WAIT_OUT_M = 0.10
+WAIT_UP_M = 0.15
+#: Largest horizontal distance of the safe pose from the robot's base axis (m).
+PARK_REACH_M = 0.45
+#: How far the roller may tilt from pointing straight down at the wait pose (rad).
+WAIT_CONE_RAD = math.radians(45.0)
+#: Gripper actions (s): jaws closing or opening, and the air-jet pulse that frees the ply.
+GRIPPER_CLOSE_S = 0.5
+GRIPPER_OPEN_S = 0.4
+AIR_JET_S = 0.3
+#: Speed at which a held ply is carried to its next location (m/s).
+CARRY_SPEED_MPS = 0.05
+#: Largest motion of any sphere between two collision samples of a leg (m).
+SAMPLE_STEP_M = 0.002
+#: Distance from any joint axis that bounds every sphere's lever (m): link 1 to the tool tip.
+LEVER_M = 1.4
+
+ROBOTS = ("drape", "grasp1", "grasp2")
+#: The arm straight up over its base: the last way through when a move changes branch.
+UPRIGHT = np.zeros(7)
+#: Clearance kept between the spheres of two arms along every motion (m); the placement keeps
+#: 20 mm between the poses they stand still in.
+ARM_CLEARANCE_M = 0.01
+
+
+class Obstacles:
+    """Spheres of arms that stand still while another moves, in the mold frame.
+
+    Args:
+        centres: sphere centres (k, 3) (m).
+        radii: their radii (k,) (m).
+    """
+
+    def __init__(self, centres: np.ndarray, radii: np.ndarray) -> None:
+        self.centres = np.asarray(centres, float).reshape(-1, 3)
+        self.radii = np.asarray(radii, float).reshape(-1)
+
+
+@dataclass
+class Timeline:
+    """One robot's pieces on the shared clock, back to back from t = 0.
+
+    Attributes:
+        name: ``drape``, ``grasp1`` or ``grasp2``.
+        pieces: ``(t0_s, stage, piece)`` in time order.
+        q_home: where it stands at t = 0 (7,).
+    """
+
+    name: str
+    q_home: np.ndarray
+    pieces: list[tuple[float, int, Piece]] = field(default_factory=list)
+
+    @property
+    def end_s(self) -> float:
+        """When its last piece ends (s)."""
+        if not self.pieces:
+            return 0.0
+        t0, _, p = self.pieces[-1]
+        return t0 + p.duration_s
+
+    @property
+    def q_end(self) -> np.ndarray:
+        """Where its last piece ends (7,)."""
+        return self.pieces[-1][2].q1 if self.pieces else self.q_home
+
+    def add(self, stage: int, piece: Piece) -> None:
+        """Append a piece, starting where and when the last one ends."""
+        if not np.allclose(piece.q0, self.q_end, atol=1e-9):
+            raise LayupError(f"{self.name}: {piece.label} does not start where the robot is")
+        if piece.duration_s > 0.0:
+            self.pieces.append((self.end_s, int(stage), piece))
+
+    def wait_until(self, t_s: float, stage: int, action: str) -> None:
+        """Stand still until ``t_s``."""
+        if t_s > self.end_s + 1e-12:
+            self.add(stage, dwell(self.q_end, t_s - self.end_s, action, action))
+
+
+@dataclass(frozen=True)
+class GripperEvent:
+    """A gripper command at a time of the schedule.
+
+    Attributes:
+        robot: ``grasp1`` or ``grasp2``.
+        stage: the stage it belongs to.
+        t_s: when it starts (s).
+        command: ``open``, ``close`` or ``air_jet``.
+        duration_s: how long the schedule gives it (s).
+    """
+
+    robot: str
+    stage: int
+    t_s: float
+    command: str
+    duration_s: float
+
+
+@dataclass
+class MotionPlan:
+    """The cell's motions for one ply.
+
+    Attributes:
+        timelines: per robot name, its timeline.
+        events: gripper commands in time order.
+        strokes: the timed drape strokes, by stroke index.
+        cycle_time_s: when the last robot stops (s).
+        limits: the limits it was planned under.
+        speed_cap_mps: the roller speed cap (m/s).
+        T_mold_robot: per robot, its base in the mold frame (4, 4).
+        tools: per robot, its tool object.
+        phase_s: planning time of the motion (s).
+    """
+
+    timelines: dict[str, Timeline]
+    events: list[GripperEvent]
+    strokes: dict[int, TimedStroke]
+    cycle_time_s: float
+    limits: MotionLimits
+    speed_cap_mps: float
+    T_mold_robot: dict[str, np.ndarray]
+    tools: dict[str, object]
+    phase_s: float = 0.0
+
+    def schedule(self) -> list[dict]:
+        """``{stage, robot, action, t0_s, t1_s}`` entries, consecutive equal actions merged.
+
+        Each stroke is an entry of its own (``roll``, with its ``stroke`` index).
+        """
+        out: list[dict] = []
+        for name in ROBOTS:
+            last = None
+            for t0, stage, p in self.timelines[name].pieces:
+                t1 = t0 + p.duration_s
+                if p.kind != "stroke" and last is not None and "stroke" not in last \
+                        and (last["stage"], last["action"]) == (stage, p.action) \
+                        and abs(last["t1_s"] - t0) < 1e-9:  # fmt: skip
+                    last["t1_s"] = t1
+                    continue
+                last = {"stage": stage, "robot": name, "action": p.action, "t0_s": t0, "t1_s": t1}
+                if p.kind == "stroke":
+                    last["stroke"] = int(p.stroke.stroke.index)
+                out.append(last)
+        out.sort(key=lambda e: (e["t0_s"], ROBOTS.index(e["robot"])))
+        for e in out:
+            e["t0_s"], e["t1_s"] = round(e["t0_s"], 6), round(e["t1_s"], 6)
+        return out
+
+
+class _Arm:
+    """IK and collision tests of one placed robot, for the motion planner."""
+
+    def __init__(self, name: str, task, evaluation, tool, field, T_mold_robot: np.ndarray):
+        self.name = name
+        self.tool = tool
+        self.field = field
+        self.T_mold_robot = T_mold_robot
+        self.evaluator = ExactEvaluator(task, tool, field)
+        self.ik = self.evaluator._ik(evaluation.placement, 0)
+        self.robot: Iiwa14 = self.evaluator.robot
+        self.spheres = placement_spheres(self.robot, tool)
+
+    def clearance(self, Q: np.ndarray, obstacles: Obstacles | None = None) -> np.ndarray:
+        """Smallest clearance (m) at every row of ``Q`` (n, 7).
+
+        Of every sphere to the mold, and to the other arms' spheres less
+        :data:`ARM_CLEARANCE_M`.
+        """
+        p = self.mold_spheres(Q)  # (n, m, 3)
+        radii = self.spheres.spheres.radii
+        flat = p.reshape(-1, 3)
+        d = np.asarray(self.field.distance(flat), dtype=float).reshape(p.shape[:2])
+        c = (d - radii).min(axis=1)
+        if obstacles is None or not len(obstacles.radii):
+            return c
+        # Every pair, exactly: |a - b|^2 = |a|^2 + |b|^2 - 2 a.b in one product.
+        o = obstacles.centres
+        d2 = (flat * flat).sum(1)[:, None] + (o * o).sum(1)[None, :] - 2.0 * flat @ o.T
+        gap = (np.sqrt(np.maximum(d2, 0.0)) - obstacles.radii).min(axis=1)
+        gap = gap.reshape(p.shape[:2]) - radii
+        return np.minimum(c, gap.min(axis=1) - ARM_CLEARANCE_M)
+
+    def mold_spheres(self, Q: np.ndarray) -> np.ndarray:
+        """Sphere centres (n, m, 3) in the mold frame at every row of ``Q`` (n, 7)."""
+        T = self.T_mold_robot
+        return self.spheres.centers_batch(np.atleast_2d(Q)) @ T[:3, :3].T + T[:3, 3]
+
+    def line_clear(
+        self, q0: np.ndarray, q1: np.ndarray, obstacles: Obstacles | None = None
+    ) -> tuple[bool, float]:
+        """Whether the joint-space line from q0 to q1 keeps clear of mold and other arms.
+
+        Every sphere off the mold and :data:`ARM_CLEARANCE_M` from the ``obstacles`` (other
+        arms standing still).
+
+        Returns ``(clear, smallest sampled clearance (m))``. A sphere moves at most
+        ``LEVER_M`` per radian of any joint, so the clearance along the line is Lipschitz in
+        the line parameter with ``L = LEVER_M * sum|q1 - q0|``, and an interval between two
+        samples of clearance ``c_a, c_b`` is proven clear when ``c_a + c_b >= L * width``.
+        Intervals not proven are halved until they are, or until a sample touches the mold
+        or the interval is narrower than :data:`SAMPLE_STEP_M` of sphere motion.
+        """
+        lip = LEVER_M * float(np.abs(q1 - q0).sum())
+        n = max(2, int(math.ceil(lip / 0.05)) + 1)
+        f = np.linspace(0.0, 1.0, n)
+        c = self.clearance(q0 + f[:, None] * (q1 - q0), obstacles)
+        worst = float(c.min())
+        todo = [(f[i], f[i + 1], c[i], c[i + 1]) for i in range(n - 1)]
+        while todo and worst >= 0.0:
+            todo = [t for t in todo if t[2] + t[3] < lip * (t[1] - t[0])]
+            todo = [t for t in todo if lip * (t[1] - t[0]) > SAMPLE_STEP_M]
+            if not todo:
+                break
+            mids = np.array([0.5 * (a + b) for a, b, _, _ in todo])
+            cm = self.clearance(q0 + mids[:, None] * (q1 - q0), obstacles)
+            worst = min(worst, float(cm.min()))
+            todo = [x for (a, b, ca, cb), m, cmid in zip(todo, mids, cm, strict=True)
+                    for x in ((a, m, ca, cmid), (m, b, cmid, cb))]  # fmt: skip
+        return worst >= 0.0, worst
+
+    def tcp_pose(self, q: np.ndarray, T_flange_tcp: np.ndarray) -> np.ndarray:
+        """``T_mold_tcp`` (4, 4) at ``q``."""
+        return self.T_mold_robot @ self.robot.fk(q) @ T_flange_tcp
+
+    def solve(
+        self, T_mold_tcp: np.ndarray, T_flange_tcp: np.ndarray, q_guess, what: str,
+        cone_rad: float | None = None,
+    ):  # fmt: skip
+        """A collision-free configuration with the TCP at a pose, or raise.
+
+        The full pose, or with ``cone_rad`` the TCP's y axis on the pose's and its z axis
+        within that angle of the pose's.
+        """
+        T_robot_mold = np.linalg.inv(self.T_mold_robot)
+        target = IkTarget(T_robot_mold @ T_mold_tcp, T_flange_tcp, cone_rad)
+        r = self.ik.solve(target, q_guess)
+        if not r.success:
+            v = r.violations[0]
+            raise InfeasibleError(
+                f"{self.name}: no configuration for {what}: {v.constraint.value} ({v.detail})"
+            )
+        return r.q
+
+
+def _shifted(T: np.ndarray, d_mold: np.ndarray) -> np.ndarray:
+    out = T.copy()
+    out[:3, 3] = out[:3, 3] + d_mold
+    return out
+
+
+def _raised(T: np.ndarray, z_m: float) -> np.ndarray:
+    out = T.copy()
+    out[2, 3] = z_m
+    return out
+
+
+@dataclass(frozen=True)
+class _Way:
+    """What a move needs to find a way.
+
+    Limits, the mold's top, the arms to keep clear of, and a pose to go back through when
+    nothing shorter is clear.
+    """
+
+    limits: MotionLimits
+    top_m: float
+    obstacles: Obstacles | None = None
+    q_via: np.ndarray | None = None
+    T_via: np.ndarray | None = None
+
+
+def _route(
+    arm: _Arm,
+    tl: Timeline,
+    stage: int,
+    q_to: np.ndarray,
+    T_from: np.ndarray,
+    T_to: np.ndarray,
+    T_flange_tcp: np.ndarray,
+    way: _Way,
+    action: str,
+    label: str,
+) -> None:
+    """Move from the timeline's end to ``q_to`` clear of the mold and the standing arms.
+
+    Tried in turn: straight (in joint space); over the top, through poses :data:`OVER_M`
+    above the mold's top with the same orientations; back through the way's via pose (the
+    robot's safe pose) and on from there, each half straight or over the top. ``T_from`` and
+    ``T_to`` are the TCP poses (mold frame) at both ends.
+
+    Raises:
+        InfeasibleError: none of them is clear (names the move and the best clearance).
+    """
+    worst = -math.inf
+
+    def attempts(q_a, q_b, T_a, T_b):
+        yield [q_a, q_b]
+        for over in OVER_M:
+            z = way.top_m + over
+            try:
+                q_u = arm.solve(_raised(T_a, max(z, T_a[2, 3])), T_flange_tcp, q_a,
+                                f"{label} (up)")  # fmt: skip
+                q_o = arm.solve(_raised(T_b, max(z, T_b[2, 3])), T_flange_tcp, q_b,
+                                f"{label} (over)")  # fmt: skip
+            except InfeasibleError:
+                continue
+            yield [q_a, q_u, q_o, q_b]
+
+    def clear(points) -> bool:
+        nonlocal worst
+        for a, b in zip(points[:-1], points[1:], strict=True):
+            ok, c = arm.line_clear(a, b, way.obstacles)
+            worst = max(worst, c) if not ok else worst
+            if not ok:
+                return False
+        return True
+
+    def take(points) -> None:
+        for a, b in zip(points[:-1], points[1:], strict=True):
+            tl.add(stage, leg(a, b, way.limits, action, label))
+
+    q_from = tl.q_end
+    for points in attempts(q_from, q_to, T_from, T_to):
+        if clear(points):
+            take(points)
+            return
+    if way.T_via is not None:
+        # Through the safe pose, changing branch there (the arm turned over at its own
+        # column, away from the others) rather than on the way: the via pose solved from
+        # both ends' configurations.
+        vias = [way.q_via]
+        for q_end in (q_from, q_to):
+            try:
+                vias.append(arm.solve(way.T_via, T_flange_tcp, q_end, f"{label} (safe pose)",
+                                      WAIT_CONE_RAD))  # fmt: skip
+            except InfeasibleError:
+                vias.append(way.q_via)
+        q_va, q_vb = vias[1], vias[2]
+        first = next((p for p in attempts(q_from, q_va, T_from, way.T_via) if clear(p)), None)
+        turn = first is not None and clear([q_va, q_vb])
+        second = next((p for p in attempts(q_vb, q_to, way.T_via, T_to) if clear(p)),
+                      None) if turn else None  # fmt: skip
+        if first and second:
+            take(first)
+            take([q_va, q_vb])
+            take(second)
+            return
+    # Last, through the upright arm (every joint at zero): the branch changes with the arm
+    # above its own base, where it sweeps least of the cell.
+    for points in ([q_from, UPRIGHT, q_to],
+                   *([p[:2] + [UPRIGHT] + p[2:]] for p in attempts(q_from, q_to, T_from, T_to)
+                     if len(p) == 4)):  # fmt: skip
+        if clear(points):
+            take(points)
+            return
+    raise InfeasibleError(
+        f"{arm.name}: {label} (stage {stage}) finds no way clear of the mold and the other "
+        f"arms: straight, {OVER_M[-1] * 1e3:.0f} mm over the mold, through its safe pose or "
+        "upright "
+        f"(best clearance {worst * 1e3:.1f} mm)"
+    )
+
+
+def _park_pose(arm: _Arm, result, T_flange_tcp: np.ndarray, top_m: float, q_guess=None):
+    """A robot's safe pose off the ply: beside the mold towards its base, above the mold's top.
+
+    The roller points straight down, the gripper towards the mold and down by 30 degrees,
+    within :data:`WAIT_CONE_RAD`; the heading about the vertical is tried as it comes, then
+    turned in steps of 30 degrees, and the first pose the arm reaches clear of the mold is
+    kept. The draping robot waits here between stages; every robot starts and ends here.
+    """
+    nodes = result.drape.nodes.reshape(-1, 3)
+    base = arm.T_mold_robot[:2, 3]
+    centre = nodes[:, :2].mean(axis=0)
+    u = (base - centre) / np.linalg.norm(base - centre)
+    reach_out = float(((nodes[:, :2] - centre) @ u).max())
+    # Beside the ply, and no farther from the base than PARK_REACH_M: close to the robot's
+    # own column, out of the way of the other arms.
+    out = max(reach_out + WAIT_OUT_M, float((base - centre) @ u) - PARK_REACH_M)
+    p = np.array([*(centre + out * u), top_m + WAIT_UP_M])
+    T_robot_mold = np.linalg.inv(arm.T_mold_robot)
+    last = None
+    for turn in np.deg2rad([0.0, 30.0, -30.0, 60.0, -60.0, 90.0]):
+        c, s = math.cos(turn), math.sin(turn)
+        w = np.array([u[0] * c - u[1] * s, u[0] * s + u[1] * c, 0.0])  # turned way out
+        y = np.array([-w[1], w[0], 0.0])
+        if isinstance(arm.tool, Gripper):
+            down = math.radians(30.0)
+            z = -math.cos(down) * w + np.array([0.0, 0.0, -math.sin(down)])
+        else:
+            z = np.array([0.0, 0.0, -1.0])
+        T = np.eye(4)
+        T[:3, :3] = np.column_stack([np.cross(y, z), y, z])
+        T[:3, 3] = p
+        target = IkTarget(T_robot_mold @ T, T_flange_tcp, WAIT_CONE_RAD)
+        guess = arm.evaluator.start_guess(target.T_base_target @ np.linalg.inv(T_flange_tcp))
+        for g in (q_guess, guess):
+            if g is None:
+                continue
+            r = arm.ik.solve(target, g)
+            if r.success:
+                return r.q
+            last = r.violations[0]
+    raise InfeasibleError(
+        f"{arm.name}: no configuration for a safe pose {WAIT_OUT_M * 1e3:.0f} mm beside the "
+        f"mold and {WAIT_UP_M * 1e3:.0f} mm above it: {last.constraint.value} ({last.detail})"
+    )
+
+
+def plan_motion(
+    mold,
+    result,
+    cell,
+    grasp_json: dict,
+    speed_cap_mps: float,
+    limits: MotionLimits | None = None,
+) -> MotionPlan:
+    """Timed motions of all three robots of a placed cell for one ply.
+
+    Args:
+        mold: the mold.
+        result: the drape result the cell was placed for.
+        cell: the :class:`plans.placement.cell.CellPlacement`.
+        grasp_json: the grasp plan the grasping robots were placed for (``grasp.json``).
+        speed_cap_mps: the roller speed (the job's; at most 50 mm/s, Sec. 4.1).
+        limits: joint limits (default the iiwa's, :meth:`MotionLimits.iiwa14`).
+
+    Raises:
+        InfeasibleError: a stroke, leg or pose cannot be planned (named).
+    """
+    import time
+
+    t_start = time.perf_counter()
+    limits = limits or MotionLimits.iiwa14()
+    if not 0.0 < speed_cap_mps <= 0.05 + 1e-12:
+        raise LayupError(f"roller speed {speed_cap_mps * 1e3:g} mm/s: use 1 to 50 mm/s")
+    field = mold.distance_field()
+    roller, gripper = placement_roller(), Gripper()
+    tools = {"drape": roller, "grasp1": gripper, "grasp2": gripper}
+    arms = {}
+    for r in cell.robots:
+        arms[r.name] = _Arm(r.name, r.task, r.evaluation, tools[r.name], field,
+                            r.evaluation.placement.T_mold_robot)  # fmt: skip
+    top_m = float(max(p.positions[:, 2].max() for p in result.paths))
+    top_m = max(top_m, float(result.drape.nodes[..., 2].max()))
+
+    # --- the draping robot's strokes ------------------------------------------------------
+    d = cell.robot("drape")
+    da = arms["drape"]
+    strokes: dict[int, TimedStroke] = {}
+    for k, p in enumerate(result.paths):
+        ds = densify_stroke(
+            k, p, d.evaluation.q[k], d.evaluation.T_flange_tcp[k], d.evaluation.variants[k],
+            mold.surface, da.ik, roller, speed_cap_mps, da.T_mold_robot, d.task.cone_rad,
+        )  # fmt: skip
+        strokes[k] = time_stroke(
+            ds, da.robot, limits, roller, speed_cap_mps, mold.surface, da.T_mold_robot
+        )
+    first = strokes[0].stroke
+    q_wait = _park_pose(da, result, first.T_flange_tcp[0], top_m, first.q[0])
+    T_wait = da.tcp_pose(q_wait, first.T_flange_tcp[0])
+
+    # --- the grasping robots' configurations per stage --------------------------------------
+    n_stages = int(max(p.stage for p in result.paths))
+    plans = {}
+    for gi, name in ((0, "grasp1"), (1, "grasp2")):
+        g = cell.robot(name)
+        stages = grasp_json["robots_plan"][gi]["stages"]
+        rows = [s for s in stages if s.get("location_m") is not None]
+        if len(rows) != len(g.evaluation.q[0]):
+            raise LayupError(f"{name}: the placement does not match the grasp plan's locations")
+        T_tcp = g.task.T_flange_tcp[0][0]
+        per_stage = {}
+        for i, s in enumerate(rows):
+            q_loc = np.asarray(g.evaluation.q[0][i], float)
+            T_loc = arms[name].tcp_pose(q_loc, T_tcp)
+            T_back = _shifted(T_loc, -RETREAT_M * T_loc[:3, 2])
+            q_back = arms[name].solve(T_back, T_tcp, q_loc,
+                                      f"backing out of grasp location {i + 1}")  # fmt: skip
+            per_stage[int(s["stage"])] = (q_loc, T_loc, q_back, T_back)
+        actions = {int(s["stage"]): s.get("action", "hold") for s in stages}
+        plans[name] = (per_stage, actions, T_tcp)
+
+    timelines = {"drape": Timeline("drape", q_wait)}
+    for name in ("grasp1", "grasp2"):
+        per_stage, _, T_tcp = plans[name]
+        q_park = _park_pose(arms[name], result, T_tcp, top_m, per_stage[min(per_stage)][2])
+        timelines[name] = Timeline(name, q_park)
+    events: list[GripperEvent] = []
+
+    def gripper(name: str, stage: int, command: str, seconds: float, action: str) -> None:
+        tl = timelines[name]
+        events.append(GripperEvent(name, stage, tl.end_s, command, seconds))
+        tl.add(stage, dwell(tl.q_end, seconds, action, f"{command} the gripper"))
+
+    held = {"grasp1": None, "grasp2": None}  # the stage whose location a robot holds
+
+    def standing(names) -> Obstacles:
+        """The named arms' spheres where their timelines end (they stand still there)."""
+        c = [arms[n].mold_spheres(timelines[n].q_end)[0] for n in names]
+        r = [arms[n].spheres.spheres.radii for n in names]
+        return Obstacles(np.concatenate(c), np.concatenate(r))
+
+    def grasp_way(name: str) -> _Way:
+        """A grasping robot moves while the draping robot waits; its safe pose is the via."""
+        return _Way(limits, top_m, standing(("drape",)), timelines[name].q_home,
+                    arms[name].tcp_pose(timelines[name].q_home, plans[name][2]))  # fmt: skip
+
+    def let_go(name: str, stage: int, action: str) -> None:
+        per_stage, _, T_tcp = plans[name]
+        q_loc, T_loc, q_back, T_back = per_stage[held[name]]
+        gripper(name, stage, "open", GRIPPER_OPEN_S, action)
+        gripper(name, stage, "air_jet", AIR_JET_S, action)
+        timelines[name].add(stage, leg(q_loc, q_back, limits, action, "backing out"))
+        held[name] = None
+
+    def take(name: str, stage: int, action: str) -> None:
+        per_stage, _, T_tcp = plans[name]
+        q_loc, T_loc, q_back, T_back = per_stage[stage]
+        tl = timelines[name]
+        T_now = arms[name].tcp_pose(tl.q_end, T_tcp)
+        _route(arms[name], tl, stage, q_back, T_now, T_back, T_tcp, grasp_way(name), action,
+               f"{name} to grasp location of stage {stage}")  # fmt: skip
+        tl.add(stage, leg(q_back, q_loc, limits, action, "moving in to the ply edge"))
+        gripper(name, stage, "close", GRIPPER_CLOSE_S, action)
+        held[name] = stage
+
+    for stage in range(1, n_stages + 1):
+        t_stage = max(tl.end_s for tl in timelines.values())
+        for tl in timelines.values():
+            tl.wait_until(t_stage, stage, "wait" if tl.name == "drape" else "hold")
+        for name in ("grasp1", "grasp2"):
+            per_stage, actions, T_tcp = plans[name]
+            act = actions.get(stage, "released")
+            if act in ("grasp", "regrasp") or (act == "reposition" and held[name] is None):
+                if held[name] is not None:
+                    let_go(name, stage, "regrasp")
+                take(name, stage, "grasp" if act == "grasp" else "regrasp")
+            elif act == "reposition":
+                q_a = per_stage[held[name]][0]
+                T_loc = per_stage[stage][1]
+                # The same location on the held configuration's branch, so the carried ply
+                # is not turned over by a change of branch (a wrist flip).
+                q_b = per_stage[stage][0]
+                try:
+                    q_near = arms[name].solve(T_loc, T_tcp, q_a, f"stage {stage}'s location")
+                    if np.abs(q_near - q_a).max() < np.abs(q_b - q_a).max():
+                        q_b = q_near
+                        T_back = per_stage[stage][3]
+                        q_back = arms[name].solve(T_back, T_tcp, q_b, "backing out")
+                        per_stage[stage] = (q_b, T_loc, q_back, T_back)
+                except InfeasibleError:
+                    pass
+                dist = float(np.linalg.norm(T_loc[:3, 3] - per_stage[held[name]][1][:3, 3]))
+                _carry(arms[name], timelines[name], stage, q_a, q_b, T_tcp, dist, limits)
+                held[name] = stage
+            elif act == "release" and held[name] is not None:
+                let_go(name, stage, "release")
+                tl = timelines[name]
+                T_now = arms[name].tcp_pose(tl.q_end, T_tcp)
+                T_home = arms[name].tcp_pose(tl.q_home, T_tcp)
+                _route(arms[name], tl, stage, tl.q_home, T_now, T_home, T_tcp, grasp_way(name),
+                       "release", f"{name} back to its start pose")  # fmt: skip
+        t_ready = max(timelines[n].end_s for n in ("grasp1", "grasp2"))
+        tl = timelines["drape"]
+        tl.wait_until(t_ready, stage, "wait")
+        drape_way = _Way(limits, top_m, standing(("grasp1", "grasp2")), q_wait, T_wait)
+        T_tcp_now = T_wait
+        for k in sorted(k for k, p in enumerate(result.paths) if p.stage == stage):
+            st = strokes[k]
+            ds = st.stroke
+            T0 = da.tcp_pose(ds.q[0], ds.T_flange_tcp[0])
+            T_app = _shifted(T0, -LIFT_M * T0[:3, 2])
+            q_app = da.solve(T_app, ds.T_flange_tcp[0], ds.q[0], f"the approach of stroke {k}")
+            _route(da, tl, stage, q_app, T_tcp_now, T_app, ds.T_flange_tcp[0], drape_way,
+                   "transit", f"drape to stroke {k}")  # fmt: skip
+            tl.add(stage, leg(q_app, ds.q[0], limits, "transit", f"descent onto stroke {k}"))
+            tl.add(stage, Piece("roll", "stroke", st.duration_s, ds.q[0], ds.q[-1], st,
+                                f"stroke {k}"))  # fmt: skip
+            T1 = da.tcp_pose(ds.q[-1], ds.T_flange_tcp[-1])
+            T_lift = _shifted(T1, -LIFT_M * T1[:3, 2])
+            q_lift = da.solve(T_lift, ds.T_flange_tcp[-1], ds.q[-1], f"the lift after stroke {k}")
+            tl.add(stage, leg(ds.q[-1], q_lift, limits, "transit", f"lift after stroke {k}"))
+            T_tcp_now = T_lift
+        _route(da, tl, stage, q_wait, T_tcp_now, T_wait, first.T_flange_tcp[0], drape_way,
+               "transit", f"drape back to the wait pose after stage {stage}")  # fmt: skip
+        t_done = tl.end_s
+        for name in ("grasp1", "grasp2"):
+            timelines[name].wait_until(t_done, stage, "hold" if held[name] is not None else "wait")
+    # Whoever still holds the ply lets go once it is all rolled.
+    for name in ("grasp1", "grasp2"):
+        if held[name] is not None:
+            per_stage, _, T_tcp = plans[name]
+            let_go(name, n_stages, "release")
+            tl = timelines[name]
+            T_now = arms[name].tcp_pose(tl.q_end, T_tcp)
+            T_home = arms[name].tcp_pose(tl.q_home, T_tcp)
+            _route(arms[name], tl, n_stages, tl.q_home, T_now, T_home, T_tcp, grasp_way(name),
+                   "release", f"{name} back to its start pose")  # fmt: skip
+    cycle = max(tl.end_s for tl in timelines.values())
+    for tl in timelines.values():
+        tl.wait_until(cycle, n_stages, "wait" if tl.name == "drape" else
+                      ("hold" if held.get(tl.name) is not None else "wait"))  # fmt: skip
+    return MotionPlan(
+        timelines=timelines,
+        events=sorted(events, key=lambda e: e.t_s),
+        strokes=strokes,
+        cycle_time_s=cycle,
+        limits=limits,
+        speed_cap_mps=speed_cap_mps,
+        T_mold_robot={n: a.T_mold_robot for n, a in arms.items()},
+        tools=tools,
+        phase_s=time.perf_counter() - t_start,
+    )
+
+
+def _carry(arm: _Arm, tl: Timeline, stage, q_a, q_b, T_tcp, dist_m: float, limits) -> None:
+    """Carry the held ply from one location to the next, the TCP at most CARRY_SPEED_MPS.
+
+    The leg is stretched until its fastest sample is that slow.
+    """
+    ok, c = arm.line_clear(q_a, q_b)
+    if not ok:
+        raise InfeasibleError(
+            f"{arm.name}: carrying the ply to its stage-{stage} location comes "
+            f"{-c * 1e3:.1f} mm into the mold"
+        )
+    p = leg(q_a, q_b, limits, "reposition", f"{arm.name} reposition for stage {stage}")
+    for _ in range(4):
+        if p.duration_s <= 0.0:
+            break
+        t = np.linspace(0.0, p.duration_s, 50)
+        q, qd, _ = p.at(t)
+        v = max(np.linalg.norm(arm.robot.jacobian(qi, T_tcp)[:3] @ vi) for qi, vi in
+                zip(q, qd, strict=True))  # fmt: skip
+        if v <= CARRY_SPEED_MPS:
+            break
+        p = leg(q_a, q_b, limits, "reposition", p.label,
+                min_duration_s=p.duration_s * v / CARRY_SPEED_MPS * 1.02)  # fmt: skip
+    tl.add(stage, p)
