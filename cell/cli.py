@@ -23,6 +23,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "cell.commands.grasp",
     "cell.commands.place",
     "cell.commands.plan",
+    "cell.commands.verify",
     "cell.commands.capability",
     "cell.commands.bench",
     "cell.commands.cell_check",

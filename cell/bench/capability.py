@@ -31,9 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def measure(
-    samples: int, recall_n: int, queries: int, seed: int, progress=None
-) -> dict:
+def measure(samples: int, recall_n: int, queries: int, seed: int, progress=None) -> dict:
     """Build a map and measure it; returns the figures."""
     from plans.robot.capability import (
         CapabilityMap,
@@ -141,8 +139,11 @@ def run(args: argparse.Namespace) -> int:
         ("recall, build samples", f"{out['recall_own']:.6f}", f"{p['recall']:.1f}"),
         (f"recall, {out['recall_n']:.0e} fresh samples", f"{out['recall']:.6f}", ""),
         ("accepted of random poses", f"{out['accepted']:.4f}", ""),
-        (f"overprediction ({out['queries']} queries)", f"{out['overprediction']:.4f}",
-         f"{p['overprediction']:.2f}"),
+        (
+            f"overprediction ({out['queries']} queries)",
+            f"{out['overprediction']:.4f}",
+            f"{p['overprediction']:.2f}",
+        ),
         ("overprediction of accepted", f"{out['overprediction_of_accepted']:.4f}", ""),
         ("query us (batched)", f"{out['query_us']:.3f}", ""),
         ("query us (single call)", f"{out['single_query_us']:.1f}", ""),

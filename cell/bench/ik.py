@@ -71,8 +71,7 @@ def measure(n: int, seed: int) -> dict:
     rrobot = Iiwa14(payload=roller.payload)
     cone = np.deg2rad(10.0)
     targets = [
-        IkTarget(rrobot.kinematics(q, roller.T_flange_tcp)[0], roller.T_flange_tcp, cone)
-        for q in Q
+        IkTarget(rrobot.kinematics(q, roller.T_flange_tcp)[0], roller.T_flange_tcp, cone) for q in Q
     ]
     settings = IkSettings(contact_force_n=25.0)
     roll = _ik_case(ConstrainedIk(rrobot, settings, seed=seed), targets, Q0)
@@ -129,8 +128,13 @@ def run(args: argparse.Namespace) -> int:
         )
     ref = out["reference"]
     table.add_row(
-        f"reference {ref['solver']}", f"{100 * ref['success']:.2f}", f"{ref['median_ms']:.2f}",
-        "", "", "", "",
+        f"reference {ref['solver']}",
+        f"{100 * ref['success']:.2f}",
+        f"{ref['median_ms']:.2f}",
+        "",
+        "",
+        "",
+        "",
     )
     fk = out["fk"]
     fk_table = Table(title=f"forward kinematics, {fk['n']} configurations")

@@ -94,7 +94,10 @@ def measure_mold(
     field = mold.distance_field()
     t0 = time.perf_counter()
     task = drape_task(
-        result.paths, field, placement_roller(), job.process.roller_speed_mps,
+        result.paths,
+        field,
+        placement_roller(),
+        job.process.roller_speed_mps,
         job.process.drape_force_n,
     )
     prep_s = time.perf_counter() - t0
@@ -160,7 +163,11 @@ def measure_mold(
 
     # Baseline 2: Nelder-Mead on the reachability error, full IK per evaluation.
     ev2 = ExactEvaluator(
-        task, roller, field, sequence=CS.ALL_AT_ONCE, max_failures=task.n_waypoints + 1,
+        task,
+        roller,
+        field,
+        sequence=CS.ALL_AT_ONCE,
+        max_failures=task.n_waypoints + 1,
         seed=seed,
     )
     runs2 = [
@@ -216,8 +223,9 @@ def run(args: argparse.Namespace) -> int:
     for m in molds:
         print(f"mold {m} ...", file=sys.stderr)
         results.append(
-            measure_mold(m, args.samples, args.runs, args.b2_samples, args.b2_budget, args.seed,
-                         cmap)
+            measure_mold(
+                m, args.samples, args.runs, args.b2_samples, args.b2_budget, args.seed, cmap
+            )
         )
         # One line per mold as it completes: a long run interrupted still leaves its figures.
         print(f"mold {m} done: {json.dumps(results[-1])}", file=sys.stderr)
@@ -244,23 +252,45 @@ def _print(out: dict) -> None:
     n = out["samples"]
     console = Console(width=max(Console().width, 150))
     t5 = Table(title=f"Table 5: baselines (ours measured on {n} samples | paper on 50)")
-    for c in ("mold", "pts", "B1 succ", "B1 s/smp", "B1 s/sol", "B2 succ", "B2 s/smp", "B2 sd",
-              "B2 s/sol"):
+    for c in (
+        "mold",
+        "pts",
+        "B1 succ",
+        "B1 s/smp",
+        "B1 s/sol",
+        "B2 succ",
+        "B2 s/smp",
+        "B2 sd",
+        "B2 s/sol",
+    ):
         t5.add_column(c, justify="right")
     for r in out["molds"]:
         p = PAPER_T5[r["mold"]]
         b1, b2 = r["baseline1"], r["baseline2"]
         t5.add_row(
-            r["mold"], f"{r['waypoints']} | {p[0]}",
-            f"{b1['successes']}/{n} | {p[1]}", f"{_f(b1['s_per_sample'])} | {p[2]}",
+            r["mold"],
+            f"{r['waypoints']} | {p[0]}",
+            f"{b1['successes']}/{n} | {p[1]}",
+            f"{_f(b1['s_per_sample'])} | {p[2]}",
             f"{_f(b1['s_per_solution'])} | {p[3]}",
-            f"{b2['successes']}/{b2['samples']} | {p[4]}", f"{_f(b2['s_per_sample'])} | {p[5]}",
-            f"{_f(b2['sd_s'])} | {p[6]}", f"{_f(b2['s_per_solution'])} | {p[7]}",
+            f"{b2['successes']}/{b2['samples']} | {p[4]}",
+            f"{_f(b2['s_per_sample'])} | {p[5]}",
+            f"{_f(b2['sd_s'])} | {p[6]}",
+            f"{_f(b2['s_per_solution'])} | {p[7]}",
         )
     console.print(t5)
     t6 = Table(title="Table 6: ours (measured | paper)")
-    for c in ("mold", "L1 gen s", "L1 max s", "L2 s", "succ", "s/sol", "vs B1 %", "first s",
-              "first found"):
+    for c in (
+        "mold",
+        "L1 gen s",
+        "L1 max s",
+        "L2 s",
+        "succ",
+        "s/sol",
+        "vs B1 %",
+        "first s",
+        "first found",
+    ):
         t6.add_column(c, justify="right")
     for r in out["molds"]:
         p = PAPER_T6[r["mold"]]
@@ -269,10 +299,15 @@ def _print(out: dict) -> None:
         imp = (100 * (1 - o["s_per_solution"] / b1)) if (b1 and o["s_per_solution"]) else None
         ttf = r["time_to_first"]
         t6.add_row(
-            r["mold"], f"{o['generate_s']:.3f} | {p[1]}", f"{o['maximise_s']:.3f} | {p[2]}",
-            f"{o['exact_s']:.2f} | {p[3]}", f"{o['successes']}/{n} | {p[4]}",
-            f"{_f(o['s_per_solution'])} | {p[5]}", f"{_f(imp, '{:.1f}')} | {p[6]}",
-            f"{_f(ttf['median_s'])} (median)", f"{ttf['found']}/{ttf['runs']}",
+            r["mold"],
+            f"{o['generate_s']:.3f} | {p[1]}",
+            f"{o['maximise_s']:.3f} | {p[2]}",
+            f"{o['exact_s']:.2f} | {p[3]}",
+            f"{o['successes']}/{n} | {p[4]}",
+            f"{_f(o['s_per_solution'])} | {p[5]}",
+            f"{_f(imp, '{:.1f}')} | {p[6]}",
+            f"{_f(ttf['median_s'])} (median)",
+            f"{ttf['found']}/{ttf['runs']}",
         )
     console.print(t6)
     t7 = Table(title="Table 7: constraint sequences (successes, s per sample; measured | paper)")

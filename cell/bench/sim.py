@@ -245,14 +245,23 @@ def run(args: argparse.Namespace) -> int:
     settings = [
         # What bench sim ran before: rendering in the physics loop at the configured
         # resolution, every moving body over the whole image, every arm stepped every step.
-        Setting("baseline", render_worker=False, render_layers=False, sleep_at_rest=False,
-                camera=None),
-        Setting("all_awake", render_worker=True, render_layers=True, sleep_at_rest=False,
-                camera=mode),
-        Setting("ply_in_loop", render_worker=True, render_layers=True, sleep_at_rest=True,
-                camera=mode),
-        Setting("now", render_worker=True, render_layers=True, sleep_at_rest=True, camera=mode,
-                ply_worker=True),
+        Setting(
+            "baseline", render_worker=False, render_layers=False, sleep_at_rest=False, camera=None
+        ),
+        Setting(
+            "all_awake", render_worker=True, render_layers=True, sleep_at_rest=False, camera=mode
+        ),
+        Setting(
+            "ply_in_loop", render_worker=True, render_layers=True, sleep_at_rest=True, camera=mode
+        ),
+        Setting(
+            "now",
+            render_worker=True,
+            render_layers=True,
+            sleep_at_rest=True,
+            camera=mode,
+            ply_worker=True,
+        ),
     ]
     if not (1 <= args.repeat <= 20):
         raise LayupError(f"--repeat must be in [1, 20], got {args.repeat}")
@@ -299,8 +308,11 @@ def run(args: argparse.Namespace) -> int:
         row = [f"{_round(results[s.name][key])}" for s in settings]
         a, b = now[key], base[key]
         ratio = ""
-        if isinstance(a, float) and isinstance(b, float) and b and key.endswith(
-            ("factor", "factor_cpu", "per_step", "per_frame")
+        if (
+            isinstance(a, float)
+            and isinstance(b, float)
+            and b
+            and key.endswith(("factor", "factor_cpu", "per_step", "per_frame"))
         ):
             ratio = f"{a / b:.3g}"
         table.add_row(key, *row, ratio)

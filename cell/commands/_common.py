@@ -55,7 +55,6 @@ def staged_output(out: str | Path) -> Iterator[Path]:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-
 @contextmanager
 def stage_progress() -> Iterator[Callable[[str, float], None]]:
     """Yield ``report(stage, fraction)`` drawing one progress bar per stage on stderr.

@@ -16,6 +16,7 @@ BENCH_MODULES: tuple[str, ...] = (
     "cell.bench.drape",
     "cell.bench.grasp",
     "cell.bench.sim",
+    "cell.bench.motion",
 )
 
 

@@ -9,6 +9,7 @@ surface normal, move over and descend, as Ruckig legs checked against the mold.
 from __future__ import annotations
 
 import math
+import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -16,6 +17,7 @@ import numpy as np
 from plans.errors import InfeasibleError, LayupError
 from plans.motion.legs import Piece, dwell, leg
 from plans.motion.limits import MotionLimits
+from plans.motion.rrt import rrt_connect
 from plans.motion.stroke import TimedStroke, densify_stroke, time_stroke
 from plans.placement.exact import ExactEvaluator, placement_spheres
 from plans.placement.tasks import placement_roller
@@ -99,7 +101,10 @@ class Timeline:
     def add(self, stage: int, piece: Piece) -> None:
         """Append a piece, starting where and when the last one ends."""
         if not np.allclose(piece.q0, self.q_end, atol=1e-9):
-            raise LayupError(f"{self.name}: {piece.label} does not start where the robot is")
+            gap = float(np.abs(piece.q0 - self.q_end).max())
+            raise LayupError(
+                f"{self.name}: {piece.label} starts {gap:.3g} rad from where the robot is"
+            )
         if piece.duration_s > 0.0:
             self.pieces.append((self.end_s, int(stage), piece))
 
@@ -274,6 +279,23 @@ class _Arm:
         return r.q
 
 
+def _off(arm: _Arm, T, T_tcp, q_near, distance_m: float, cone_rad: float, what: str):
+    """The TCP moved back along its own z axis, off the surface or out of the ply edge.
+
+    ``(q, T_mold_tcp)``: ``distance_m`` back with the same orientation, or within the
+    task's cone, or less far back (down to half) where the arm cannot reach that far.
+    """
+    last = None
+    for d in (distance_m, 0.75 * distance_m, 0.5 * distance_m):
+        T_off = _shifted(T, -d * T[:3, 2])
+        for cone in (None, cone_rad):
+            try:
+                return arm.solve(T_off, T_tcp, q_near, what, cone), T_off
+            except InfeasibleError as exc:
+                last = exc
+    raise last
+
+
 def _shifted(T: np.ndarray, d_mold: np.ndarray) -> np.ndarray:
     out = T.copy()
     out[:3, 3] = out[:3, 3] + d_mold
@@ -288,17 +310,11 @@ def _raised(T: np.ndarray, z_m: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class _Way:
-    """What a move needs to find a way.
-
-    Limits, the mold's top, the arms to keep clear of, and a pose to go back through when
-    nothing shorter is clear.
-    """
+    """What a move needs to find a way: limits, the mold's top, the arms standing still."""
 
     limits: MotionLimits
     top_m: float
     obstacles: Obstacles | None = None
-    q_via: np.ndarray | None = None
-    T_via: np.ndarray | None = None
 
 
 def _route(
@@ -316,81 +332,62 @@ def _route(
     """Move from the timeline's end to ``q_to`` clear of the mold and the standing arms.
 
     Tried in turn: straight (in joint space); over the top, through poses :data:`OVER_M`
-    above the mold's top with the same orientations; back through the way's via pose (the
-    robot's safe pose) and on from there, each half straight or over the top. ``T_from`` and
-    ``T_to`` are the TCP poses (mold frame) at both ends.
+    above the mold's top with the same orientations; a way through free joint space
+    (:func:`plans.motion.rrt.rrt_connect`, seeded by the move's label). Each segment is one
+    Ruckig leg, from rest to rest. ``T_from`` and ``T_to`` are the TCP poses (mold frame).
 
     Raises:
-        InfeasibleError: none of them is clear (names the move and the best clearance).
+        InfeasibleError: no way is clear (names the move and the best clearance seen).
     """
     worst = -math.inf
+    q_from = tl.q_end
 
-    def attempts(q_a, q_b, T_a, T_b):
-        yield [q_a, q_b]
-        for over in OVER_M:
-            z = way.top_m + over
-            try:
-                q_u = arm.solve(_raised(T_a, max(z, T_a[2, 3])), T_flange_tcp, q_a,
-                                f"{label} (up)")  # fmt: skip
-                q_o = arm.solve(_raised(T_b, max(z, T_b[2, 3])), T_flange_tcp, q_b,
-                                f"{label} (over)")  # fmt: skip
-            except InfeasibleError:
-                continue
-            yield [q_a, q_u, q_o, q_b]
-
-    def clear(points) -> bool:
+    def free(a: np.ndarray, b: np.ndarray) -> bool:
         nonlocal worst
-        for a, b in zip(points[:-1], points[1:], strict=True):
-            ok, c = arm.line_clear(a, b, way.obstacles)
-            worst = max(worst, c) if not ok else worst
-            if not ok:
-                return False
-        return True
+        ok, c = arm.line_clear(a, b, way.obstacles)
+        if not ok:
+            worst = max(worst, c)
+        return ok
 
     def take(points) -> None:
         for a, b in zip(points[:-1], points[1:], strict=True):
             tl.add(stage, leg(a, b, way.limits, action, label))
 
-    q_from = tl.q_end
-    for points in attempts(q_from, q_to, T_from, T_to):
-        if clear(points):
+    if free(q_from, q_to):
+        take([q_from, q_to])
+        return
+    for over in OVER_M:
+        z = way.top_m + over
+        try:
+            q_u = arm.solve(_raised(T_from, max(z, T_from[2, 3])), T_flange_tcp, q_from,
+                            f"{label} (up)")  # fmt: skip
+            q_o = arm.solve(_raised(T_to, max(z, T_to[2, 3])), T_flange_tcp, q_to,
+                            f"{label} (over)")  # fmt: skip
+        except InfeasibleError:
+            continue
+        points = [q_from, q_u, q_o, q_to]
+        if all(free(a, b) for a, b in zip(points[:-1], points[1:], strict=True)):
             take(points)
             return
-    if way.T_via is not None:
-        # Through the safe pose, changing branch there (the arm turned over at its own
-        # column, away from the others) rather than on the way: the via pose solved from
-        # both ends' configurations.
-        vias = [way.q_via]
-        for q_end in (q_from, q_to):
-            try:
-                vias.append(arm.solve(way.T_via, T_flange_tcp, q_end, f"{label} (safe pose)",
-                                      WAIT_CONE_RAD))  # fmt: skip
-            except InfeasibleError:
-                vias.append(way.q_via)
-        q_va, q_vb = vias[1], vias[2]
-        first = next((p for p in attempts(q_from, q_va, T_from, way.T_via) if clear(p)), None)
-        turn = first is not None and clear([q_va, q_vb])
-        second = next((p for p in attempts(q_vb, q_to, way.T_via, T_to) if clear(p)),
-                      None) if turn else None  # fmt: skip
-        if first and second:
-            take(first)
-            take([q_va, q_vb])
-            take(second)
-            return
-    # Last, through the upright arm (every joint at zero): the branch changes with the arm
-    # above its own base, where it sweeps least of the cell.
-    for points in ([q_from, UPRIGHT, q_to],
-                   *([p[:2] + [UPRIGHT] + p[2:]] for p in attempts(q_from, q_to, T_from, T_to)
-                     if len(p) == 4)):  # fmt: skip
-        if clear(points):
-            take(points)
-            return
-    raise InfeasibleError(
-        f"{arm.name}: {label} (stage {stage}) finds no way clear of the mold and the other "
-        f"arms: straight, {OVER_M[-1] * 1e3:.0f} mm over the mold, through its safe pose or "
-        "upright "
-        f"(best clearance {worst * 1e3:.1f} mm)"
-    )
+    for end, q in (("start", q_from), ("end", q_to)):
+        c = float(arm.clearance(q[None], way.obstacles)[0])
+        if c < 0.0:
+            raise InfeasibleError(
+                f"{arm.name}: {label} (stage {stage}): its {end} pose is {-c * 1e3:.1f} mm "
+                f"too close to the mold or another arm (needs {ARM_CLEARANCE_M * 1e3:.0f} mm "
+                "from arms)"
+            )
+    rng = np.random.default_rng([stage, zlib.crc32(label.encode())])
+    lim = way.limits
+    try:
+        points = rrt_connect(q_from, q_to, free, lim.q_min, lim.q_max, rng)
+    except InfeasibleError:
+        raise InfeasibleError(
+            f"{arm.name}: {label} (stage {stage}) finds no way clear of the mold and the "
+            f"other arms: straight, {OVER_M[-1] * 1e3:.0f} mm over the mold or through free "
+            f"joint space (best clearance {worst * 1e3:.1f} mm)"
+        ) from None
+    take(points)
 
 
 def _park_pose(arm: _Arm, result, T_flange_tcp: np.ndarray, top_m: float, q_guess=None):
@@ -446,6 +443,7 @@ def plan_motion(
     grasp_json: dict,
     speed_cap_mps: float,
     limits: MotionLimits | None = None,
+    workers: int = 2,
 ) -> MotionPlan:
     """Timed motions of all three robots of a placed cell for one ply.
 
@@ -456,6 +454,8 @@ def plan_motion(
         grasp_json: the grasp plan the grasping robots were placed for (``grasp.json``).
         speed_cap_mps: the roller speed (the job's; at most 50 mm/s, Sec. 4.1).
         limits: joint limits (default the iiwa's, :meth:`MotionLimits.iiwa14`).
+        workers: processes the strokes are densified and timed on (each stroke is
+            independent; 1 runs them here). The result does not depend on it.
 
     Raises:
         InfeasibleError: a stroke, leg or pose cannot be planned (named).
@@ -479,22 +479,15 @@ def plan_motion(
     # --- the draping robot's strokes ------------------------------------------------------
     d = cell.robot("drape")
     da = arms["drape"]
-    strokes: dict[int, TimedStroke] = {}
-    for k, p in enumerate(result.paths):
-        ds = densify_stroke(
-            k, p, d.evaluation.q[k], d.evaluation.T_flange_tcp[k], d.evaluation.variants[k],
-            mold.surface, da.ik, roller, speed_cap_mps, da.T_mold_robot, d.task.cone_rad,
-        )  # fmt: skip
-        strokes[k] = time_stroke(
-            ds, da.robot, limits, roller, speed_cap_mps, mold.surface, da.T_mold_robot
-        )
+    job = _StrokeJob(d, da, result.paths, mold.surface, roller, limits, speed_cap_mps)
+    strokes = dict(enumerate(_map_strokes(job, len(result.paths), workers)))
     first = strokes[0].stroke
     q_wait = _park_pose(da, result, first.T_flange_tcp[0], top_m, first.q[0])
-    T_wait = da.tcp_pose(q_wait, first.T_flange_tcp[0])
 
     # --- the grasping robots' configurations per stage --------------------------------------
     n_stages = int(max(p.stage for p in result.paths))
     plans = {}
+    g_cone = {n: cell.robot(n).task.cone_rad for n in ("grasp1", "grasp2")}
     for gi, name in ((0, "grasp1"), (1, "grasp2")):
         g = cell.robot(name)
         stages = grasp_json["robots_plan"][gi]["stages"]
@@ -506,18 +499,28 @@ def plan_motion(
         for i, s in enumerate(rows):
             q_loc = np.asarray(g.evaluation.q[0][i], float)
             T_loc = arms[name].tcp_pose(q_loc, T_tcp)
-            T_back = _shifted(T_loc, -RETREAT_M * T_loc[:3, 2])
-            q_back = arms[name].solve(T_back, T_tcp, q_loc,
-                                      f"backing out of grasp location {i + 1}")  # fmt: skip
+            q_back, T_back = _off(arms[name], T_loc, T_tcp, q_loc, RETREAT_M, g.task.cone_rad,
+                                  f"backing out of grasp location {i + 1}")  # fmt: skip
             per_stage[int(s["stage"])] = (q_loc, T_loc, q_back, T_back)
         actions = {int(s["stage"]): s.get("action", "hold") for s in stages}
         plans[name] = (per_stage, actions, T_tcp)
 
+    # The grasping robots start and end upright over their bases, out of every other arm's
+    # way; the draping robot waits beside the mold unless that is in a grasping arm's way.
+    grasp_poses = []
+    for name in ("grasp1", "grasp2"):
+        per_stage = plans[name][0]
+        Q = np.array([q for v in per_stage.values() for q in (v[0], v[2])] + [UPRIGHT])
+        grasp_poses.append((arms[name].mold_spheres(Q).reshape(-1, 3),
+                            np.tile(arms[name].spheres.spheres.radii, len(Q))))  # fmt: skip
+    near = Obstacles(np.concatenate([c for c, _ in grasp_poses]),
+                     np.concatenate([r for _, r in grasp_poses]))  # fmt: skip
+    if da.clearance(q_wait[None], near)[0] < 0.0:
+        q_wait = UPRIGHT.copy()
+    T_wait = da.tcp_pose(q_wait, first.T_flange_tcp[0])
     timelines = {"drape": Timeline("drape", q_wait)}
     for name in ("grasp1", "grasp2"):
-        per_stage, _, T_tcp = plans[name]
-        q_park = _park_pose(arms[name], result, T_tcp, top_m, per_stage[min(per_stage)][2])
-        timelines[name] = Timeline(name, q_park)
+        timelines[name] = Timeline(name, UPRIGHT.copy())
     events: list[GripperEvent] = []
 
     def gripper(name: str, stage: int, command: str, seconds: float, action: str) -> None:
@@ -534,9 +537,8 @@ def plan_motion(
         return Obstacles(np.concatenate(c), np.concatenate(r))
 
     def grasp_way(name: str) -> _Way:
-        """A grasping robot moves while the draping robot waits; its safe pose is the via."""
-        return _Way(limits, top_m, standing(("drape",)), timelines[name].q_home,
-                    arms[name].tcp_pose(timelines[name].q_home, plans[name][2]))  # fmt: skip
+        """A grasping robot moves while the draping robot waits at its safe pose."""
+        return _Way(limits, top_m, standing(("drape",)))
 
     def let_go(name: str, stage: int, action: str) -> None:
         per_stage, _, T_tcp = plans[name]
@@ -578,8 +580,8 @@ def plan_motion(
                     q_near = arms[name].solve(T_loc, T_tcp, q_a, f"stage {stage}'s location")
                     if np.abs(q_near - q_a).max() < np.abs(q_b - q_a).max():
                         q_b = q_near
-                        T_back = per_stage[stage][3]
-                        q_back = arms[name].solve(T_back, T_tcp, q_b, "backing out")
+                        q_back, T_back = _off(arms[name], T_loc, T_tcp, q_b, RETREAT_M,
+                                              g_cone[name], "backing out")  # fmt: skip
                         per_stage[stage] = (q_b, T_loc, q_back, T_back)
                 except InfeasibleError:
                     pass
@@ -596,22 +598,22 @@ def plan_motion(
         t_ready = max(timelines[n].end_s for n in ("grasp1", "grasp2"))
         tl = timelines["drape"]
         tl.wait_until(t_ready, stage, "wait")
-        drape_way = _Way(limits, top_m, standing(("grasp1", "grasp2")), q_wait, T_wait)
+        drape_way = _Way(limits, top_m, standing(("grasp1", "grasp2")))
         T_tcp_now = T_wait
         for k in sorted(k for k, p in enumerate(result.paths) if p.stage == stage):
             st = strokes[k]
             ds = st.stroke
             T0 = da.tcp_pose(ds.q[0], ds.T_flange_tcp[0])
-            T_app = _shifted(T0, -LIFT_M * T0[:3, 2])
-            q_app = da.solve(T_app, ds.T_flange_tcp[0], ds.q[0], f"the approach of stroke {k}")
+            q_app, T_app = _off(da, T0, ds.T_flange_tcp[0], ds.q[0], LIFT_M, d.task.cone_rad,
+                                f"the approach of stroke {k}")  # fmt: skip
             _route(da, tl, stage, q_app, T_tcp_now, T_app, ds.T_flange_tcp[0], drape_way,
                    "transit", f"drape to stroke {k}")  # fmt: skip
             tl.add(stage, leg(q_app, ds.q[0], limits, "transit", f"descent onto stroke {k}"))
             tl.add(stage, Piece("roll", "stroke", st.duration_s, ds.q[0], ds.q[-1], st,
                                 f"stroke {k}"))  # fmt: skip
             T1 = da.tcp_pose(ds.q[-1], ds.T_flange_tcp[-1])
-            T_lift = _shifted(T1, -LIFT_M * T1[:3, 2])
-            q_lift = da.solve(T_lift, ds.T_flange_tcp[-1], ds.q[-1], f"the lift after stroke {k}")
+            q_lift, T_lift = _off(da, T1, ds.T_flange_tcp[-1], ds.q[-1], LIFT_M,
+                                  d.task.cone_rad, f"the lift after stroke {k}")  # fmt: skip
             tl.add(stage, leg(ds.q[-1], q_lift, limits, "transit", f"lift after stroke {k}"))
             T_tcp_now = T_lift
         _route(da, tl, stage, q_wait, T_tcp_now, T_wait, first.T_flange_tcp[0], drape_way,
@@ -644,6 +646,61 @@ def plan_motion(
         tools=tools,
         phase_s=time.perf_counter() - t_start,
     )
+
+
+@dataclass(frozen=True)
+class _StrokeJob:
+    """What densifying and timing a stroke needs; inherited by forked workers."""
+
+    placed: object
+    arm: _Arm
+    paths: tuple
+    surface: object
+    roller: object
+    limits: MotionLimits
+    speed_cap_mps: float
+
+    def __call__(self, k: int) -> TimedStroke:
+        ev, a = self.placed.evaluation, self.arm
+        ds = densify_stroke(
+            k, self.paths[k], ev.q[k], ev.T_flange_tcp[k], ev.variants[k], self.surface, a.ik,
+            self.roller, self.speed_cap_mps, a.T_mold_robot, self.placed.task.cone_rad,
+        )  # fmt: skip
+        return time_stroke(ds, a.robot, self.limits, self.roller, self.speed_cap_mps,
+                           self.surface, a.T_mold_robot)  # fmt: skip
+
+
+_JOB: _StrokeJob | None = None
+
+
+def _run_stroke(k: int):
+    try:
+        return _JOB(k)
+    except InfeasibleError as exc:
+        return exc
+
+
+def _map_strokes(job: _StrokeJob, n: int, workers: int) -> list[TimedStroke]:
+    """Every stroke densified and timed, on ``workers`` forked processes (in order).
+
+    The workers inherit the job (IK, kernels, mold) from the fork; a stroke that cannot be
+    timed comes back as its error and is raised here, the first in stroke order.
+    """
+    global _JOB
+    import multiprocessing as mp
+
+    if workers <= 1 or n < 8 or "fork" not in mp.get_all_start_methods():
+        return [job(k) for k in range(n)]
+    _JOB = job
+    try:
+        with mp.get_context("fork").Pool(min(workers, n)) as pool:
+            out = pool.map(_run_stroke, range(n), chunksize=max(1, n // (4 * workers)))
+    finally:
+        _JOB = None
+    for r in out:
+        if isinstance(r, InfeasibleError):
+            raise r
+    return out
 
 
 def _carry(arm: _Arm, tl: Timeline, stage, q_a, q_b, T_tcp, dist_m: float, limits) -> None:

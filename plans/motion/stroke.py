@@ -342,6 +342,29 @@ def _foot_points(surface: Surface, centres_mold: np.ndarray) -> np.ndarray:
     return surface.to_mold(surface.project_surface(surface.to_surface(centres_mold)))
 
 
+def _joint_path(s: np.ndarray, Q: np.ndarray, limits: MotionLimits):
+    """The joint path through the waypoints: a C2 cubic spline, unless it leaves the range.
+
+    A spline overshoots between waypoints where a joint rests against its limit; there the
+    shape-preserving cubic (:class:`_PchipPath`) is taken, which never leaves the interval
+    its waypoints span, at the price of a second derivative that jumps at the waypoints.
+    """
+    spline = toppra.SplineInterpolator(s, Q, bc_type="clamped")
+    dense = np.linspace(s[0], s[-1], 8 * len(s))
+    q = spline(dense)
+    if np.all(q >= limits.q_min) and np.all(q <= limits.q_max):
+        return spline
+    return _PchipPath(s, Q)
+
+
+def _rates(path, grid, robot, T_axle, T_mold_robot, surface) -> np.ndarray:
+    """Per grid interval, how fast axle centre and contact point move per unit of arc length."""
+    centre = (T_mold_robot @ robot.fk_batch(path(grid), T_axle))[:, :3, 3]
+    foot = _foot_points(surface, centre)
+    return np.maximum(np.linalg.norm(np.diff(centre, axis=0), axis=1),
+                      np.linalg.norm(np.diff(foot, axis=0), axis=1)) / np.diff(grid)  # fmt: skip
+
+
 def time_stroke(
     stroke: DenseStroke,
     robot: Iiwa14,
@@ -353,14 +376,17 @@ def time_stroke(
 ) -> TimedStroke:
     """Time-parameterise a densified stroke by TOPP-RA, from rest to rest.
 
-    The path is the shape-preserving cubic through the waypoints over their arc length; the
-    grid holds every waypoint and the midpoint between each pair (twice as many grid points
-    as waypoints, which toppra needs to be reliable). Joint speed and acceleration are bounded
-    at shares of the limits, and the speed of the roller at a share of the cap: the fastest
-    of the waypoint, the axle centre and the contact point (the axle centre's foot on the
-    surface), which differ where the roller tilts in its cone or the surface curves. The
-    timed stroke is then sampled every millisecond; if a sample exceeds a limit (collocation
-    sees the grid points only), it is timed again with the shares scaled down.
+    The path is the joint-space cubic through the waypoints over their arc length
+    (:func:`_joint_path`); the grid holds every waypoint and the midpoint between each pair
+    (twice as many grid points as waypoints, which toppra needs to be reliable). Joint speed
+    and acceleration are bounded at shares of the limits, and the speed of the roller at a
+    share of the cap: the fastest of the waypoint, the axle centre and the contact point (the
+    axle centre's foot on the surface), which differ where the roller tilts in its cone or
+    the surface curves. The timed stroke is then sampled every millisecond. Collocation
+    sees the grid points only, so where a sample exceeds a limit the stroke is timed again:
+    the roller's rate per unit of arc length on each grid interval raised to what the samples
+    measured, the intervals over the acceleration limit halved, and the shares of the limits
+    a sample exceeded scaled down.
 
     Raises:
         InfeasibleError: toppra cannot parameterise the stroke, or its samples still exceed
@@ -369,20 +395,15 @@ def time_stroke(
     s, Q = stroke.s_m, stroke.q
     if len(s) < 2:
         raise InfeasibleError(f"stroke {stroke.index}: fewer than two waypoints to roll")
-    path = _PchipPath(s, Q)
+    path = _joint_path(s, Q, limits)
     grid = np.sort(np.concatenate([s, 0.5 * (s[1:] + s[:-1])]))
     T_axle = roller.T_flange_axle
-    centre = (T_mold_robot @ robot.fk_batch(path(grid), T_axle))[:, :3, 3]
-    foot = _foot_points(surface, centre)
-    ds = np.diff(grid)
-    # Speed per unit of arc length of axle centre and contact point on each grid interval,
-    # the larger of the two intervals at each grid point (the waypoint's is 1).
-    rate = np.maximum(np.linalg.norm(np.diff(centre, axis=0), axis=1),
-                      np.linalg.norm(np.diff(foot, axis=0), axis=1)) / ds  # fmt: skip
-    dp_ds = np.maximum(1.0, np.maximum(np.r_[rate, rate[-1]], np.r_[rate[0], rate]))
+    rate = _rates(path, grid, robot, T_axle, T_mold_robot, surface)
     shares = [SPEED_SHARE, ACCELERATION_SHARE, TCP_SPEED_SHARE]
     what = ""
     for _ in range(RETIMES + 1):
+        # At each grid point the larger rate of its two intervals (the waypoint's is 1).
+        dp_ds = np.maximum(1.0, np.maximum(np.r_[rate, rate[-1]], np.r_[rate[0], rate]))
         cons = [
             toppra.constraint.JointVelocityConstraint(limits.qd_max * shares[0]),
             toppra.constraint.JointAccelerationConstraint(
@@ -397,11 +418,10 @@ def time_stroke(
         algo.compute_parameterization(0.0, 0.0)
         data = algo.problem_data
         if data.return_code != toppra.algorithm.ParameterizationReturnCode.Ok:
-            code = data.return_code
             raise InfeasibleError(
                 f"stroke {stroke.index} (stage {stroke.stage}): TOPP-RA cannot time-"
                 f"parameterise it under the joint limits and a {speed_cap_mps * 1e3:.0f} mm/s "
-                f"roller speed ({code})"
+                f"roller speed ({data.return_code})"
             )
         traj = ConstAccelTrajectory(path, data.gridpoints, data.sd_vec)
         duration = traj.duration
@@ -410,14 +430,18 @@ def time_stroke(
                 f"stroke {stroke.index}: TOPP-RA returned a duration of {duration}"
             )
         t = np.arange(0.0, duration + 0.5 * CHECK_DT_S, CHECK_DT_S)
+        t[-1] = min(t[-1], duration)
         q, qd, qdd = traj(t)
+        s_t, _, _ = traj.state(t)
         c = (T_mold_robot @ robot.fk_batch(q, T_axle))[:, :3, 3]
         f = _foot_points(surface, c)
-        v = np.maximum(np.linalg.norm(np.diff(c, axis=0), axis=1),
-                       np.linalg.norm(np.diff(f, axis=0), axis=1)) / CHECK_DT_S  # fmt: skip
+        step = np.maximum(np.linalg.norm(np.diff(c, axis=0), axis=1),
+                          np.linalg.norm(np.diff(f, axis=0), axis=1))  # fmt: skip
+        v = step / np.diff(t)
+        acc = (np.abs(qdd) / limits.qdd_max).max(axis=1)
         ratios = (
             float((np.abs(qd) / limits.qd_max).max()),
-            float((np.abs(qdd) / limits.qdd_max).max()),
+            float(acc.max()),
             float(v.max() / speed_cap_mps) if len(v) else 0.0,
         )
         if max(ratios) <= ACCEPT_RATIO:
@@ -425,6 +449,22 @@ def time_stroke(
         names = ("joint speed", "joint acceleration", "roller speed")
         what = ", ".join(f"{n} {r:.3f} of its limit" for n, r in zip(names, ratios, strict=True)
                          if r > ACCEPT_RATIO)  # fmt: skip
+        # The rate each sample interval measured, raised into the grid interval it lies in.
+        ds_t = np.diff(s_t)
+        moving = ds_t > 1e-9
+        k = np.clip(np.searchsorted(grid, 0.5 * (s_t[1:] + s_t[:-1]), side="right") - 1,
+                    0, len(rate) - 1)  # fmt: skip
+        np.maximum.at(rate, k[moving], step[moving] / ds_t[moving])
+        if ratios[1] > ACCEPT_RATIO:
+            over = np.unique(np.clip(np.searchsorted(grid, s_t[acc > ACCEPT_RATIO], "right") - 1,
+                                     0, len(grid) - 2))  # fmt: skip
+            mids = 0.5 * (grid[over] + grid[over + 1])
+            old_grid, old_rate = grid, rate
+            grid = np.sort(np.concatenate([grid, mids]))
+            centre_of = 0.5 * (grid[1:] + grid[:-1])
+            inherited = old_rate[np.clip(np.searchsorted(old_grid, centre_of, "right") - 1,
+                                         0, len(old_rate) - 1)]  # fmt: skip
+            rate = np.maximum(_rates(path, grid, robot, T_axle, T_mold_robot, surface), inherited)
         # Aim a little below the acceptance so that the next timing lands inside it.
         shares = [sh * min(1.0, RETIME_AIM / r) for sh, r in zip(shares, ratios, strict=True)]
     raise InfeasibleError(

@@ -21,6 +21,8 @@ from plans.robot.model import Iiwa14
 DT_S = 1e-3
 #: A sphere moves at most this between two collision samples; the clearance must exceed it.
 COLLISION_STEP_M = 0.002
+#: The arm-arm check's coarse step of sphere motion (m).
+COARSE_STEP_M = 0.02
 #: Lever bounding any sphere's distance from any joint axis (m).
 LEVER_M = 1.4
 #: Points along the roller's axle at which its depth in the mold is measured.
@@ -183,6 +185,24 @@ def check_rolling(
     return RollCheck(worst_axle, worst_depth, worst_speed, worst_miss, n_samples)
 
 
+def _pair_gaps(ca, ra, cb, rb) -> np.ndarray:
+    """Smallest sphere-sphere gap (m) per sample between two arms' spheres (n, m, 3)."""
+    lo_a, hi_a = (ca - ra[None, :, None]).min(axis=1), (ca + ra[None, :, None]).max(axis=1)
+    lo_b, hi_b = (cb - rb[None, :, None]).min(axis=1), (cb + rb[None, :, None]).max(axis=1)
+    gap = np.full(len(ca), np.inf)
+    # The boxes' separation bounds the gap from below; only near samples need every pair.
+    sep = np.maximum(0.0, np.maximum(lo_a - hi_b, lo_b - hi_a)).max(axis=1)
+    near = sep < 0.05
+    gap[~near] = sep[~near]
+    if near.any():
+        a, b = ca[near], cb[near]
+        d2 = ((a * a).sum(-1)[:, :, None] + (b * b).sum(-1)[:, None, :]
+              - 2.0 * a @ b.transpose(0, 2, 1))  # fmt: skip
+        g = np.sqrt(np.maximum(d2, 0.0)) - ra[None, :, None] - rb[None, None, :]
+        gap[near] = g.min(axis=(1, 2))
+    return gap
+
+
 def arm_arm_clearance(
     knots: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]],
     models: dict[str, tuple[object, np.ndarray]],
@@ -190,35 +210,43 @@ def arm_arm_clearance(
 ) -> tuple[float, tuple[str, str, float]]:
     """Smallest sphere-sphere clearance (m) between any two arms over the whole cycle.
 
-    Sampled at 1 kHz, then thinned so that no arm moves more than :data:`COLLISION_STEP_M`
-    between two checked samples. Returns the clearance and ``(arm, arm, time)`` where it is.
+    Coarse to fine: the clearance is computed where the two arms together have moved
+    :data:`COARSE_STEP_M` since the last sample (a sphere moves at most ``LEVER_M`` per radian
+    of joint motion), and between two such samples whose clearances do not prove the
+    interval clear (their sum below the motion between them) at every 1 kHz sample where
+    they have moved :data:`COLLISION_STEP_M`. Returns the clearance and ``(arm, arm, time)``.
     """
     names = list(knots)
     t = np.arange(0.0, cycle_time_s + 0.5 * DT_S, DT_S)
     Q = {n: hermite(*knots[n], t)[0] for n in names}
-    stacked = np.concatenate([Q[n] for n in names], axis=1)
-    idx = _moving_subsample(stacked, COLLISION_STEP_M)
     best, where = math.inf, ("", "", 0.0)
-    for lo in range(0, len(idx), 2048):
-        rows = idx[lo : lo + 2048]
-        centres = {}
-        for n in names:
-            model, T = models[n]
-            centres[n] = model.centers_batch(Q[n][rows]) @ T[:3, :3].T + T[:3, 3]
-        for i, a in enumerate(names):
-            ra = models[a][0].spheres.radii
-            for b in names[i + 1 :]:
-                rb = models[b][0].spheres.radii
-                ca, cb = centres[a], centres[b]
-                # |a - b|^2 = |a|^2 + |b|^2 - 2 a.b, one batched product per chunk.
-                d2 = (np.einsum("nij,nij->ni", ca, ca)[:, :, None]
-                      + np.einsum("nij,nij->ni", cb, cb)[:, None, :]
-                      - 2.0 * ca @ cb.transpose(0, 2, 1))  # fmt: skip
-                d = np.sqrt(np.maximum(d2, 0.0))
-                gap = (d - ra[None, :, None] - rb[None, None, :]).min(axis=(1, 2))
-                j = int(np.argmin(gap))
-                if gap[j] < best:
-                    best, where = float(gap[j]), (a, b, float(t[rows[j]]))
+
+    def centres(n, rows):
+        model, T = models[n]
+        return model.centers_batch(Q[n][rows]) @ T[:3, :3].T + T[:3, 3]
+
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            ra, rb = models[a][0].spheres.radii, models[b][0].spheres.radii
+            both = np.concatenate([Q[a], Q[b]], axis=1)
+            motion = (
+                np.concatenate([[0.0], np.cumsum(np.abs(np.diff(both, axis=0)).sum(axis=1))])
+                * LEVER_M
+            )
+            coarse = _moving_subsample(both, COARSE_STEP_M)
+            g = _pair_gaps(centres(a, coarse), ra, centres(b, coarse), rb)
+            rows, gaps = [coarse], [g]
+            moved = np.diff(motion[coarse])
+            todo = np.flatnonzero(g[:-1] + g[1:] < moved)
+            for k in todo:
+                lo, hi = coarse[k], coarse[k + 1]
+                sub = lo + _moving_subsample(both[lo : hi + 1], COLLISION_STEP_M)
+                rows.append(sub)
+                gaps.append(_pair_gaps(centres(a, sub), ra, centres(b, sub), rb))
+            rows_all, gaps_all = np.concatenate(rows), np.concatenate(gaps)
+            j = int(np.argmin(gaps_all))
+            if gaps_all[j] < best:
+                best, where = float(gaps_all[j]), (a, b, float(t[rows_all[j]]))
     return best, where
 
 
