@@ -21,7 +21,7 @@ def test_finds_a_way_round_a_wall_and_every_segment_is_free():
     assert not wall_free(a, b)
     way = rrt_connect(a, b, wall_free, LO, HI, np.random.default_rng(1))
     assert np.allclose(way[0], a) and np.allclose(way[-1], b)
-    assert all(wall_free(p, q) for p, q in zip(way[:-1], way[1:]))
+    assert all(wall_free(p, q) for p, q in zip(way[:-1], way[1:], strict=True))
 
 
 def test_same_seed_same_way():
@@ -29,7 +29,7 @@ def test_same_seed_same_way():
     b = np.array([2.0, 0, 0, 0, 0, 0, 0])
     w1 = rrt_connect(a, b, wall_free, LO, HI, np.random.default_rng(7))
     w2 = rrt_connect(a, b, wall_free, LO, HI, np.random.default_rng(7))
-    assert len(w1) == len(w2) and all(np.array_equal(p, q) for p, q in zip(w1, w2))
+    assert len(w1) == len(w2) and all(np.array_equal(p, q) for p, q in zip(w1, w2, strict=True))
 
 
 def test_no_way_is_an_error():
