@@ -1,8 +1,7 @@
 """``layup demo``: the main job end to end on a built-in mold, with a report to look at.
 
-Today the pipeline is the drape (mold, kinematic drape, automatic expert input, drape paths),
-the placement of the draping robot, the grasp plan around its arm and the placement of both
-grasping robots for that plan; each later stage adds its step here.
+The pipeline of ``layup plan`` (drape, grasp plan around the placed draping arm, placement of
+the grasping robots, timed motions on one clock) into its bundle, and an HTML report.
 """
 
 from __future__ import annotations
@@ -14,8 +13,7 @@ import sys
 from pathlib import Path
 
 from cell.commands._common import staged_output
-from cell.commands.grasp import write_outputs
-from plans.errors import InfeasibleError, LayupError
+from plans.errors import LayupError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -35,65 +33,31 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Plan the built-in job and write its pictures and an HTML report."""
-    from plans.drape.result import drape_job
-    from plans.grasp.plan import grasp_planner, plan_grasps
-    from plans.grasp.problem import GraspProblem
+    """Plan the built-in job into a bundle and write its pictures and an HTML report."""
+    from cell.commands.plan import plan_cell, write_plan
     from plans.job import builtin_job
-    from plans.placement.cell import place_cell
-    from plans.placement.output import plot_layout, save_joint_paths, save_placements
-    from plans.robot.capability import default_cache_path, load_or_build
-    from plans.robot.model import Iiwa14
 
     if not args.grasp_time_limit > 0:
         raise LayupError(f"--grasp-time-limit must be positive, not {args.grasp_time_limit:g}")
     job = builtin_job(args.mold)
-    print(f"demo: draping mold {args.mold}", file=sys.stderr)
-    mold, result = drape_job(job)
-    field = mold.distance_field()
     out = Path(args.out)
+
+    def say(msg: str) -> None:
+        print(f"demo: {msg} (mold {args.mold})", file=sys.stderr)
+
+    pc = plan_cell(job, time_limit_s=60.0, grasp_time_limit_s=args.grasp_time_limit, log=say)
     with staged_output(out) as tmp:
-        print(
-            "demo: placing the draping robot, planning the grasps around its arm, placing the "
-            "grasping robots (capability map: built on first use, then cached)",
-            file=sys.stderr,
-        )
-        cmap = load_or_build(default_cache_path(), Iiwa14())
-        place_args = dict(
-            time_limit_s=60.0,
-            seed=0,
-            speed_mps=job.process.roller_speed_mps,
-            force_n=job.process.drape_force_n,
-        )
-        placement_note = (
-            "grasps planned around the placed draping arm; grasping robots verified at the "
-            "planned grasp locations"
-        )
-        try:
-            planner = grasp_planner(result, field, job.material, args.grasp_time_limit)
-            cell = place_cell(mold, result, cmap, grasp_planner=planner, **place_args)
-            problem, plan = cell.grasp
-        except InfeasibleError as exc:
-            # Say so, and still show a grasp plan and a cell that reaches the grasp points'
-            # whole height band.
-            placement_note = f"no cell for grasps planned around the draping arm: {exc}"
-            print(
-                f"demo: {placement_note}; planning the grasps alone and placing for the grasp "
-                "points' height band",
-                file=sys.stderr,
-            )
-            problem = GraspProblem(result, field, job.material)
-            plan = plan_grasps(problem, args.grasp_time_limit)
-            cell = place_cell(mold, result, cmap, **place_args)
-        write_outputs(tmp, mold, result, problem, plan)
-        save_placements(cell, tmp / "placements.json")
-        save_joint_paths(cell, tmp / "joint_paths.npz")
-        plot_layout(mold, result, cell, tmp / "layout.png")
+        man = write_plan(tmp, pc)
         summary = {
-            "mold": mold.summary(),
-            "drape": result.metrics(),
-            "grasp": plan.summary(problem.partition),
-            "placement": cell.summary() | {"note": placement_note},
+            "mold": pc.mold.summary(),
+            "drape": pc.result.metrics(),
+            "grasp": pc.grasp.summary(pc.problem.partition),
+            "placement": pc.cell.summary(),
+            "motion": {
+                "cycle_time_s": man["cycle_time_s"],
+                "strokes": sum(1 for e in man["schedule"] if e["action"] == "roll"),
+                **{f"planning {k[:-2]} s": v for k, v in man["planning_s"].items()},
+            },
         }
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2))
         (tmp / "report.html").write_text(_report(summary))
@@ -101,14 +65,16 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(summary | {"out": str(out)}))
     else:
         m, g = summary["drape"], summary["grasp"]
+        c = man["cycle_time_s"]
         print(
-            f"demo on mold {mold.name}: {m['nodes']} nodes draped (shear max "
+            f"demo on mold {pc.mold.name}: {m['nodes']} nodes draped (shear max "
             f"{m['max_shear_deg']:.2f} deg), {m['stages']} stages, {m['grasp_points']} grasp "
             f"points, {m['drape_paths']} drape paths; grasp plan with "
             f"{sum(r['regrasps'] for r in g['robots'])} regrasps, "
             f"{g['colliding_particles']} particle contacts; robots placed "
             f"({', '.join(k for k, v in summary['placement']['robots'].items() if v['verified'])}"
-            f" verified)\nreport: {out / 'report.html'}"
+            f" verified); motions timed: cycle {c:.0f} s ({c / 60:.1f} min) per ply\n"
+            f"bundle: {out / 'plan.json'}\nreport: {out / 'report.html'}"
         )
     return 0
 
@@ -147,7 +113,9 @@ def _report(summary: dict) -> str:
         f"<h2>Drape</h2>{_img('drape.png')}{_table(summary['drape'])}"
         f"<h2>Grasp plan</h2>{_img('grasp.png')}{_img('energy.png')}"
         f"<p>Stages where the ply still touches the mold:</p><ul>{problems}</ul>{robots}"
-        f"<h2>Cell layout</h2>{_img('layout.png')}"
-        f"<p>{html.escape(summary['placement']['note'])}</p>{placements}"
+        f"<h2>Cell layout</h2>{_img('layout.png')}{placements}"
+        f"<h2>Motion</h2><p>The three robots on one clock (layup plan's bundle: plan.json, "
+        f"trajectories.npz).</p>{_table(summary['motion'])}"
+        f"{_img('timeline.png')}{_img('motion.png')}"
         "</body></html>"
     )

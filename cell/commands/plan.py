@@ -109,15 +109,19 @@ def plan_cell(job, time_limit_s: float = 30.0, grasp_time_limit_s: float = 20.0,
 
 
 def write_plan(folder: Path, pc: PlannedCell) -> dict:
-    """Write the bundle and its pictures into ``folder``; return the manifest."""
-    from cell.commands.grasp import write_outputs
+    """Write the bundle and its pictures into ``folder``; return the manifest.
+
+    The data files first; then the pictures, half of them in a forked process beside this
+    one (matplotlib takes seconds a picture; the two halves take about as long).
+    """
     from plans.motion.bundle import manifest, write_bundle
     from plans.placement.output import plot_layout, save_joint_paths, save_placements
+    from plans.plots import plot_drape, plot_grasp_energy, plot_grasp_strip
 
-    write_outputs(folder, pc.mold, pc.result, pc.problem, pc.grasp)
+    pc.result.save(folder / "drape.npz")
+    pc.grasp.save(folder / "grasp.json", pc.problem)
     save_placements(pc.cell, folder / "placements.json")
     save_joint_paths(pc.cell, folder / "joint_paths.npz")
-    plot_layout(pc.mold, pc.result, pc.cell, folder / "layout.png")
     man = manifest(
         pc.job,
         pc.mold,
@@ -125,12 +129,43 @@ def write_plan(folder: Path, pc: PlannedCell) -> dict:
         {"planning_s": {k: round(v, 3) for k, v in pc.times_s.items()}},
     )
     write_bundle(folder, man, pc.knots)
-    plot_bundle(folder, man, pc.knots)
+
+    def grasp_pictures() -> None:
+        plot_grasp_strip(pc.mold, pc.problem, pc.grasp, folder / "grasp.png")
+        plot_grasp_energy(pc.problem, pc.grasp, folder / "energy.png")
+        plot_drape(pc.mold, pc.result, folder / "drape.png")
+
+    def cell_pictures() -> None:
+        plot_layout(pc.mold, pc.result, pc.cell, folder / "layout.png")
+        plot_bundle(folder, man, pc.knots)
+
+    _side_by_side(grasp_pictures, cell_pictures)
     return man
 
 
-def plot_bundle(folder: Path, man: dict, knots: dict, dt_s: float = 1e-3) -> None:
-    """``timeline.png`` and ``motion.png`` of a bundle, from its schedule and knots."""
+def _side_by_side(first, second) -> None:
+    """Run ``first`` in a forked child and ``second`` here; raise if the child failed."""
+    import multiprocessing as mp
+
+    if "fork" not in mp.get_all_start_methods():
+        first()
+        second()
+        return
+    child = mp.get_context("fork").Process(target=first, daemon=True)
+    child.start()
+    try:
+        second()
+    finally:
+        child.join()
+    if child.exitcode != 0:
+        raise RuntimeError(f"writing the pictures failed in a child process ({child.exitcode})")
+
+
+def plot_bundle(folder: Path, man: dict, knots: dict, dt_s: float = 5e-3) -> None:
+    """``timeline.png`` and ``motion.png`` of a bundle, from its schedule and knots.
+
+    Sampled every ``dt_s``: a picture to look at; ``layup verify`` checks every millisecond.
+    """
     import numpy as np
 
     from plans.motion.knots import hermite
