@@ -18,7 +18,7 @@ from plans.errors import InfeasibleError, LayupError
 from plans.motion.legs import Piece, dwell, leg
 from plans.motion.limits import MotionLimits
 from plans.motion.rrt import rrt_connect
-from plans.motion.stroke import TimedStroke, densify_stroke, time_stroke
+from plans.motion.stroke import TimedStroke, densify_stroke, refine_stroke, time_stroke
 from plans.placement.exact import ExactEvaluator, placement_spheres
 from plans.placement.tasks import placement_roller
 from plans.robot.ik import IkTarget
@@ -27,6 +27,8 @@ from plans.robot.tools import Gripper
 
 #: Lift of the roller off the surface before moving between strokes, along the normal (m).
 LIFT_M = 0.03
+#: Largest joint move (rad) to a pose a few centimetres off the surface or the ply edge.
+MAX_OFF_STEP_RAD = 0.5
 #: How far the gripper backs out of the ply edge along its approach axis (m).
 RETREAT_M = 0.06
 #: Height above the mold's highest point that motions go over when the direct way is blocked (m).
@@ -290,9 +292,18 @@ def _off(arm: _Arm, T, T_tcp, q_near, distance_m: float, cone_rad: float, what: 
         T_off = _shifted(T, -d * T[:3, 2])
         for cone in (None, cone_rad):
             try:
-                return arm.solve(T_off, T_tcp, q_near, what, cone), T_off
+                q = arm.solve(T_off, T_tcp, q_near, what, cone)
             except InfeasibleError as exc:
                 last = exc
+                continue
+            # A few centimetres off needs a small move; a restart that found another branch
+            # would swing the arm round on the way, next to the ply.
+            if np.abs(q - q_near).max() <= MAX_OFF_STEP_RAD:
+                return q, T_off
+            last = InfeasibleError(
+                f"{arm.name}: {what} is reached only on another branch of the arm "
+                f"({np.abs(q - q_near).max():.2f} rad away)"
+            )
     raise last
 
 
@@ -536,65 +547,95 @@ def plan_motion(
         r = [arms[n].spheres.spheres.radii for n in names]
         return Obstacles(np.concatenate(c), np.concatenate(r))
 
-    def grasp_way(name: str) -> _Way:
-        """A grasping robot moves while the draping robot waits at its safe pose."""
-        return _Way(limits, top_m, standing(("drape",)))
+    def grasp_way(name: str, also: tuple[str, ...] = ()) -> _Way:
+        """A grasping robot moves while the draping robot (and ``also``) stand still."""
+        return _Way(limits, top_m, standing(("drape", *also)))
 
-    def let_go(name: str, stage: int, action: str) -> None:
+    def short_leg(arm: _Arm, tl: Timeline, stage: int, q_to, way: _Way, action: str,
+                  label: str) -> None:  # fmt: skip
+        """A short move that must go straight (on or off the ply): checked, not routed."""
+        ok, c = arm.line_clear(tl.q_end, q_to, way.obstacles)
+        if not ok:
+            raise InfeasibleError(
+                f"{arm.name}: {label} (stage {stage}) comes {-c * 1e3:.1f} mm too close to "
+                f"the mold or another arm (needs {ARM_CLEARANCE_M * 1e3:.0f} mm from arms)"
+            )
+        tl.add(stage, leg(tl.q_end, q_to, limits, action, label))
+
+    def let_go(name: str, stage: int, action: str, way: _Way) -> None:
         per_stage, _, T_tcp = plans[name]
         q_loc, T_loc, q_back, T_back = per_stage[held[name]]
         gripper(name, stage, "open", GRIPPER_OPEN_S, action)
         gripper(name, stage, "air_jet", AIR_JET_S, action)
-        timelines[name].add(stage, leg(q_loc, q_back, limits, action, "backing out"))
+        short_leg(arms[name], timelines[name], stage, q_back, way, action,
+                  f"{name} backing out of the ply edge")  # fmt: skip
         held[name] = None
 
-    def take(name: str, stage: int, action: str) -> None:
+    def take(name: str, stage: int, action: str, way: _Way) -> None:
         per_stage, _, T_tcp = plans[name]
         q_loc, T_loc, q_back, T_back = per_stage[stage]
         tl = timelines[name]
         T_now = arms[name].tcp_pose(tl.q_end, T_tcp)
-        _route(arms[name], tl, stage, q_back, T_now, T_back, T_tcp, grasp_way(name), action,
+        _route(arms[name], tl, stage, q_back, T_now, T_back, T_tcp, way, action,
                f"{name} to grasp location of stage {stage}")  # fmt: skip
-        tl.add(stage, leg(q_back, q_loc, limits, action, "moving in to the ply edge"))
+        short_leg(arms[name], tl, stage, q_loc, way, action, f"{name} moving in to the ply edge")
         gripper(name, stage, "close", GRIPPER_CLOSE_S, action)
         held[name] = stage
+
+    def stage_actions(name: str, stage: int, also: tuple[str, ...] = ()) -> None:
+        """What the grasp plan has grasping robot ``name`` do at the start of ``stage``."""
+        per_stage, actions, T_tcp = plans[name]
+        way = grasp_way(name, also)
+        act = actions.get(stage, "released")
+        if act in ("grasp", "regrasp") or (act == "reposition" and held[name] is None):
+            if held[name] is not None:
+                let_go(name, stage, "regrasp", way)
+            take(name, stage, "grasp" if act == "grasp" else "regrasp", way)
+        elif act == "reposition":
+            q_a = per_stage[held[name]][0]
+            T_loc = per_stage[stage][1]
+            # The same location on the held configuration's branch, so the carried ply is
+            # not turned over by a change of branch (a wrist flip).
+            q_b = per_stage[stage][0]
+            try:
+                q_near = arms[name].solve(T_loc, T_tcp, q_a, f"stage {stage}'s location")
+                if np.abs(q_near - q_a).max() < np.abs(q_b - q_a).max():
+                    q_b = q_near
+                    q_back, T_back = _off(arms[name], T_loc, T_tcp, q_b, RETREAT_M,
+                                          g_cone[name], "backing out")  # fmt: skip
+                    per_stage[stage] = (q_b, T_loc, q_back, T_back)
+            except InfeasibleError:
+                pass
+            dist = float(np.linalg.norm(T_loc[:3, 3] - per_stage[held[name]][1][:3, 3]))
+            _carry(arms[name], timelines[name], stage, q_a, q_b, T_tcp, dist, limits, way)
+            held[name] = stage
+        elif act == "release" and held[name] is not None:
+            let_go(name, stage, "release", way)
+            tl = timelines[name]
+            T_now = arms[name].tcp_pose(tl.q_end, T_tcp)
+            T_home = arms[name].tcp_pose(tl.q_home, T_tcp)
+            _route(arms[name], tl, stage, tl.q_home, T_now, T_home, T_tcp, way, "release",
+                   f"{name} back to its start pose")  # fmt: skip
 
     for stage in range(1, n_stages + 1):
         t_stage = max(tl.end_s for tl in timelines.values())
         for tl in timelines.values():
             tl.wait_until(t_stage, stage, "wait" if tl.name == "drape" else "hold")
+        # Both grasping robots act at once; if they would meet, grasp2 goes after grasp1.
+        mark = (len(timelines["grasp2"].pieces), len(events), held["grasp2"],
+                dict(plans["grasp2"][0]))  # fmt: skip
         for name in ("grasp1", "grasp2"):
-            per_stage, actions, T_tcp = plans[name]
-            act = actions.get(stage, "released")
-            if act in ("grasp", "regrasp") or (act == "reposition" and held[name] is None):
-                if held[name] is not None:
-                    let_go(name, stage, "regrasp")
-                take(name, stage, "grasp" if act == "grasp" else "regrasp")
-            elif act == "reposition":
-                q_a = per_stage[held[name]][0]
-                T_loc = per_stage[stage][1]
-                # The same location on the held configuration's branch, so the carried ply
-                # is not turned over by a change of branch (a wrist flip).
-                q_b = per_stage[stage][0]
-                try:
-                    q_near = arms[name].solve(T_loc, T_tcp, q_a, f"stage {stage}'s location")
-                    if np.abs(q_near - q_a).max() < np.abs(q_b - q_a).max():
-                        q_b = q_near
-                        q_back, T_back = _off(arms[name], T_loc, T_tcp, q_b, RETREAT_M,
-                                              g_cone[name], "backing out")  # fmt: skip
-                        per_stage[stage] = (q_b, T_loc, q_back, T_back)
-                except InfeasibleError:
-                    pass
-                dist = float(np.linalg.norm(T_loc[:3, 3] - per_stage[held[name]][1][:3, 3]))
-                _carry(arms[name], timelines[name], stage, q_a, q_b, T_tcp, dist, limits)
-                held[name] = stage
-            elif act == "release" and held[name] is not None:
-                let_go(name, stage, "release")
-                tl = timelines[name]
-                T_now = arms[name].tcp_pose(tl.q_end, T_tcp)
-                T_home = arms[name].tcp_pose(tl.q_home, T_tcp)
-                _route(arms[name], tl, stage, tl.q_home, T_now, T_home, T_tcp, grasp_way(name),
-                       "release", f"{name} back to its start pose")  # fmt: skip
+            stage_actions(name, stage)
+        if _pair_gap(arms, timelines, t_stage) < ARM_CLEARANCE_M:
+            tl2 = timelines["grasp2"]
+            del tl2.pieces[mark[0] :]
+            events[:] = [e for i, e in enumerate(events) if i < mark[1] or e.robot != "grasp2"]
+            held["grasp2"] = mark[2]
+            plans["grasp2"][0].clear()
+            plans["grasp2"][0].update(mark[3])
+            tl2.wait_until(timelines["grasp1"].end_s, stage,
+                           "hold" if held["grasp2"] is not None else "wait")  # fmt: skip
+            stage_actions("grasp2", stage, also=("grasp1",))
         t_ready = max(timelines[n].end_s for n in ("grasp1", "grasp2"))
         tl = timelines["drape"]
         tl.wait_until(t_ready, stage, "wait")
@@ -608,13 +649,13 @@ def plan_motion(
                                 f"the approach of stroke {k}")  # fmt: skip
             _route(da, tl, stage, q_app, T_tcp_now, T_app, ds.T_flange_tcp[0], drape_way,
                    "transit", f"drape to stroke {k}")  # fmt: skip
-            tl.add(stage, leg(q_app, ds.q[0], limits, "transit", f"descent onto stroke {k}"))
+            short_leg(da, tl, stage, ds.q[0], drape_way, "transit", f"descent onto stroke {k}")
             tl.add(stage, Piece("roll", "stroke", st.duration_s, ds.q[0], ds.q[-1], st,
                                 f"stroke {k}"))  # fmt: skip
             T1 = da.tcp_pose(ds.q[-1], ds.T_flange_tcp[-1])
             q_lift, T_lift = _off(da, T1, ds.T_flange_tcp[-1], ds.q[-1], LIFT_M,
                                   d.task.cone_rad, f"the lift after stroke {k}")  # fmt: skip
-            tl.add(stage, leg(ds.q[-1], q_lift, limits, "transit", f"lift after stroke {k}"))
+            short_leg(da, tl, stage, q_lift, drape_way, "transit", f"lift after stroke {k}")
             T_tcp_now = T_lift
         _route(da, tl, stage, q_wait, T_tcp_now, T_wait, first.T_flange_tcp[0], drape_way,
                "transit", f"drape back to the wait pose after stage {stage}")  # fmt: skip
@@ -625,11 +666,14 @@ def plan_motion(
     for name in ("grasp1", "grasp2"):
         if held[name] is not None:
             per_stage, _, T_tcp = plans[name]
-            let_go(name, n_stages, "release")
+            timelines[name].wait_until(max(t.end_s for t in timelines.values()), n_stages,
+                                       "hold")  # fmt: skip
+            let_go(name, n_stages, "release", grasp_way(name, ("grasp1", "grasp2")))
             tl = timelines[name]
             T_now = arms[name].tcp_pose(tl.q_end, T_tcp)
             T_home = arms[name].tcp_pose(tl.q_home, T_tcp)
-            _route(arms[name], tl, n_stages, tl.q_home, T_now, T_home, T_tcp, grasp_way(name),
+            _route(arms[name], tl, n_stages, tl.q_home, T_now, T_home, T_tcp,
+                   grasp_way(name, tuple(n for n in ("grasp1", "grasp2") if n != name)),
                    "release", f"{name} back to its start pose")  # fmt: skip
     cycle = max(tl.end_s for tl in timelines.values())
     for tl in timelines.values():
@@ -646,6 +690,23 @@ def plan_motion(
         tools=tools,
         phase_s=time.perf_counter() - t_start,
     )
+
+
+def _pair_gap(arms: dict, timelines: dict, t0_s: float) -> float:
+    """Smallest clearance (m) of the two grasping arms from ``t0_s`` to their timelines' ends."""
+    from plans.motion.knots import timeline_knots
+    from plans.motion.verify import arm_arm_clearance
+
+    names = ("grasp1", "grasp2")
+    pieces = {n: [p for p in timelines[n].pieces if p[0] + p[2].duration_s > t0_s] for n in names}
+    if any(not p for p in pieces.values()):
+        return math.inf
+    if all(all(p[2].kind == "dwell" for p in ps) for ps in pieces.values()):
+        return math.inf  # neither moves
+    knots = {n: timeline_knots(pieces[n]) for n in names}
+    t1 = max(float(k[0][-1]) for k in knots.values())
+    models = {n: (arms[n].spheres, arms[n].T_mold_robot) for n in names}
+    return arm_arm_clearance(knots, models, t1, t0_s=t0_s)[0]
 
 
 @dataclass(frozen=True)
@@ -666,6 +727,8 @@ class _StrokeJob:
             k, self.paths[k], ev.q[k], ev.T_flange_tcp[k], ev.variants[k], self.surface, a.ik,
             self.roller, self.speed_cap_mps, a.T_mold_robot, self.placed.task.cone_rad,
         )  # fmt: skip
+        ds = refine_stroke(ds, a.ik, a.robot, self.roller, self.surface, self.limits,
+                           a.T_mold_robot, self.placed.task.cone_rad)  # fmt: skip
         return time_stroke(ds, a.robot, self.limits, self.roller, self.speed_cap_mps,
                            self.surface, a.T_mold_robot)  # fmt: skip
 
@@ -703,16 +766,17 @@ def _map_strokes(job: _StrokeJob, n: int, workers: int) -> list[TimedStroke]:
     return out
 
 
-def _carry(arm: _Arm, tl: Timeline, stage, q_a, q_b, T_tcp, dist_m: float, limits) -> None:
+def _carry(arm: _Arm, tl: Timeline, stage, q_a, q_b, T_tcp, dist_m: float, limits,
+           way: _Way) -> None:  # fmt: skip
     """Carry the held ply from one location to the next, the TCP at most CARRY_SPEED_MPS.
 
     The leg is stretched until its fastest sample is that slow.
     """
-    ok, c = arm.line_clear(q_a, q_b)
+    ok, c = arm.line_clear(q_a, q_b, way.obstacles)
     if not ok:
         raise InfeasibleError(
             f"{arm.name}: carrying the ply to its stage-{stage} location comes "
-            f"{-c * 1e3:.1f} mm into the mold"
+            f"{-c * 1e3:.1f} mm too close to the mold or another arm"
         )
     p = leg(q_a, q_b, limits, "reposition", f"{arm.name} reposition for stage {stage}")
     for _ in range(4):

@@ -471,3 +471,111 @@ def time_stroke(
         f"stroke {stroke.index} (stage {stroke.stage}): still over a limit after {RETIMES} "
         f"re-timings with smaller shares: {what}"
     )
+
+
+#: Largest departure (m) of the roller from the surface allowed between two waypoints of the
+#: joint path (axle centre off one radius, or any point of the axle closer than a radius);
+#: where it is larger a waypoint is added between them.
+REFINE_TOL_M = 3e-4
+#: Rounds of halving, and the closest two waypoints may come by it (m).
+REFINE_ROUNDS = 5
+REFINE_MIN_M = 4e-4
+
+
+def roller_departure(
+    Q: np.ndarray, robot: Iiwa14, roller: Roller, T_mold_robot: np.ndarray, surface: Surface
+) -> np.ndarray:
+    """How far the roller is from resting on the surface (m) at each row of Q (n, 7).
+
+    The larger of the axle centre's distance from one radius off the surface and the depth
+    of any of nine points along the axle inside a radius of it.
+    """
+    from plans.motion.verify import AXLE_POINTS, _signed_distance
+
+    T = T_mold_robot @ robot.fk_batch(np.atleast_2d(Q), roller.T_flange_axle)
+    c, axis = T[:, :3, 3], T[:, :3, 1]
+    off = np.linspace(-0.5 * roller.width_m, 0.5 * roller.width_m, AXLE_POINTS)
+    pts = c[:, None, :] + off[None, :, None] * axis[:, None, :]
+    d = _signed_distance(surface, pts.reshape(-1, 3)).reshape(len(c), -1)
+    r = roller.radius_m
+    return np.maximum(np.abs(_signed_distance(surface, c) - r), (r - d).max(axis=1))
+
+
+def refine_stroke(
+    stroke: DenseStroke,
+    ik: ConstrainedIk,
+    robot: Iiwa14,
+    roller: Roller,
+    surface: Surface,
+    limits: MotionLimits,
+    T_mold_robot: np.ndarray,
+    cone_rad: float,
+) -> DenseStroke:
+    """Add waypoints where the joint path leaves the surface between two of them.
+
+    Near a wrist or elbow singularity the joints turn fast for little roller motion, and a
+    cubic between configurations 5 mm apart can lift the roller or press it in by
+    millimetres. Each interval where the roller departs from the surface by
+    :data:`REFINE_TOL_M` more than at its ends gets its midpoint on the surface, solved by the
+    IK from the path's own configuration there, until it is within tolerance or the
+    waypoints are :data:`REFINE_MIN_M` apart. A round that makes the worst departure larger
+    (the IK settling on another elbow position in the middle) is not kept.
+    """
+    T_robot_mold = np.linalg.inv(T_mold_robot)
+    best_dev, previous = np.inf, stroke
+    for _ in range(REFINE_ROUNDS):
+        s, Q = stroke.s_m, stroke.q
+        path = _joint_path(s, Q, limits)
+        f = np.array([0.25, 0.5, 0.75])
+        probe = (s[:-1, None] + f[None, :] * np.diff(s)[:, None]).ravel()
+        dev = roller_departure(path(probe), robot, roller, T_mold_robot, surface)
+        if dev.max() >= best_dev:
+            return previous
+        best_dev, previous = float(dev.max()), stroke
+        ends = roller_departure(Q, robot, roller, T_mold_robot, surface)
+        base = np.maximum(ends[:-1], ends[1:])
+        bad = np.flatnonzero(
+            (dev.reshape(-1, 3).max(axis=1) > base + REFINE_TOL_M) & (np.diff(s) > REFINE_MIN_M)
+        )
+        if not len(bad):
+            return stroke
+        Ta, Tb = stroke.T_mold_waypoint[bad], stroke.T_mold_waypoint[bad + 1]
+        pos, rot = _surface_frames(surface, 0.5 * (Ta[:, :3, 3] + Tb[:, :3, 3]),
+                                   0.5 * (Ta[:, :3, 0] + Tb[:, :3, 0]))  # fmt: skip
+        theta = 0.5 * (_tcp_angle(stroke.T_flange_tcp[bad]) + _tcp_angle(
+            stroke.T_flange_tcp[bad + 1]))  # fmt: skip
+        q_mid = path(0.5 * (s[bad] + s[bad + 1]))
+        new_T, new_tcp, new_q = [], [], []
+        for j, i in enumerate(bad):
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = rot[j], pos[j]
+            tcp = roller.tcp(float(theta[j]))
+            r = ik.solve(IkTarget(T_robot_mold @ T, tcp, cone_rad), q_mid[j], q_prev=Q[i])
+            if not r.success:
+                v = r.violations[0]
+                raise InfeasibleError(
+                    f"stroke {stroke.index} (stage {stroke.stage}): the waypoint added "
+                    f"between waypoints {i} and {i + 1} to keep the roller on the surface "
+                    f"fails the {v.constraint.value} constraint ({v.detail})"
+                )
+            new_T.append(T)
+            new_tcp.append(tcp)
+            new_q.append(r.q)
+        order = np.argsort(np.concatenate([np.arange(len(s)), bad + 0.5]), kind="stable")
+        T_all = np.concatenate([stroke.T_mold_waypoint, np.array(new_T)])[order]
+        s_all = np.concatenate(
+            [[0.0], np.cumsum(np.linalg.norm(np.diff(T_all[:, :3, 3], axis=0), axis=1))]
+        )
+        stroke = DenseStroke(
+            index=stroke.index,
+            stage=stroke.stage,
+            s_m=s_all,
+            T_mold_waypoint=T_all,
+            T_flange_tcp=np.concatenate([stroke.T_flange_tcp, np.array(new_tcp)])[order],
+            q=np.concatenate([Q, np.array(new_q)])[order],
+            original=np.concatenate([stroke.original, np.zeros(len(bad), bool)])[order],
+        )
+    path = _joint_path(stroke.s_m, stroke.q, limits)
+    probe = 0.5 * (stroke.s_m[1:] + stroke.s_m[:-1])
+    last = roller_departure(path(probe), robot, roller, T_mold_robot, surface).max()
+    return stroke if last < best_dev else previous

@@ -207,6 +207,7 @@ def arm_arm_clearance(
     knots: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]],
     models: dict[str, tuple[object, np.ndarray]],
     cycle_time_s: float,
+    t0_s: float = 0.0,
 ) -> tuple[float, tuple[str, str, float]]:
     """Smallest sphere-sphere clearance (m) between any two arms over the whole cycle.
 
@@ -215,9 +216,10 @@ def arm_arm_clearance(
     of joint motion), and between two such samples whose clearances do not prove the
     interval clear (their sum below the motion between them) at every 1 kHz sample where
     they have moved :data:`COLLISION_STEP_M`. Returns the clearance and ``(arm, arm, time)``.
+    ``t0_s`` starts the check later than 0.
     """
     names = list(knots)
-    t = np.arange(0.0, cycle_time_s + 0.5 * DT_S, DT_S)
+    t = np.arange(t0_s, cycle_time_s + 0.5 * DT_S, DT_S)
     Q = {n: hermite(*knots[n], t)[0] for n in names}
     best, where = math.inf, ("", "", 0.0)
 
