@@ -119,6 +119,7 @@ def manifest(job, mold, plan: MotionPlan, extra: dict | None = None) -> dict:
             for e in plan.events
         ],  # fmt: skip
         "cycle_time_s": round(plan.cycle_time_s, 6),
+        "lifts_skipped": list(plan.lifts_skipped),
         "trajectories": "trajectories.npz",
     }
     if extra:

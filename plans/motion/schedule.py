@@ -149,6 +149,8 @@ class MotionPlan:
         T_mold_robot: per robot, its base in the mold frame (4, 4).
         tools: per robot, its tool object.
         phase_s: planning time of the motion (s).
+        lifts_skipped: strokes after which the roller could not lift along the normal (joints
+            on their limits) and leaves the surface by the next move.
     """
 
     timelines: dict[str, Timeline]
@@ -160,6 +162,7 @@ class MotionPlan:
     T_mold_robot: dict[str, np.ndarray]
     tools: dict[str, object]
     phase_s: float = 0.0
+    lifts_skipped: tuple[int, ...] = ()
 
     def schedule(self) -> list[dict]:
         """``{stage, robot, action, t0_s, t1_s}`` entries, consecutive equal actions merged.
@@ -240,7 +243,9 @@ class _Arm:
         or the interval is narrower than :data:`SAMPLE_STEP_M` of sphere motion.
         """
         lip = LEVER_M * float(np.abs(q1 - q0).sum())
-        n = max(2, int(math.ceil(lip / 0.05)) + 1)
+        # A short move at once at the final spacing (one batch beats a few small ones), a
+        # long one on a coarse grid first.
+        n = int(np.clip(math.ceil(lip / SAMPLE_STEP_M), 1, 48)) + 1
         f = np.linspace(0.0, 1.0, n)
         c = self.clearance(q0 + f[:, None] * (q1 - q0), obstacles)
         worst = float(c.min())
@@ -285,14 +290,20 @@ def _off(arm: _Arm, T, T_tcp, q_near, distance_m: float, cone_rad: float, what: 
     """The TCP moved back along its own z axis, off the surface or out of the ply edge.
 
     ``(q, T_mold_tcp)``: ``distance_m`` back with the same orientation, or within the
-    task's cone, or less far back (down to half) where the arm cannot reach that far.
+    task's cone, or within :data:`WAIT_CONE_RAD`, or less far back (down to half) where the
+    arm cannot reach that far.
     """
     last = None
     for d in (distance_m, 0.75 * distance_m, 0.5 * distance_m):
         T_off = _shifted(T, -d * T[:3, 2])
-        for cone in (None, cone_rad):
+        # Off the surface the orientation matters less: the task's cone, then a wide one.
+        for cone in (None, cone_rad, WAIT_CONE_RAD):
             try:
-                q = arm.solve(T_off, T_tcp, q_near, what, cone)
+                # In three steps, each from the last: a continuation stays on the branch
+                # where one jump of a few centimetres can land the solver on another.
+                q = q_near
+                for f in (1 / 3, 2 / 3, 1.0):
+                    q = arm.solve(_shifted(T, -f * d * T[:3, 2]), T_tcp, q, what, cone)
             except InfeasibleError as exc:
                 last = exc
                 continue
@@ -540,6 +551,7 @@ def plan_motion(
         tl.add(stage, dwell(tl.q_end, seconds, action, f"{command} the gripper"))
 
     held = {"grasp1": None, "grasp2": None}  # the stage whose location a robot holds
+    lifts_skipped: list[int] = []  # strokes left without a lift along the normal
 
     def standing(names) -> Obstacles:
         """The named arms' spheres where their timelines end (they stand still there)."""
@@ -653,8 +665,16 @@ def plan_motion(
             tl.add(stage, Piece("roll", "stroke", st.duration_s, ds.q[0], ds.q[-1], st,
                                 f"stroke {k}"))  # fmt: skip
             T1 = da.tcp_pose(ds.q[-1], ds.T_flange_tcp[-1])
-            q_lift, T_lift = _off(da, T1, ds.T_flange_tcp[-1], ds.q[-1], LIFT_M,
-                                  d.task.cone_rad, f"the lift after stroke {k}")  # fmt: skip
+            try:
+                q_lift, T_lift = _off(da, T1, ds.T_flange_tcp[-1], ds.q[-1], LIFT_M,
+                                      d.task.cone_rad, f"the lift after stroke {k}")  # fmt: skip
+            except InfeasibleError:
+                # A stroke that ends with joints on their limits has no pose straight above
+                # on its branch: the next move leaves the surface from the stroke's end,
+                # checked like every move.
+                lifts_skipped.append(k)
+                T_tcp_now = T1
+                continue
             short_leg(da, tl, stage, q_lift, drape_way, "transit", f"lift after stroke {k}")
             T_tcp_now = T_lift
         _route(da, tl, stage, q_wait, T_tcp_now, T_wait, first.T_flange_tcp[0], drape_way,
@@ -689,6 +709,7 @@ def plan_motion(
         T_mold_robot={n: a.T_mold_robot for n, a in arms.items()},
         tools=tools,
         phase_s=time.perf_counter() - t_start,
+        lifts_skipped=tuple(lifts_skipped),
     )
 
 

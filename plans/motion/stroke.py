@@ -333,8 +333,8 @@ RETIMES = 4
 #: at ``RETIME_AIM``.
 ACCEPT_RATIO = 0.99
 RETIME_AIM = 0.975
-#: Sample period of the check after each timing (s).
-CHECK_DT_S = 1e-3
+#: Sample period of the check after each timing (s); ``layup verify`` checks every 1 ms.
+CHECK_DT_S = 2e-3
 
 
 def _foot_points(surface: Surface, centres_mold: np.ndarray) -> np.ndarray:
@@ -526,17 +526,14 @@ def refine_stroke(
     for _ in range(REFINE_ROUNDS):
         s, Q = stroke.s_m, stroke.q
         path = _joint_path(s, Q, limits)
-        f = np.array([0.25, 0.5, 0.75])
-        probe = (s[:-1, None] + f[None, :] * np.diff(s)[:, None]).ravel()
+        probe = 0.5 * (s[:-1] + s[1:])
         dev = roller_departure(path(probe), robot, roller, T_mold_robot, surface)
         if dev.max() >= best_dev:
             return previous
         best_dev, previous = float(dev.max()), stroke
         ends = roller_departure(Q, robot, roller, T_mold_robot, surface)
         base = np.maximum(ends[:-1], ends[1:])
-        bad = np.flatnonzero(
-            (dev.reshape(-1, 3).max(axis=1) > base + REFINE_TOL_M) & (np.diff(s) > REFINE_MIN_M)
-        )
+        bad = np.flatnonzero((dev > base + REFINE_TOL_M) & (np.diff(s) > REFINE_MIN_M))
         if not len(bad):
             return stroke
         Ta, Tb = stroke.T_mold_waypoint[bad], stroke.T_mold_waypoint[bad + 1]
