@@ -44,11 +44,14 @@ def _extend(tree: _Tree, target: np.ndarray, step: float, free: Segment) -> tupl
     q = tree.q[i]
     d = target - q
     n = float(np.abs(d).max())
-    reached = n <= step
-    new = target if reached else q + d * (step / n)
-    if not free(q, new):
-        return -1, False
-    return tree.add(new, i), reached
+    # Shorter steps where a long one is blocked: a tree rooted in a tight spot (a roller
+    # just above the mold, beside another arm) grows out of it a little at a time.
+    for h in (step, step / 3, step / 9):
+        reached = n <= h
+        new = target if reached else q + d * (h / n)
+        if free(q, new):
+            return tree.add(new, i), reached
+    return -1, False
 
 
 def rrt_connect(
