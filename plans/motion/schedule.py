@@ -201,15 +201,22 @@ class _Arm:
         self.ik = self.evaluator._ik(evaluation.placement, 0)
         self.robot: Iiwa14 = self.evaluator.robot
         self.spheres = placement_spheres(self.robot, tool)
+        # The roller's contact spheres sit inside it, so that rolling is no collision; off
+        # the surface it is tested at its true radius.
+        sp = self.spheres.spheres
+        self.true_radii = sp.radii + getattr(tool, "contact_allowance_m", 0.0) * sp.contact
 
-    def clearance(self, Q: np.ndarray, obstacles: Obstacles | None = None) -> np.ndarray:
+    def clearance(
+        self, Q: np.ndarray, obstacles: Obstacles | None = None, off_surface: bool = False
+    ) -> np.ndarray:
         """Smallest clearance (m) at every row of ``Q`` (n, 7).
 
-        Of every sphere to the mold, and to the other arms' spheres less
+        Of every sphere to the mold (the roller at its true radius when ``off_surface``, at
+        the planner's contact radius otherwise), and to the other arms' spheres less
         :data:`ARM_CLEARANCE_M`.
         """
         p = self.mold_spheres(Q)  # (n, m, 3)
-        radii = self.spheres.spheres.radii
+        radii = self.true_radii if off_surface else self.spheres.spheres.radii
         flat = p.reshape(-1, 3)
         d = np.asarray(self.field.distance(flat), dtype=float).reshape(p.shape[:2])
         c = (d - radii).min(axis=1)
@@ -228,7 +235,11 @@ class _Arm:
         return self.spheres.centers_batch(np.atleast_2d(Q)) @ T[:3, :3].T + T[:3, 3]
 
     def line_clear(
-        self, q0: np.ndarray, q1: np.ndarray, obstacles: Obstacles | None = None
+        self,
+        q0: np.ndarray,
+        q1: np.ndarray,
+        obstacles: Obstacles | None = None,
+        off_surface: bool = False,
     ) -> tuple[bool, float]:
         """Whether the joint-space line from q0 to q1 keeps clear of mold and other arms.
 
@@ -247,7 +258,7 @@ class _Arm:
         # long one on a coarse grid first.
         n = int(np.clip(math.ceil(lip / SAMPLE_STEP_M), 1, 48)) + 1
         f = np.linspace(0.0, 1.0, n)
-        c = self.clearance(q0 + f[:, None] * (q1 - q0), obstacles)
+        c = self.clearance(q0 + f[:, None] * (q1 - q0), obstacles, off_surface)
         worst = float(c.min())
         todo = [(f[i], f[i + 1], c[i], c[i + 1]) for i in range(n - 1)]
         while todo and worst >= 0.0:
@@ -256,7 +267,7 @@ class _Arm:
             if not todo:
                 break
             mids = np.array([0.5 * (a + b) for a, b, _, _ in todo])
-            cm = self.clearance(q0 + mids[:, None] * (q1 - q0), obstacles)
+            cm = self.clearance(q0 + mids[:, None] * (q1 - q0), obstacles, off_surface)
             worst = min(worst, float(cm.min()))
             todo = [x for (a, b, ca, cb), m, cmid in zip(todo, mids, cm, strict=True)
                     for x in ((a, m, ca, cmid), (m, b, cmid, cb))]  # fmt: skip
@@ -290,11 +301,13 @@ def _off(arm: _Arm, T, T_tcp, q_near, distance_m: float, cone_rad: float, what: 
     """The TCP moved back along its own z axis, off the surface or out of the ply edge.
 
     ``(q, T_mold_tcp)``: ``distance_m`` back with the same orientation, or within the
-    task's cone, or within :data:`WAIT_CONE_RAD`, or less far back (down to half) where the
-    arm cannot reach that far.
+    task's cone, or within :data:`WAIT_CONE_RAD`; farther back (up to twice) where the tool at
+    its true size still touches the mold there, less far (down to half) where the arm cannot
+    reach that far.
     """
     last = None
-    for d in (distance_m, 0.75 * distance_m, 0.5 * distance_m):
+    for d in (distance_m, 1.5 * distance_m, 2.0 * distance_m, 0.75 * distance_m,
+              0.5 * distance_m):  # fmt: skip
         T_off = _shifted(T, -d * T[:3, 2])
         # Off the surface the orientation matters less: the task's cone, then a wide one.
         for cone in (None, cone_rad, WAIT_CONE_RAD):
@@ -309,8 +322,15 @@ def _off(arm: _Arm, T, T_tcp, q_near, distance_m: float, cone_rad: float, what: 
                 continue
             # A few centimetres off needs a small move; a restart that found another branch
             # would swing the arm round on the way, next to the ply.
-            if np.abs(q - q_near).max() <= MAX_OFF_STEP_RAD:
+            off = float(arm.clearance(q[None], None, off_surface=True)[0])
+            if np.abs(q - q_near).max() <= MAX_OFF_STEP_RAD and off >= 0.0:
                 return q, T_off
+            if off < 0.0:  # the roller's sides in a channel narrower than it: higher
+                last = InfeasibleError(
+                    f"{arm.name}: {what}: {d * 1e3:.0f} mm off, the tool still touches the "
+                    f"mold ({-off * 1e3:.1f} mm)"
+                )
+                continue
             last = InfeasibleError(
                 f"{arm.name}: {what} is reached only on another branch of the arm "
                 f"({np.abs(q - q_near).max():.2f} rad away)"
@@ -350,6 +370,7 @@ def _route(
     way: _Way,
     action: str,
     label: str,
+    on_surface: bool = False,
 ) -> None:
     """Move from the timeline's end to ``q_to`` clear of the mold and the standing arms.
 
@@ -357,6 +378,8 @@ def _route(
     above the mold's top with the same orientations; a way through free joint space
     (:func:`plans.motion.rrt.rrt_connect`, seeded by the move's label). Each segment is one
     Ruckig leg, from rest to rest. ``T_from`` and ``T_to`` are the TCP poses (mold frame).
+    The roller is kept off the mold at its true radius, unless the move starts ``on_surface``
+    (a stroke's end without a lift).
 
     Raises:
         InfeasibleError: no way is clear (names the move and the best clearance seen).
@@ -366,7 +389,7 @@ def _route(
 
     def free(a: np.ndarray, b: np.ndarray) -> bool:
         nonlocal worst
-        ok, c = arm.line_clear(a, b, way.obstacles)
+        ok, c = arm.line_clear(a, b, way.obstacles, off_surface=not on_surface)
         if not ok:
             worst = max(worst, c)
         return ok
@@ -392,7 +415,7 @@ def _route(
             take(points)
             return
     for end, q in (("start", q_from), ("end", q_to)):
-        c = float(arm.clearance(q[None], way.obstacles)[0])
+        c = float(arm.clearance(q[None], way.obstacles, off_surface=not on_surface)[0])
         if c < 0.0:
             raise InfeasibleError(
                 f"{arm.name}: {label} (stage {stage}): its {end} pose is {-c * 1e3:.1f} mm "
@@ -652,7 +675,7 @@ def plan_motion(
         tl = timelines["drape"]
         tl.wait_until(t_ready, stage, "wait")
         drape_way = _Way(limits, top_m, standing(("grasp1", "grasp2")))
-        T_tcp_now = T_wait
+        T_tcp_now, from_surface = T_wait, False
         for k in sorted(k for k, p in enumerate(result.paths) if p.stage == stage):
             st = strokes[k]
             ds = st.stroke
@@ -660,7 +683,8 @@ def plan_motion(
             q_app, T_app = _off(da, T0, ds.T_flange_tcp[0], ds.q[0], LIFT_M, d.task.cone_rad,
                                 f"the approach of stroke {k}")  # fmt: skip
             _route(da, tl, stage, q_app, T_tcp_now, T_app, ds.T_flange_tcp[0], drape_way,
-                   "transit", f"drape to stroke {k}")  # fmt: skip
+                   "transit", f"drape to stroke {k}", on_surface=from_surface)  # fmt: skip
+            from_surface = False
             short_leg(da, tl, stage, ds.q[0], drape_way, "transit", f"descent onto stroke {k}")
             tl.add(stage, Piece("roll", "stroke", st.duration_s, ds.q[0], ds.q[-1], st,
                                 f"stroke {k}"))  # fmt: skip
@@ -673,12 +697,13 @@ def plan_motion(
                 # on its branch: the next move leaves the surface from the stroke's end,
                 # checked like every move.
                 lifts_skipped.append(k)
-                T_tcp_now = T1
+                T_tcp_now, from_surface = T1, True
                 continue
             short_leg(da, tl, stage, q_lift, drape_way, "transit", f"lift after stroke {k}")
             T_tcp_now = T_lift
         _route(da, tl, stage, q_wait, T_tcp_now, T_wait, first.T_flange_tcp[0], drape_way,
-               "transit", f"drape back to the wait pose after stage {stage}")  # fmt: skip
+               "transit", f"drape back to the wait pose after stage {stage}",
+               on_surface=from_surface)  # fmt: skip
         t_done = tl.end_s
         for name in ("grasp1", "grasp2"):
             timelines[name].wait_until(t_done, stage, "hold" if held[name] is not None else "wait")

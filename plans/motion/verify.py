@@ -6,6 +6,7 @@ mold and the drape paths, so it checks a bundle as execution will see it. It cha
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -16,6 +17,7 @@ from plans.motion.knots import hermite
 from plans.motion.limits import MotionLimits
 from plans.placement.exact import placement_spheres
 from plans.robot.model import Iiwa14
+from plans.robot.tools import Roller
 
 #: Sample period of the checks (s).
 DT_S = 1e-3
@@ -274,6 +276,10 @@ def check_plan(bundle_knots, schedule, T_mold_robot, tools, limits, speed_cap_mp
         robot = Iiwa14(payload=tool.payload)
         spheres = placement_spheres(robot, tool)
         models[name] = (spheres, T_mold_robot[name])
+        # Off the surface the roller is checked at its true radius: the planner's contact
+        # spheres sit inside it (they must not report rolling as a collision).
+        if isinstance(tool, Roller):
+            spheres = placement_spheres(robot, dataclasses.replace(tool, contact_allowance_m=0.0))
         legs = [(e["t0_s"], e["t1_s"]) for e in schedule
                 if e["robot"] == name and e["action"] != "roll"]  # fmt: skip
         if name == "drape":
