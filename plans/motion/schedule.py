@@ -226,7 +226,7 @@ class _Arm:
         o = obstacles.centres
         d2 = (flat * flat).sum(1)[:, None] + (o * o).sum(1)[None, :] - 2.0 * flat @ o.T
         gap = (np.sqrt(np.maximum(d2, 0.0)) - obstacles.radii).min(axis=1)
-        gap = gap.reshape(p.shape[:2]) - radii
+        gap = gap.reshape(p.shape[:2]) - self.spheres.spheres.radii  # within the margin
         return np.minimum(c, gap.min(axis=1) - ARM_CLEARANCE_M)
 
     def mold_spheres(self, Q: np.ndarray) -> np.ndarray:
