@@ -441,7 +441,8 @@ def _park_pose(arm: _Arm, result, T_flange_tcp: np.ndarray, top_m: float, q_gues
     The roller points straight down, the gripper towards the mold and down by 30 degrees,
     within :data:`WAIT_CONE_RAD`; the heading about the vertical is tried as it comes, then
     turned in steps of 30 degrees, and the first pose the arm reaches clear of the mold is
-    kept. The draping robot waits here between stages; every robot starts and ends here.
+    kept. The draping robot waits here between stages (unless it is in a grasping arm's
+    way, see :func:`plan_motion`).
     """
     nodes = result.drape.nodes.reshape(-1, 3)
     base = arm.T_mold_robot[:2, 3]
@@ -641,8 +642,7 @@ def plan_motion(
                     per_stage[stage] = (q_b, T_loc, q_back, T_back)
             except InfeasibleError:
                 pass
-            dist = float(np.linalg.norm(T_loc[:3, 3] - per_stage[held[name]][1][:3, 3]))
-            _carry(arms[name], timelines[name], stage, q_a, q_b, T_tcp, dist, limits, way)
+            _carry(arms[name], timelines[name], stage, q_a, q_b, T_tcp, limits, way)
             held[name] = stage
         elif act == "release" and held[name] is not None:
             let_go(name, stage, "release", way)
@@ -812,7 +812,7 @@ def _map_strokes(job: _StrokeJob, n: int, workers: int) -> list[TimedStroke]:
     return out
 
 
-def _carry(arm: _Arm, tl: Timeline, stage, q_a, q_b, T_tcp, dist_m: float, limits,
+def _carry(arm: _Arm, tl: Timeline, stage, q_a, q_b, T_tcp, limits,
            way: _Way) -> None:  # fmt: skip
     """Carry the held ply from one location to the next, the TCP at most CARRY_SPEED_MPS.
 
