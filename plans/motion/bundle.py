@@ -100,13 +100,7 @@ def manifest(job, mold, plan: MotionPlan, extra: dict | None = None) -> dict:
             "stiffness_n_m": list(p.impedance_stiffness_n_m),
             "air_c": p.air_temperature_c,
         },
-        "limits": {
-            "max_speed_rad_s": plan.limits.to_json()["max_speed_rad_s"],
-            "max_acc_rad_s2": plan.limits.to_json()["max_acc_rad_s2"],
-            "max_jerk_rad_s3": plan.limits.to_json()["max_jerk_rad_s3"],
-            "q_min_rad": plan.limits.to_json()["q_min_rad"],
-            "q_max_rad": plan.limits.to_json()["q_max_rad"],
-        },
+        "limits": plan.limits.to_json(),
         "schedule": plan.schedule(),
         "gripper_events": [
             {

@@ -11,20 +11,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from plans.errors import LayupError
-from plans.robot.model import N_JOINTS, JointLimits
+from plans.robot.model import JointLimits, _vec7
 
 #: Time to reach the datasheet speed at the default acceleration limit (s).
 RAMP_TO_SPEED_S = 0.4
 #: Time to reach the default acceleration limit at the default jerk limit (s).
 RAMP_TO_ACCELERATION_S = 0.1
-
-
-def _vec(name: str, value) -> np.ndarray:
-    arr = np.array(value, dtype=float).reshape(-1)
-    if arr.shape != (N_JOINTS,) or not np.all(np.isfinite(arr)):
-        raise LayupError(f"{name} needs {N_JOINTS} finite values, got {value!r}")
-    arr.setflags(write=False)
-    return arr
 
 
 @dataclass(frozen=True)
@@ -47,7 +39,7 @@ class MotionLimits:
 
     def __post_init__(self) -> None:
         for name in ("q_min", "q_max", "qd_max", "qdd_max", "qddd_max"):
-            object.__setattr__(self, name, _vec(name, getattr(self, name)))
+            object.__setattr__(self, name, _vec7(name, getattr(self, name)))
         if np.any(self.q_min >= self.q_max):
             raise LayupError("joint limits: q_min must lie below q_max for every joint")
         for name in ("qd_max", "qdd_max", "qddd_max"):
