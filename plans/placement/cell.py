@@ -60,6 +60,8 @@ SECTOR_HALF_WIDTH = np.deg2rad(30.0)
 #: arm, tried in turn. The keep-out guards the gripper and wrist only; a wider one leaves the
 #: rest of a grasping arm room to pass the draping arm (mold B's cell needs 20 mm).
 GRASP_PLANNING_MARGINS_M = (PLANNING_MARGIN_M, 0.02)
+#: Smallest clearance (m) between the spheres of two placed arms at any stage, by default.
+PLACED_ARM_CLEARANCE_M = 0.02
 
 
 def _attempt_label(attempt: tuple[dict[str, float], float | None]) -> str:
@@ -286,7 +288,7 @@ def check_capacity(task: Task, cmap: CapabilityMap) -> None:
 class ArmCollision:
     """Sphere-sphere clearance between arms placed in the cell, stage by stage."""
 
-    def __init__(self, clearance_m: float = 0.02) -> None:
+    def __init__(self, clearance_m: float = PLACED_ARM_CLEARANCE_M) -> None:
         self.clearance_m = clearance_m
         self._models: dict[str, object] = {}
 
@@ -540,6 +542,62 @@ def clear_arms(
     return fixed if ok else None
 
 
+def keep_clear(
+    ev: Evaluation,
+    evaluator: ExactEvaluator,
+    tool,
+    arms: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    keepouts: Sequence[ArmKeepout],
+    collide: ArmCollision,
+    exhaustive: bool,
+    rng: np.random.Generator,
+) -> Evaluation | None:
+    """``ev`` if its arm keeps clear of ``arms`` at every stage, else a repaired copy or None.
+
+    A grasping robot's locations may be re-solved with the elbow elsewhere
+    (:func:`clear_arms`, against ``keepouts``: the same arms); a stroke cannot. On None,
+    ``collide.last_failure`` holds the first failing stage and its clearance.
+    """
+    task = evaluator.task
+    Q, st = _configs(ev, task)
+    c, r = collide.mold_spheres(tool, ev.placement.T_mold_robot, Q)
+    ok = collide.usable((c, r, st), arms, exhaustive)[0]
+    failure = collide.last_failure
+    if ok:
+        return ev
+    if not task.continuous:
+        # The arm may reach the same grasp with its elbow elsewhere, clear of the rest.
+        fixed = clear_arms(ev, evaluator, tool, keepouts, collide, exhaustive, rng)
+        if fixed is not None:
+            return fixed
+    collide.last_failure = failure
+    return None
+
+
+def standing_arm(
+    ev: Evaluation,
+    task: Task,
+    tool,
+    arms: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    collide: ArmCollision,
+    exhaustive: bool,
+) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], float]:
+    """A placed arm as the robots placed after it see it, and its clearance to ``arms``.
+
+    ``((centres (n, m, 3), radii (m,), stages (n, 2)), clearance (m))``: the spheres of the
+    configurations it may use beside ``arms`` (all of them when ``arms`` is empty; the
+    clearance is then inf).
+    """
+    Q, st = _configs(ev, task)
+    c, r = collide.mold_spheres(tool, ev.placement.T_mold_robot, Q)
+    worst = math.inf
+    if arms:
+        _, free, worst = collide.usable((c, r, st), arms, exhaustive)
+        # Later arms must keep clear of the configurations this one may actually use.
+        c, st = c[free], st[free]
+    return (c, r, st), worst
+
+
 def _as_arm(o: ArmKeepout) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return o.centres, o.radii, o.stages
 
@@ -550,7 +608,7 @@ def _configs(ev: Evaluation, task: Task) -> tuple[np.ndarray, np.ndarray]:
     return Q[ok], task.waypoint_stages[ok]
 
 
-def _grasp_tasks(result, field, gripper, grasp_plan, keepout: ArmKeepout | None = None):
+def grasping_tasks(result, field, gripper, grasp_plan, keepout: ArmKeepout | None = None):
     """Both grasping robots' tasks: ``(tasks, dropped locations per robot)``.
 
     ``keepout``: the arms placed before, which the grasp tasks' orientations keep clear of
@@ -598,7 +656,7 @@ def place_cell(
     grasp_plan=None,
     workers: int | None = None,
     keepout_m: float = 0.45,
-    arm_clearance_m: float = 0.02,
+    arm_clearance_m: float = PLACED_ARM_CLEARANCE_M,
     grasp_planner: Callable[[ArmKeepout], tuple] | None = None,
 ) -> CellPlacement:
     """Place the draping robot and both grasping robots around a draped mold.
@@ -638,7 +696,7 @@ def place_cell(
     tasks = {"drape": drape_task(result.paths, field, roller, speed_mps, force_n)}
     dropped: dict[str, int] = {}
     if grasp_planner is None:
-        grasp_tasks, dropped = _grasp_tasks(result, field, gripper, grasp_plan)
+        grasp_tasks, dropped = grasping_tasks(result, field, gripper, grasp_plan)
         tasks |= grasp_tasks
     for t in tasks.values():
         check_capacity(t, cmap)
@@ -687,8 +745,8 @@ def place_cell(
                 planned = plans[key]
                 grasp_plan = planned[1].to_json(planned[0])
                 t_tasks = time.perf_counter()
-                grasp_tasks, dropped = _grasp_tasks(result, field, gripper, grasp_plan,
-                                                    keepouts[0])  # fmt: skip
+                grasp_tasks, dropped = grasping_tasks(result, field, gripper, grasp_plan,
+                                                      keepouts[0])  # fmt: skip
                 for t in grasp_tasks.values():
                     check_capacity(t, cmap)
                 tasks |= grasp_tasks
@@ -739,20 +797,14 @@ def place_cell(
             ) -> bool | Evaluation:
                 if not arms:
                     return True
-                Q, st = _configs(ev, task)
-                c, r = collide.mold_spheres(tool, ev.placement.T_mold_robot, Q)
-                ok = collide.usable((c, r, st), arms, exhaustive)[0]
-                failure = collide.last_failure
-                if ok:
+                rng = np.random.default_rng([seed, k, len(rejected)])
+                got = keep_clear(ev, evaluator, tool, arms, keepouts, collide, exhaustive, rng)
+                if got is ev:
                     return True
-                if not task.continuous:
-                    # The arm may reach the same grasp with its elbow elsewhere, clear of the rest.
-                    rng = np.random.default_rng([seed, k, len(rejected)])
-                    fixed = clear_arms(ev, evaluator, tool, keepouts, collide, exhaustive, rng)
-                    if fixed is not None:
-                        return fixed
-                if failure is not None:
-                    rejected.append(failure)
+                if got is not None:
+                    return got
+                if collide.last_failure is not None:
+                    rejected.append(collide.last_failure)
                 return False
 
             search = anytime_search(
@@ -771,15 +823,10 @@ def place_cell(
                     )
                 raise InfeasibleError(msg)
             ev = search.best
-            Q, st = _configs(ev, task)
-            c, r = collide.mold_spheres(tool, ev.placement.T_mold_robot, Q)
-            if arms:
-                _, free, worst = collide.usable((c, r, st), arms, exhaustive)
-                clear = min(clear, worst)
-                # Later arms must keep clear of the configurations this one may actually use.
-                c, st = c[free], st[free]
-            arms.append((c, r, st))
-            keepouts.append(ArmKeepout(c, r, st, arm_clearance_m))
+            arm, worst = standing_arm(ev, task, tool, arms, collide, exhaustive)
+            clear = min(clear, worst)
+            arms.append(arm)
+            keepouts.append(ArmKeepout(*arm, arm_clearance_m))
             placed.append(
                 RobotPlacement(name, task, ev, search, "roller" if name == "drape" else "gripper")
             )

@@ -65,6 +65,16 @@ def placement_spheres(robot: Iiwa14, tool) -> SphereModel:
     return SphereModel(robot, spheres=SphereSet.concat(arm, tool_sphere_set(robot, tool)))
 
 
+@dataclasses.dataclass
+class _Tally:
+    """Running figures of one evaluation: waypoints solved, manipulability, speed, torque."""
+
+    solved: int = 0
+    min_sigma: float = np.inf
+    speed_ratio: float = 0.0
+    torque_ratio: float = 0.0
+
+
 class ExactEvaluator:
     """Evaluates placements of one robot for one task; one instance per process.
 
@@ -287,6 +297,111 @@ class ExactEvaluator:
             max_torque_ratio=torque_ratio,
         )
 
+    def evaluate_warm(self, placement: Placement, planned: Evaluation) -> Evaluation:
+        """Solve the task at ``placement`` from the configurations of another evaluation.
+
+        For a base that moved a little relative to the mold (the mold registered off the
+        pose a plan assumed): each path keeps the frame variant and TCPs ``planned`` solved
+        it with, each waypoint aims at the tilt in its cone that its planned configuration
+        had and starts from that configuration (a stroke's: shifted by the change its
+        predecessor needed). Every constraint of :meth:`evaluate` holds where it succeeds;
+        nothing else is tried (a grasp location that fails from its planned configuration is
+        solved once more from the start table), a stroke stops at its first failed
+        waypoint, and every path is tried, so that ``failures`` names each that fails.
+
+        Args:
+            placement: the new base pose.
+            planned: a verified evaluation of this task (its placement, configurations,
+                variants and TCPs).
+
+        Returns:
+            The evaluation at ``placement``; ``verified`` only if every waypoint was solved.
+        """
+        t0 = time.perf_counter()
+        task = self.task
+        n = len(task.T_mold_waypoints)
+        if len(planned.q) != n or len(planned.T_flange_tcp) != n:
+            raise LayupError(
+                f"{task.name}: the planned evaluation has {len(planned.q)} paths, the task {n}"
+            )
+        variants = planned.variants or (0,) * n
+        T_rm = placement.T_robot_mold
+        T_old = planned.placement.T_mold_robot
+        failures: list[Failure] = []
+        q_paths: list[np.ndarray] = []
+        tally = _Tally()
+        for k in range(n):
+            alt = variants[k] in (1, 3)
+            T_wp = (task.alternatives[0] if alt else task.T_mold_waypoints)[k]
+            P = np.asarray(planned.q[k], dtype=float)
+            tcps = np.asarray(planned.T_flange_tcp[k])
+            if P.shape != (len(T_wp), N_JOINTS) or len(tcps) != len(T_wp):
+                raise LayupError(f"{task.name}: path {k} does not match the planned evaluation")
+            # The tilt in the cone each planned configuration held (about the frame's y).
+            T_tcp = np.einsum("ij,njk,nkl->nil", T_old, self.robot.fk_batch(P), tcps)
+            R = np.einsum("nji,njk->nik", T_wp[:, :3, :3], T_tcp[:, :3, :3])
+            tilt = np.clip(np.arctan2(R[:, 0, 2], R[:, 2, 2]), -task.cone_rad, task.cone_rad)
+            targets = [
+                IkTarget(T_rm @ T, tcp, task.cone_rad, float(a))
+                for T, tcp, a in zip(T_wp, tcps, tilt, strict=True)
+            ]
+            ik = self._ik(placement, k)
+            Q = np.full((len(targets), N_JOINTS), np.nan)
+            q_paths.append(Q)
+            results = []
+            if task.continuous:
+                twists, dts = path_twists(targets, task.speed_mps)
+                q_prev = None
+                for i, t in enumerate(targets):
+                    if q_prev is None:
+                        r = self._near(ik, t, P[i], twists[i])
+                    else:
+                        guess = P[i] + (q_prev - P[i - 1])
+                        dt = dts[i] if dts[i] > 0.0 else None
+                        r = ik.solve(t, guess, q_prev=q_prev, twist=twists[i],
+                                     transition_time_s=dt)  # fmt: skip
+                    results.append(r)
+                    if not r.success:
+                        break
+                    q_prev = r.q
+            else:
+                twists = dts = None
+                for i, t in enumerate(targets):
+                    r = self._near(ik, t, P[i])
+                    if not r.success:
+                        q0 = self.start_guess(t.T_base_target @ invert(t.T_flange_tcp))
+                        r2 = ik.solve(t, q0)
+                        r = r2 if r2.success else r
+                    results.append(r)
+            self._tally(tally, k, results, targets, twists, dts, Q, failures)
+        for Q in q_paths:
+            Q.setflags(write=False)
+        total = task.n_waypoints
+        return Evaluation(
+            placement=placement,
+            verified=not failures and tally.solved == total,
+            solved=tally.solved,
+            waypoints=total,
+            failures=tuple(failures),
+            q=tuple(q_paths),
+            min_manipulability=float(tally.min_sigma) if tally.solved else 0.0,
+            max_joint_speed_ratio=tally.speed_ratio,
+            max_torque_ratio=tally.torque_ratio,
+            time_s=time.perf_counter() - t0,
+            variants=tuple(variants),
+            T_flange_tcp=tuple(np.asarray(T) for T in planned.T_flange_tcp),
+        )
+
+    @staticmethod
+    def _near(ik: ConstrainedIk, target: IkTarget, q: np.ndarray, twist=None):
+        """A waypoint solved on the branch of ``q``, else from ``q`` on any branch.
+
+        With ``q`` as the previous configuration the continuity constraint keeps the arm on
+        its branch and the restarts near it; a cold solve restarts anywhere.
+        """
+        r = ik.solve(target, q, q_prev=q, twist=twist)
+        return r if r.success else ik.solve(target, q, twist=twist)
+
     def _unjam(self, placement: Placement, k: int, targets: list[IkTarget], res):
         """Retry a stroke that failed with a joint on a limit from a flipped start.
 
@@ -306,6 +421,52 @@ class ExactEvaluator:
             if _solved(res2) > _solved(res):
                 res = res2
         return res
+
+    def _tally(
+        self,
+        tally: _Tally,
+        k: int,
+        results,
+        targets: list[IkTarget],
+        twists: np.ndarray | None,
+        dts: np.ndarray | None,
+        Q: np.ndarray,
+        failures: list[Failure],
+        solved_poses: list[tuple[np.ndarray, np.ndarray]] | None = None,
+        report_failure: Callable[[], None] | None = None,
+    ) -> None:
+        """Count the IK results of path ``k``: configurations into ``Q``, figures, failures.
+
+        ``twists`` and ``dts`` (continuous paths) add the joint speed figures; solved flange
+        poses go to ``solved_poses`` (start guesses of later paths), failed waypoints of a
+        continuous path to ``report_failure`` too.
+        """
+        task = self.task
+        lim = self.robot.limits
+        q_prev = None
+        for i, r in enumerate(results):
+            if r.success:
+                Q[i] = r.q
+                tally.solved += 1
+                T, J, sigma, ratio = self._pose_figures(r.q, targets[i].T_flange_tcp)
+                tally.min_sigma = min(tally.min_sigma, sigma)
+                tally.torque_ratio = max(tally.torque_ratio, ratio)
+                if solved_poses is not None and (i == 0 or not task.continuous):
+                    solved_poses.append((T @ invert(targets[i].T_flange_tcp), r.q))
+                if twists is not None:
+                    qd = pinv_apply(J, twists[i])
+                    tally.speed_ratio = max(
+                        tally.speed_ratio, float(np.max(np.abs(qd) / lim.qd_max))
+                    )
+                    if q_prev is not None and dts[i] > 0.0:
+                        need = np.abs(r.q - q_prev) / (lim.qd_max * dts[i])
+                        tally.speed_ratio = max(tally.speed_ratio, float(need.max()))
+            else:
+                v = r.violations[0]
+                failures.append(Failure(k, i, v.constraint.value, v.detail, v.amount))
+                if task.continuous and report_failure is not None:
+                    report_failure()
+            q_prev = r.q
 
     def evaluate(
         self,
@@ -333,9 +494,8 @@ class ExactEvaluator:
         idx = range(len(task.T_mold_waypoints)) if paths is None else paths
         failures: list[Failure] = []
         q_paths: list[np.ndarray] = []
-        solved = total = 0
-        min_sigma, speed_ratio, torque_ratio = np.inf, 0.0, 0.0
-        lim = self.robot.limits
+        total = 0
+        tally = _Tally()
         stopped = False
         solved_poses: list[tuple[np.ndarray, np.ndarray]] = []
         variants: list[int] = []
@@ -407,42 +567,23 @@ class ExactEvaluator:
                         if budget <= 0:
                             break
                 twists = dts = None
-            q_prev = None
-            for i, r in enumerate(results):
-                if r.success:
-                    Q[i] = r.q
-                    solved += 1
-                    T, J, sigma, ratio = self._pose_figures(r.q, targets[i].T_flange_tcp)
-                    min_sigma, torque_ratio = min(min_sigma, sigma), max(torque_ratio, ratio)
-                    if i == 0 or not task.continuous:
-                        solved_poses.append((T @ invert(targets[i].T_flange_tcp), r.q))
-                    if twists is not None:
-                        qd = pinv_apply(J, twists[i])
-                        speed_ratio = max(speed_ratio, float(np.max(np.abs(qd) / lim.qd_max)))
-                        if q_prev is not None and dts[i] > 0.0:
-                            need = np.abs(r.q - q_prev) / (lim.qd_max * dts[i])
-                            speed_ratio = max(speed_ratio, float(need.max()))
-                else:
-                    v = r.violations[0]
-                    failures.append(Failure(k, i, v.constraint.value, v.detail, v.amount))
-                    if task.continuous and report_failure is not None:
-                        report_failure()
-                q_prev = r.q
+            self._tally(tally, k, results, targets, twists, dts, Q, failures, solved_poses,
+                        report_failure)  # fmt: skip
             if len(failures) >= self.max_failures:
                 stopped = True
-        verified = not failures and not stopped and solved == total
+        verified = not failures and not stopped and tally.solved == total
         for Q in q_paths:
             Q.setflags(write=False)
         return Evaluation(
             placement=placement,
             verified=verified,
-            solved=solved,
+            solved=tally.solved,
             waypoints=total,
             failures=tuple(failures),
             q=tuple(q_paths),
-            min_manipulability=float(min_sigma) if solved else 0.0,
-            max_joint_speed_ratio=speed_ratio,
-            max_torque_ratio=torque_ratio,
+            min_manipulability=float(tally.min_sigma) if tally.solved else 0.0,
+            max_joint_speed_ratio=tally.speed_ratio,
+            max_torque_ratio=tally.torque_ratio,
             time_s=time.perf_counter() - t0,
             variants=tuple(variants),
             T_flange_tcp=tuple(tcps_used),
