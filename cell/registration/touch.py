@@ -50,15 +50,21 @@ EDGE_ANGLE_RAD = math.radians(50.0)
 STANDOFF_M = 0.010
 OVERTRAVEL_M = 0.008
 #: Speed of the slow approach, m/s: at the contact threshold the roller has pressed about
-#: ``speed * detection delay`` further into its impedance spring, a few micrometres.
+#: ``speed * detection delay`` further into its impedance spring, a few micrometres. It
+#: applies over the last ``SLOW_ZONE_M`` before the expected contact and past it (the camera's
+#: error); before that the approach runs at ``FAST_SPEED_MPS``.
 APPROACH_SPEED_MPS = 0.005
+SLOW_ZONE_M = 0.005
+FAST_SPEED_MPS = 0.03
 #: External force that means contact, N; the impedance spring's stiffness while touching, N/m.
 CONTACT_FORCE_N = 1.5
 TOUCH_STIFFNESS_N_M = 1500.0
 #: Height of the free moves between probes above the probe point, m.
 ABOVE_M = 0.05
-#: How often the force is read during an approach, s.
-POLL_S = 0.002
+#: How often the force is read during an approach, s (the roller travels 25 um meanwhile),
+#: and how long the roller settles on its contact before the joints are read, s.
+POLL_S = 0.005
+SETTLE_S = 0.2
 #: Candidate spacing along edges and on the top, m; and the inset from corners and walls.
 CANDIDATE_SPACING_M = 0.025
 INSET_M = 0.03
@@ -217,6 +223,8 @@ class ProbeMotion:
         s_m: Distance along the approach of each row of ``q_path`` (m,), m, from 0.
         via_home: Reach ``q_above`` by way of the start configuration (no clear direct move
             from the previous probe).
+        direct: Go from the previous probe's approach start straight to this one's (the
+            joint-space line between them is clear), not up and over.
     """
 
     probe: Probe
@@ -224,6 +232,7 @@ class ProbeMotion:
     q_path: np.ndarray
     s_m: np.ndarray
     via_home: bool = False
+    direct: bool = False
 
 
 class ProbePlanner:
@@ -382,35 +391,55 @@ def plan_touches(
             m = todo.pop(0)
             tour.append(dataclasses.replace(m, via_home=True))
             q = m.q_above
+    # Between neighbours, the way along the mold (start to start) where it keeps clear: half
+    # the moves of going up and over.
+    for k in range(1, len(tour)):
+        a, b = tour[k - 1], tour[k]
+        if not b.via_home and planner.line_clear(a.q_path[0], b.q_path[0], margin_m=0.005):
+            tour[k] = dataclasses.replace(b, direct=True)
     return tour
 
 
-def _path_trajectory(q_path: np.ndarray, s_m: np.ndarray, speed_mps: float,
-                     accel_mps2: float = 0.05, dt_s: float = 0.01) -> JointTrajectory:  # fmt: skip
-    """Rest-to-rest along ``q(s)`` at a trapezoidal speed in s (cubic spline of q in s)."""
+def _path_trajectory(
+    q_path: np.ndarray,
+    s_m: np.ndarray,
+    speed_mps: Callable[[np.ndarray], np.ndarray],
+    accel_mps2: float = 0.5,
+    dt_s: float = 0.01,
+) -> JointTrajectory:
+    """Rest-to-rest along ``q(s)`` (a cubic spline in s) under a speed limit ``speed_mps(s)``.
+
+    The fastest speed profile within the limit and ``accel_mps2``: a forward pass that
+    accelerates, a backward pass that brakes in time, on a 0.1 mm grid.
+    """
     from scipy.interpolate import CubicSpline
 
     spline = CubicSpline(s_m, q_path, axis=0)
     L = float(s_m[-1])
-    t_acc = speed_mps / accel_mps2
-    if accel_mps2 * t_acc**2 > L:  # a triangle
-        t_acc = math.sqrt(L / accel_mps2)
-        v = accel_mps2 * t_acc
-        T = 2 * t_acc
-    else:
-        v = speed_mps
-        T = 2 * t_acc + (L - accel_mps2 * t_acc**2) / v
+    grid = np.linspace(0.0, L, max(3, int(math.ceil(L / 1e-4)) + 1))
+    ds = grid[1] - grid[0]
+    vmax = np.asarray(speed_mps(grid), float)
+    v = np.minimum(vmax, np.inf)
+    v[0] = v[-1] = 0.0
+    for i in range(1, len(v)):
+        v[i] = min(v[i], math.sqrt(v[i - 1] ** 2 + 2 * accel_mps2 * ds))
+    for i in range(len(v) - 2, -1, -1):
+        v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2 * accel_mps2 * ds))
+    t_grid = np.concatenate([[0.0], np.cumsum(2 * ds / np.maximum(v[1:] + v[:-1], 1e-12))])
+    T = float(t_grid[-1])
     t = np.linspace(0.0, T, max(2, int(math.ceil(T / dt_s)) + 1))
-    s = np.where(t < t_acc, 0.5 * accel_mps2 * t**2,
-                 np.where(t > T - t_acc, L - 0.5 * accel_mps2 * (T - t) ** 2,
-                          0.5 * accel_mps2 * t_acc**2 + v * (t - t_acc)))  # fmt: skip
-    sd = np.where(t < t_acc, accel_mps2 * t, np.where(t > T - t_acc, accel_mps2 * (T - t), v))
-    s = np.clip(s, 0.0, L)
+    s = np.interp(t, t_grid, grid)
+    sd = np.interp(t, t_grid, v)
     q = spline(s)
     qd = spline(s, 1) * sd[:, None]
     q[0], q[-1] = q_path[0], q_path[-1]
     qd[0] = qd[-1] = 0.0
     return JointTrajectory(t, q, qd)
+
+
+def approach_speed(s_m: np.ndarray) -> np.ndarray:
+    """The approach's speed limit along it (m/s): fast to the slow zone, slow through it."""
+    return np.where(np.asarray(s_m) < STANDOFF_M - SLOW_ZONE_M, FAST_SPEED_MPS, APPROACH_SPEED_MPS)
 
 
 @dataclass(frozen=True)
@@ -457,26 +486,32 @@ def touch(
 ) -> list[Touch]:
     """Take every planned touch through the HAL and return what each measured.
 
-    For each: a free move to the pose above it, down to the approach start, then under
-    impedance (:data:`TOUCH_STIFFNESS_N_M`, no contact force) a slow approach that is stopped
-    the moment the external force passes :data:`CONTACT_FORCE_N`; the joints then measured
-    give the axle centre. Back up the approach in position control, then to the next. The
-    arm ends where it started.
+    For each: a free move to the pose above it (or straight from the last approach start, where
+    :attr:`ProbeMotion.direct`), down to the approach start, then under impedance
+    (:data:`TOUCH_STIFFNESS_N_M`, no contact force) an approach, slow near the contact, that is
+    stopped the moment the external force passes :data:`CONTACT_FORCE_N`; the joints then
+    measured give the axle centre. Back to the approach start under impedance, then on in
+    position control. The arm ends where it started.
     """
     q_home = np.array(robot.commanded_position())
     out: list[Touch] = []
     q_here = q_home
+    prev: ProbeMotion | None = None
     stiff = np.full(3, TOUCH_STIFFNESS_N_M)
+    R_world_base = np.asarray(T_world_robot, float)[:3, :3]
     for m in motions:
-        if m.via_home:
-            _run(robot, _leg(q_here, q_home, limits))
-            q_here = q_home
-        _run(robot, _leg(q_here, m.q_above, limits))
-        _run(robot, _leg(m.q_above, m.q_path[0], limits))
+        if not m.direct:
+            if prev is not None:
+                _run(robot, _leg(q_here, prev.q_above, limits))
+                q_here = prev.q_above
+            if m.via_home:
+                _run(robot, _leg(q_here, q_home, limits))
+                q_here = q_home
+            _run(robot, _leg(q_here, m.q_above, limits))
+            q_here = m.q_above
+        _run(robot, _leg(q_here, m.q_path[0], limits))
         robot.set_impedance(ImpedanceCommand(stiff, 0.0))
-        traj = _path_trajectory(m.q_path, m.s_m, APPROACH_SPEED_MPS)
-        t0 = clock.now_s()
-        robot.start(traj)
+        robot.start(_path_trajectory(m.q_path, m.s_m, approach_speed))
         force, hit = 0.0, False
         while robot.motion_status().moving:
             force = float(np.linalg.norm(robot.external_wrench().force_n))
@@ -486,25 +521,28 @@ def touch(
                 break
             clock.sleep(POLL_S)
         robot.wait()
-        elapsed = clock.now_s() - t0
-        axle = None
-        travel = 0.0
+        axle, travel = None, 0.0
         if hit:
-            clock.sleep(0.2)  # let the spring settle the roller on the contact
+            clock.sleep(SETTLE_S)
             q = np.asarray(robot.joint_state().positions_rad, float)
-            T = T_world_robot @ planner.robot.fk(q) @ planner.T_flange_axle
-            axle = T[:3, 3].copy()
+            axle = (T_world_robot @ planner.robot.fk(q) @ planner.T_flange_axle)[:3, 3].copy()
+            start = (T_world_robot @ planner.robot.fk(m.q_path[0]) @ planner.T_flange_axle)[:3, 3]
+            n_world = R_world_base @ planner.T_robot_mold[:3, :3] @ m.probe.normal_mold
+            travel = float(np.dot(start - axle, n_world))
             force = float(np.linalg.norm(robot.external_wrench().force_n))
-            travel = min(float(m.s_m[-1]), APPROACH_SPEED_MPS * elapsed)
         log.info("touch %s: %s", m.probe.label,
-                 f"contact at {force:.1f} N" if hit else "nothing met")  # fmt: skip
+                 f"contact at {force:.1f} N after {travel * 1e3:.1f} mm" if hit
+                 else "nothing met")  # fmt: skip
         # Back off under impedance first: the spring's equilibrium lies past the contact,
         # and position control there would press the roller into the mold.
         _run(robot, _leg(np.array(robot.commanded_position()), m.q_path[0], limits))
         robot.set_impedance(None)
-        _run(robot, _leg(np.array(robot.commanded_position()), m.q_above, limits))
-        q_here = m.q_above
+        q_here = np.array(robot.commanded_position())
+        prev = m
         out.append(Touch(m.probe, axle, force, travel))
+    if prev is not None:
+        _run(robot, _leg(q_here, prev.q_above, limits))
+        q_here = prev.q_above
     _run(robot, _leg(q_here, q_home, limits))
     return out
 

@@ -118,14 +118,19 @@ def test_too_few_touches_meeting_the_mold_are_refused(mold, surface):
         tm.fit_touches(touches, surface, R, np.eye(4))
 
 
-def test_the_path_trajectory_runs_the_line_at_the_approach_speed():
+def test_the_approach_is_fast_then_slow_through_the_expected_contact():
     s = np.linspace(0.0, 0.018, 10)
     Q = np.outer(s, np.arange(1, 8))  # a line in joint space, 1..7 rad per m of s
-    traj = tm._path_trajectory(Q, s, 0.005)
+    traj = tm._path_trajectory(Q, s, tm.approach_speed)
     np.testing.assert_allclose(traj.positions_rad[[0, -1]], Q[[0, -1]])
-    speed = traj.velocities_rad_s[:, 0]  # joint 1 moves 1 rad per m of s
-    assert speed.max() == pytest.approx(0.005, rel=1e-6)
-    assert traj.times_s[-1] == pytest.approx(0.018 / 0.005 + 0.005 / 0.05, rel=1e-3)
+    speed = traj.velocities_rad_s[:, 0]  # joint 1 moves 1 rad per m of s: the speed in s
+    travel = traj.positions_rad[:, 0]
+    assert speed.max() == pytest.approx(tm.FAST_SPEED_MPS, rel=0.02)
+    slow = travel >= tm.STANDOFF_M - tm.SLOW_ZONE_M
+    assert speed[slow].max() <= tm.APPROACH_SPEED_MPS * 1.001
+    assert np.all(np.diff(travel) >= 0)
+    # The acceleration stays within its bound (finite differences of the knots' speeds).
+    assert np.abs(np.diff(speed) / np.diff(traj.times_s)).max() <= 0.5 * 1.05
 
 
 @pytest.mark.slow
