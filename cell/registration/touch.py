@@ -418,8 +418,10 @@ def _path_trajectory(
     L = float(s_m[-1])
     grid = np.linspace(0.0, L, max(3, int(math.ceil(L / 1e-4)) + 1))
     ds = grid[1] - grid[0]
-    vmax = np.asarray(speed_mps(grid), float)
-    v = np.minimum(vmax, np.inf)
+    # A node takes the lower limit of the two intervals it bounds: the speed then never
+    # exceeds a limit anywhere inside an interval (the time integration is linear in v).
+    v = np.asarray(speed_mps(grid), float).copy()
+    v[:-1] = np.minimum(v[:-1], v[1:])
     v[0] = v[-1] = 0.0
     for i in range(1, len(v)):
         v[i] = min(v[i], math.sqrt(v[i - 1] ** 2 + 2 * accel_mps2 * ds))
