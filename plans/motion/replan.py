@@ -118,6 +118,12 @@ def planar_offset(T: np.ndarray) -> tuple[float, float, float, float]:
     return float(T[0, 3]), float(T[1, 3]), float(T[2, 3]), math.atan2(T[1, 0], T[0, 0])
 
 
+def _xy_yaw_z(T: np.ndarray) -> tuple[float, float, float, float]:
+    """:class:`Placement`'s arguments for a pose on the floor."""
+    x, y, z, yaw = planar_offset(T)
+    return x, y, yaw, z
+
+
 def floor_displacement(
     T_nominal_measured: np.ndarray, max_tilt_deg: float = MAX_TILT_DEG
 ) -> tuple[np.ndarray, tuple[float, float]]:
@@ -148,9 +154,7 @@ def floor_displacement(
             f"{pitch:.2f} deg), more than the {max_tilt_deg:g} deg a re-plan drops: the robots "
             "stand on the floor; level the mold and register again"
         )
-    x, y, z, yaw = planar_offset(T)
-    out = Placement(x, y, yaw, z).T_mold_robot
-    return out, (roll + 0.0, pitch + 0.0)
+    return Placement(*_xy_yaw_z(T)).T_mold_robot, (roll + 0.0, pitch + 0.0)
 
 
 def _job(man: dict):
@@ -176,10 +180,9 @@ def _planned(jp: dict, name: str, task) -> Evaluation:
         raise LayupError(f"joint_paths.npz has no {exc.args[0]} for {n} paths of {name}") from None
     if len(variants) != n or any(np.isnan(Q).any() for Q in q):
         raise LayupError(f"joint_paths.npz: {name}'s paths are not a verified placement's")
-    x, y, z, yaw = planar_offset(T_mold_robot)
     total = task.n_waypoints
-    return Evaluation(Placement(x, y, yaw, z), True, total, total, (), q, 0.0, 0.0, 0.0, 0.0,
-                      variants, tcps)  # fmt: skip
+    placement = Placement(*_xy_yaw_z(T_mold_robot))
+    return Evaluation(placement, True, total, total, (), q, 0.0, 0.0, 0.0, 0.0, variants, tcps)
 
 
 def _refusal(name: str, ev: Evaluation, task, shown: int = 4) -> str:
@@ -312,8 +315,11 @@ def replan_bundle(
     man = bundle.manifest
     before = man.get("registration", {}).get("T_nominal_measured")
     T_before = np.eye(4) if before is None else np.asarray(before, float)
-    # The source's robots stand at T_before in the nominal frame; move them into T_used's.
+    # The source's robots stand at T_before in the nominal frame; move them into T_used's
+    # (not at all for the source's own displacement, which a product leaves 1e-16 off).
     T_move = np.linalg.inv(T_used) @ T_before
+    if np.abs(T_move - np.eye(4)).max() < 1e-12:
+        T_move = np.eye(4)
     job = _job(man)
     mold = job.mold.load()
     field = mold.distance_field()
@@ -349,10 +355,11 @@ def replan_bundle(
     say("solving every robot's waypoints at its pose in the measured mold frame")
     evaluators, evs, refusals = {}, {}, []
     for k, name in enumerate(ROBOTS):
-        T_new = T_move @ planned[name].placement.T_mold_robot
-        x, y, z, yaw = planar_offset(T_new)
+        where = planned[name].placement
+        if not np.array_equal(T_move, np.eye(4)):
+            where = Placement(*_xy_yaw_z(T_move @ where.T_mold_robot))
         evaluators[name] = ExactEvaluator(tasks[name], tools[name], field, seed=k)
-        ev = evaluators[name].evaluate_warm(Placement(x, y, yaw, z), planned[name])
+        ev = evaluators[name].evaluate_warm(where, planned[name])
         evs[name] = ev
         if not ev.verified:
             refusals.append(_refusal(name, ev, tasks[name]))
@@ -418,8 +425,9 @@ def replan_bundle(
         keep = {k: placed_json[k] for k in kept if k in placed_json}
         (folder / "placements.json").write_text(json.dumps(fresh | keep, indent=1))
         block = {
-            "T_nominal_measured": np.round(T_used, 9).tolist(),
-            "measured": np.round(np.asarray(T_nominal_measured, float), 9).tolist(),
+            # Unrounded: a bundle re-planned again starts from exactly this displacement.
+            "T_nominal_measured": T_used.tolist(),
+            "measured": np.asarray(T_nominal_measured, float).tolist(),
             "offset": {"x_mm": round(x * 1e3, 4), "y_mm": round(y * 1e3, 4),
                        "z_mm": round(z * 1e3, 4), "yaw_deg": round(math.degrees(yaw), 5)},
             "tilt_dropped_deg": {"roll": round(tilt[0], 5), "pitch": round(tilt[1], 5)},

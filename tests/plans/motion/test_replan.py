@@ -183,6 +183,22 @@ def test_the_re_planned_bundle_checks_at_every_sample_as_well_as_the_plan(
 
 
 @pytest.mark.slow
+def test_a_re_planned_bundle_re_plans_for_a_displacement_from_the_nominal_pose(
+    small_bundle, moved, tmp_path
+):
+    T_nm, _, out = moved
+    again = load_bundle(replan_bundle(out, T_nm, tmp_path / "again").out)
+    b = load_bundle(out)
+    for name, (_, q, _) in b.knots.items():
+        np.testing.assert_array_equal(again.knots[name][1], q, err_msg=name)
+    back = load_bundle(replan_bundle(out, np.eye(4), tmp_path / "back").out)
+    a = load_bundle(small_bundle)
+    for name in ("drape", "grasp1", "grasp2"):
+        np.testing.assert_allclose(back.T_mold_robot(name), a.T_mold_robot(name), atol=1e-8)
+    assert back.manifest["registration"]["source_bundle"] == str(out.resolve())
+
+
+@pytest.mark.slow
 def test_a_mold_moved_out_of_reach_is_refused_naming_robot_and_waypoints(small_bundle, tmp_path):
     out = tmp_path / "far"
     with pytest.raises(InfeasibleError) as exc:
