@@ -194,6 +194,7 @@ def register_camera(
     T_world_mold_nominal: np.ndarray,
     prior: Prior = Prior(),
     seed: int = 0,
+    *,
     params: CameraParams = CameraParams(),
     viewpoint_world: np.ndarray | None = None,
 ) -> CameraEstimate:
@@ -305,7 +306,6 @@ def register_camera(
         if all(_spread(c[0], d[0], corners) > params.distinct_m for d in distinct):
             distinct.append(c)
     inside = [c for c in distinct if prior.admits(c[0])]
-    elapsed = time.perf_counter() - t_start
     candidates = tuple((T_wn @ c[0], c[1]) for c in distinct)
     if not inside:
         H, fit, _ = distinct[0]
@@ -326,8 +326,8 @@ def register_camera(
     if fit < params.min_fitness:
         raise RegistrationError(
             f"camera registration: the mold explains only {100 * fit:.0f} % of the points in "
-            f"the {region} (need {100 * params.min_fitness:.0f} %): clear the table round the "
-            "mold, or check that the job's mold is the one on the table"
+            f"the {region} (need {100 * params.min_fitness:.0f} %): check that the job's mold "
+            "is the one on the table, where the plan puts it, with the table round it clear"
         )
     if rmse > params.max_rmse_m:
         raise RegistrationError(
@@ -356,7 +356,7 @@ def register_camera(
         coverage=coverage,
         n_points=scored.size,
         second_best=second,
-        time_s=elapsed if elapsed else time.perf_counter() - t_start,
+        time_s=time.perf_counter() - t_start,
         candidates=candidates,
     )
 
@@ -657,10 +657,13 @@ def _icp(
     matched to the nearest reference samples and edge points to the nearest wall samples;
     the residual is the distance to their tangent planes (a wall's is vertical, so edges
     pull sideways where the skin is too smooth to). One stage per correspondence distance
-    in ``gates`` (m), up to 15 iterations each.
+    in ``gates`` (m), up to 15 iterations each; a stage ends when a step moves the mold by
+    less than a hundredth of its gate (0.1 mm at a 10 mm gate) and turns it less than that
+    over a metre.
     """
     G = np.linalg.inv(H)  # T_mold_nominal
     for gate in gates:
+        tol = 0.01 * gate
         for _ in range(15):
             q, r, n, _ = _matches(cloud, ref, trees, G, gate)
             if len(q) < 6:
@@ -679,7 +682,7 @@ def _icp(
             dT[:3, :3] = _exp_so3(x[:3])
             dT[:3, 3] = x[3:]
             G = dT @ G
-            if np.linalg.norm(x[:3]) < 1e-5 and np.linalg.norm(x[3:]) < 1e-5:
+            if np.linalg.norm(x[:3]) < tol and np.linalg.norm(x[3:]) < tol:
                 break
     return np.linalg.inv(G)
 
@@ -727,11 +730,118 @@ def _coverage(
     return float(np.mean(np.isfinite(dist)))
 
 
+# --- benchmarking ----------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class CameraTrial:
+    """One registration against a known pose (for benchmarks).
+
+    Attributes:
+        T_world_mold_true: Where the mold really was, 4x4.
+        estimate: The estimate, or None if refused.
+        refusal: The refusal's message, or None.
+        offset_error_m: Horizontal error of the mold origin, m (NaN if refused).
+        yaw_error_rad: Absolute yaw error, rad (NaN if refused).
+        corner_error_m: Largest error at a corner of the mold's bounding box, m (NaN if
+            refused): what a tool aiming at the mold would miss by.
+        time_s: Wall time of the registration, s.
+    """
+
+    T_world_mold_true: np.ndarray
+    estimate: CameraEstimate | None
+    refusal: str | None
+    offset_error_m: float
+    yaw_error_rad: float
+    corner_error_m: float
+    time_s: float
+
+
+def random_offsets(
+    n: int,
+    rng: np.random.Generator,
+    max_offset_m: float = 0.05,
+    max_yaw_rad: float = math.radians(10.0),
+) -> list[np.ndarray]:
+    """``n`` random displacements ``T_nominal_mold`` (4x4) of a mold on the table.
+
+    x and y uniform in +-``max_offset_m``, yaw in +-``max_yaw_rad``; place the mold at
+    ``T_world_mold_nominal @ T``.
+    """
+    out = []
+    for _ in range(n):
+        x, y = rng.uniform(-max_offset_m, max_offset_m, 2)
+        T = np.eye(4)
+        T[:3, :3] = rot_z(float(rng.uniform(-max_yaw_rad, max_yaw_rad)))
+        T[:2, 3] = x, y
+        out.append(T)
+    return out
+
+
+def camera_trial(
+    points_world: np.ndarray,
+    mold: Mold,
+    T_world_mold_true: np.ndarray,
+    T_world_mold_nominal: np.ndarray,
+    prior: Prior = Prior(),
+    seed: int = 0,
+    *,
+    params: CameraParams = CameraParams(),
+    viewpoint_world: np.ndarray | None = None,
+) -> CameraTrial:
+    """Register one cloud of a mold whose true pose is known and measure the error."""
+    t0 = time.perf_counter()
+    T_true = np.asarray(T_world_mold_true, dtype=float)
+    try:
+        est = register_camera(points_world, mold, T_world_mold_nominal, prior, seed,
+                              params=params, viewpoint_world=viewpoint_world)  # fmt: skip
+    except RegistrationError as exc:
+        nan = math.nan
+        return CameraTrial(T_true, None, str(exc), nan, nan, nan, time.perf_counter() - t0)
+    D = np.linalg.inv(T_true) @ est.T_world_mold
+    corners = _footprint_corners(mold)
+    return CameraTrial(
+        T_true,
+        est,
+        None,
+        float(np.hypot(*(est.T_world_mold[:2, 3] - T_true[:2, 3]))),
+        abs(yaw_tilt(D[:3, :3])[0]),
+        _spread(est.T_world_mold, T_true, corners),
+        time.perf_counter() - t0,
+    )
+
+
+def summarize_trials(trials: list[CameraTrial]) -> dict:
+    """Median, 95th percentile and maximum of the errors (mm, deg) and times (s), refusals."""
+    ok = [t for t in trials if t.estimate is not None]
+
+    def stats(values: list[float], scale: float) -> dict:
+        if not values:
+            return {"median": None, "p95": None, "max": None}
+        v = np.asarray(values) * scale
+        return {"median": float(np.median(v)), "p95": float(np.percentile(v, 95)),
+                "max": float(v.max())}  # fmt: skip
+
+    return {
+        "trials": len(trials),
+        "answered": len(ok),
+        "refused": len(trials) - len(ok),
+        "refusals": sorted({t.refusal for t in trials if t.refusal is not None}),
+        "offset_error_mm": stats([t.offset_error_m for t in ok], 1e3),
+        "yaw_error_deg": stats([t.yaw_error_rad for t in ok], 180.0 / math.pi),
+        "corner_error_mm": stats([t.corner_error_m for t in ok], 1e3),
+        "time_s": stats([t.time_s for t in trials], 1.0),
+    }
+
+
 __all__ = [
     "CameraEstimate",
     "CameraParams",
+    "CameraTrial",
     "Prior",
+    "camera_trial",
     "capture_cloud",
+    "feature_voxel",
     "fuse_frames",
+    "random_offsets",
     "register_camera",
+    "summarize_trials",
 ]
