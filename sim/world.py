@@ -56,6 +56,8 @@ class WorldOptions:
         ply_hz: Rate at which the ply settles, Hz.
         mismatch: Emulated vs planned ply material.
         ply: Whether to emulate the ply at all.
+        ply_at_start: The ply is in the cell from the start; False: it comes with
+            :meth:`World.load_ply`, after the setup phase (registration sees a bare mold).
         ply_contact: Keep free ply nodes off the mold (needs the mold's distance field).
         noise: Depth camera error model.
         heater_time_constant_s: Air temperature time constant, s.
@@ -87,6 +89,7 @@ class WorldOptions:
     ply_hz: float = 25.0
     mismatch: MaterialMismatch = MaterialMismatch()
     ply: bool = True
+    ply_at_start: bool = True
     ply_contact: bool = True
     noise: DepthNoise = DepthNoise()
     heater_time_constant_s: float = 1.5
@@ -207,7 +210,7 @@ class World:
         self.heaters: dict[str, HeaterModel] = {}
         self.cameras: dict[str, CameraModel] = {}
         self.ply: EmulatedPly | None = None
-        if opt.ply:
+        if opt.ply and opt.ply_at_start:
             self.ply = self._make_ply()
         self._ply_every = max(1, int(round(opt.physics_hz / opt.ply_hz)))
         self._ply_key: bytes | None = None
@@ -589,6 +592,18 @@ class World:
                     self.ply.take_from_hand(gripper)
             g.holding = n > 0
             return n
+
+    def load_ply(self) -> None:
+        """The operator brings the ply into the cell (a world made with ``ply_at_start=False``).
+
+        It arrives as the drape's start has it: the seed region tacked on the mold. Nothing
+        happens if the ply is there already or the world emulates none.
+        """
+        with self.lock:
+            if self.ply is None and self.options.ply:
+                self.ply = self._make_ply()
+                self._ply_key = None
+                self._update_ply()
 
     def present_ply(self, gripper: str, nodes: np.ndarray, p_world: np.ndarray) -> None:
         """The operator holds ply nodes (k, 2) at world points (k, 3) for ``gripper`` to take.

@@ -476,3 +476,15 @@ def test_ply_worker_and_render_worker_stream_the_frames_of_an_in_process_ply():
     for t in common:
         np.testing.assert_allclose(streamed[t], inline[t], atol=1e-5)
     assert np.abs(inline[0.8] - inline[0.2]).max() > 0.01  # the lifted ply shows in them
+
+
+def test_a_ply_loaded_after_the_setup_phase_is_not_there_before():
+    with World(WorldOptions(ply_at_start=False)) as w:
+        assert w.ply is None
+        assert w.ply_snapshot()["positions"].size == 0
+        w.run(0.02)
+        w.load_ply()
+        snap = w.ply_snapshot()
+        assert snap["positions"].ndim == 3 and snap["tacked"].any()
+        w.load_ply()  # a second load changes nothing
+        np.testing.assert_array_equal(w.ply_snapshot()["tacked"], snap["tacked"])
