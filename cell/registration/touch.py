@@ -65,6 +65,11 @@ ABOVE_M = 0.05
 #: and how long the roller settles on its contact before the joints are read, s.
 POLL_S = 0.005
 SETTLE_S = 0.2
+#: Curvature below which a surface counts as flat for choosing touches, 1/m (a 0.5 m radius).
+FLAT_CURVATURE_M_INV = 2.0
+#: A candidate's roller may come this much closer to the mold elsewhere than at the probe
+#: point, m (the check that the touch meets what it is meant to).
+CONTACT_CHECK_M = 5e-5
 #: Candidate spacing along edges and on the top, m; and the inset from corners and walls.
 CANDIDATE_SPACING_M = 0.025
 INSET_M = 0.03
@@ -79,12 +84,15 @@ class Probe:
         normal_mold: Outward unit normal of the contact (3,): the approach comes along minus it.
         axle_mold: Unit direction of the roller's axle (3,), perpendicular to the normal.
         label: What it is, for messages ("edge -y at x=+0.100", "top at (+0.050, -0.020)").
+        curvature_m_inv: Largest principal curvature of the surface there, 1/m (0 on a
+            flat face or a straight edge).
     """
 
     point_mold: np.ndarray
     normal_mold: np.ndarray
     axle_mold: np.ndarray
     label: str
+    curvature_m_inv: float = 0.0
 
     def axle_centre(self, radius_m: float, offset_m: float = 0.0) -> np.ndarray:
         """The axle centre (3,) when the roller is ``offset_m`` off the contact (mold frame)."""
@@ -96,12 +104,16 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
-def candidate_probes(mold, spacing_m: float = CANDIDATE_SPACING_M) -> list[Probe]:
+def candidate_probes(mold, spacing_m: float = CANDIDATE_SPACING_M, radius_m: float | None = None,
+                     surface: MoldSurface | None = None) -> list[Probe]:  # fmt: skip
     """Probes a roller can take on ``mold``: the side walls' top edges and the top surface.
 
     Edges are touched from outside and above at :data:`EDGE_ANGLE_RAD`, with the axle along
-    the edge; top points where the surface is flat or convex along the axle (a concave
-    surface would meet a real roller at its ends, not at its mid-width circle).
+    the edge; top points (flange and skin) where the surface is flat or convex along the axle
+    (a concave surface would meet a real roller at its ends, not at its mid-width circle).
+    Given the roller's ``radius_m`` and the mold's exact ``surface``, a probe whose roller
+    would meet the mold anywhere but at the probe point (a rising skin beside a flange point)
+    is left out.
     """
     fp = mold.footprint
     out: list[Probe] = []
@@ -122,28 +134,57 @@ def candidate_probes(mold, spacing_m: float = CANDIDATE_SPACING_M) -> list[Probe
             axle = np.array([1.0, 0.0, 0.0]) if along == 0 else np.array([0.0, 1.0, 0.0])
             where = f"{'x' if along == 0 else 'y'}={t:+.3f}"
             out.append(Probe(np.array([*xy, z]), normal, axle, f"edge {name} at {where}"))
-    gu = np.arange(fp.u_min + INSET_M, fp.u_max - INSET_M + 1e-9, spacing_m)
-    gv = np.arange(fp.v_min + INSET_M, fp.v_max - INSET_M + 1e-9, spacing_m)
+    inset = min(INSET_M, max(0.5 * mold.flange_m, 0.005))
+    gu = _grid(fp.u_min + inset, fp.u_max - inset, spacing_m)
+    gv = _grid(fp.v_min + inset, fp.v_max - inset, spacing_m)
     xy = np.stack(np.meshgrid(gu, gv, indexing="ij"), -1).reshape(-1, 2)
     if len(xy):
         z = mold.height(xy)
         n = _unit(mold.normal(xy))
-        for p, zi, ni in zip(xy, z, n, strict=True):
+        H = _hessians(mold, xy)
+        for p, zi, ni, Hi in zip(xy, z, n, H, strict=True):
             # The axle along whichever horizontal direction the surface bends less concavely.
-            best = None
-            for d in (np.array([1.0, 0.0]), np.array([0.0, 1.0])):
-                h = 2e-3
-                zz = mold.height(np.stack([p - h * d, p, p + h * d]))
-                curv = (zz[0] - 2 * zz[1] + zz[2]) / h**2  # > 0: concave along d
-                if best is None or curv < best[0]:
-                    best = (curv, d)
-            curv, d = best
-            if curv > 1.0 / 0.3:  # concave tighter than a 300 mm radius
+            d = np.array([1.0, 0.0]) if Hi[0, 0] <= Hi[1, 1] else np.array([0.0, 1.0])
+            if float(d @ Hi @ d) > 1.0 / 0.3:  # concave tighter than a 300 mm radius
                 continue
             axle = _unit(np.array([d[0], d[1], 0.0]) - np.dot([d[0], d[1], 0.0], ni) * ni)
+            kappa = float(np.abs(np.linalg.eigvalsh(Hi)).max())
             out.append(Probe(np.array([p[0], p[1], zi]), ni, axle,
-                             f"top at ({p[0]:+.3f}, {p[1]:+.3f})"))  # fmt: skip
+                             f"top at ({p[0]:+.3f}, {p[1]:+.3f})", kappa))  # fmt: skip
+    if radius_m is not None and surface is not None and out:
+        A = np.array([q.axle_centre(radius_m) for q in out])
+        gap = np.linalg.norm(A - surface.closest(A), axis=1)
+        out = [q for q, g in zip(out, gap, strict=True) if g >= radius_m - CONTACT_CHECK_M]
     return out
+
+
+def _grid(lo: float, hi: float, step: float) -> np.ndarray:
+    """Points from ``lo`` to ``hi`` (both included) at most ``step`` apart."""
+    if hi < lo:
+        return np.zeros(0)
+    return np.linspace(lo, hi, int(math.ceil((hi - lo) / step - 1e-9)) + 1)
+
+
+def _hessians(mold, xy: np.ndarray, h: float = 2e-3) -> np.ndarray:
+    """Second derivatives of the mold's top at ``xy`` (n, 2), by central differences (n, 2, 2)."""
+    ex, ey = np.array([h, 0.0]), np.array([0.0, h])
+    f = lambda q: mold.height(q)  # noqa: E731
+    f0 = f(xy)
+    fxx = (f(xy + ex) - 2 * f0 + f(xy - ex)) / h**2
+    fyy = (f(xy + ey) - 2 * f0 + f(xy - ey)) / h**2
+    fxy = (f(xy + ex + ey) - f(xy + ex - ey) - f(xy - ex + ey) + f(xy - ex - ey)) / (4 * h**2)
+    return np.stack([np.stack([fxx, fxy], -1), np.stack([fxy, fyy], -1)], -2)
+
+
+def weight(probe: Probe) -> float:
+    """How much a touch there is worth, in (0, 1]: less where the surface curves.
+
+    A curved surface's touch depends on what a flat one's does not: the roller's exact radius
+    and cover, and the surface's own form error against its CAD (a machined skin's, or the
+    emulator's 1 cm facets'); a flat face or a straight edge is a datum. Curvatures below
+    :data:`FLAT_CURVATURE_M_INV` count as flat.
+    """
+    return 1.0 / math.sqrt(1.0 + (probe.curvature_m_inv / FLAT_CURVATURE_M_INV) ** 2)
 
 
 def _rows(points: np.ndarray, normals: np.ndarray, centre: np.ndarray, scale_m: float):
@@ -160,7 +201,7 @@ def information(probes: Sequence[Probe], centre: np.ndarray, scale_m: float) -> 
     """
     P = np.array([p.point_mold for p in probes]).reshape(-1, 3)
     N = np.array([p.normal_mold for p in probes]).reshape(-1, 3)
-    J = _rows(P, N, centre, scale_m)
+    J = _rows(P, N, centre, scale_m) * np.array([weight(p) for p in probes])[:, None]
     return J.T @ J
 
 
@@ -181,7 +222,7 @@ def choose_probes(
     centre = np.zeros(3) if centre is None else np.asarray(centre, float)
     P = np.array([p.point_mold for p in candidates])
     N = np.array([p.normal_mold for p in candidates])
-    J = _rows(P, N, centre, scale_m)
+    J = _rows(P, N, centre, scale_m) * np.array([weight(p) for p in candidates])[:, None]
     A = 1e-6 * np.eye(6)
     chosen: list[int] = []
     refused: set[int] = set()
