@@ -24,6 +24,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "cell.commands.place",
     "cell.commands.plan",
     "cell.commands.verify",
+    "cell.commands.register",
     "cell.commands.run",
     "cell.commands.capability",
     "cell.commands.bench",

@@ -40,6 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--emulated-operator", action="store_true",
                    help="on the emulator, a person repairs what each intervention asks for, "
                    "then acknowledges and unholds (unattended runs)")  # fmt: skip
+    p.add_argument("--no-register", action="store_true",
+                   help="skip the setup phase: run the plan for the mold's nominal (or "
+                   "already registered) pose without measuring it")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the run's summary as JSON")
     p.set_defaults(func=run)
 
@@ -60,12 +63,16 @@ def run(args: argparse.Namespace) -> int:
             Path(args.config), Path(args.plan), Path(args.out), faults=args.faults,
             script=args.script, seed=args.seed, in_process=args.in_process,
             camera_check=not args.no_camera_check, emulated_operator=args.emulated_operator,
+            register=not args.no_register,
         )  # fmt: skip
     t0 = time.perf_counter()
     summary = execute(setup)
     summary["wall_s"] = round(time.perf_counter() - t0, 3)
     cyc = summary.get("cycle_time_s") or 0.0
-    summary["realtime_factor"] = round(cyc / summary["wall_s"], 2) if summary["wall_s"] else 0
+    # Of the execution: the setup phase (registration, re-plan) is not part of the cycle.
+    setup_s = (summary.get("registration") or {}).get("time_s", 0.0) or 0.0
+    run_s = summary["wall_s"] - setup_s
+    summary["realtime_factor"] = round(cyc / run_s, 2) if run_s > 0 else 0
     (setup.run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if args.json:
         print(json.dumps(summary, indent=2))

@@ -35,6 +35,7 @@ class RunSetup:
     in_process: bool = False
     camera_check: bool = True
     emulated_operator: bool = False
+    register: bool = True
     resumed: bool = False
 
     @classmethod
@@ -46,9 +47,7 @@ class RunSetup:
         setup = cls(run_dir, str(config.resolve()), str(plan.resolve()), **kw)
         setup.validate()
         run_dir.mkdir(parents=True, exist_ok=True)
-        d = asdict(setup)
-        d["run_dir"] = str(run_dir.resolve())
-        (run_dir / RUN_FILE).write_text(json.dumps(d, indent=2) + "\n")
+        _save(setup)
         return setup
 
     @classmethod
@@ -98,7 +97,18 @@ def _emulated(config) -> bool:
     return False
 
 
-def _emulator_inputs(config, bundle, seed: int):
+def T_world_mold(bundle) -> np.ndarray:
+    """Where ``bundle`` has the mold in the world, 4x4.
+
+    The world is the nominal mold frame (the emulator's, and a real cell's by definition of
+    its configured robot poses); a registered bundle is planned for the mold displaced by its
+    ``registration.T_nominal_measured``.
+    """
+    reg = bundle.manifest.get("registration") or {}
+    return np.asarray(reg.get("T_nominal_measured", np.eye(4)), float)
+
+
+def _emulator_inputs(config, bundle, seed: int, ply: bool = True, ply_at_start: bool = True):
     """World options, robot poses and start joints for an emulated run of ``bundle``."""
     from sim.world import WorldOptions
 
@@ -107,9 +117,12 @@ def _emulator_inputs(config, bundle, seed: int):
         raise LayupError(f"the emulator builds built-in molds only; this plan's mold is "
                          f"{mold.get('source')}")  # fmt: skip
     roles = config.plan_roles
-    poses = {roles[r]: bundle.T_mold_robot(r) for r in roles}
+    T = T_world_mold(bundle)
+    poses = {roles[r]: T @ bundle.T_mold_robot(r) for r in roles}
     q0 = {roles[r]: np.asarray(bundle.manifest["robots"][r]["home_q_rad"]) for r in roles}
-    return WorldOptions(mold=mold["name"], seed=seed, ply_worker=True), poses, q0
+    opts = WorldOptions(mold=mold["name"], seed=seed, ply_worker=ply, ply=ply,
+                        ply_at_start=ply_at_start)  # fmt: skip
+    return opts, poses, q0
 
 
 class InProcessCell:
@@ -118,12 +131,13 @@ class InProcessCell:
     Fast to start, but it dies with the process: a crash cannot be resumed from it.
     """
 
-    def __init__(self, config, bundle, seed: int) -> None:
+    def __init__(self, config, bundle, seed: int, ply: bool = True,
+                 ply_at_start: bool = True) -> None:  # fmt: skip
         from cell.config import build_cell
         from drivers.pybullet.clock import SimClock
         from drivers.pybullet.worlds import world_for_config
 
-        opts, poses, q0 = _emulator_inputs(config, bundle, seed)
+        opts, poses, q0 = _emulator_inputs(config, bundle, seed, ply, ply_at_start)
         self.world = world_for_config(config, opts, poses=poses, q0=q0)
         self.devices = build_cell(config, world=self.world)
         self.clock = SimClock(self.world)
@@ -148,19 +162,48 @@ class InProcessCell:
         self.world.close()
 
 
+def emulated_cell(config, bundle, seed: int, offset=None, ply: bool = True):
+    """An emulated cell in this process for ``bundle``, its devices up: ``(emu, cell)``.
+
+    ``offset`` ``(dx_m, dy_m, dyaw_rad)`` misplaces the emulated mold first (the mold
+    misplacement fault). Refuses a configuration that is not emulated.
+    """
+    from cell.execution.cell import Cell
+    from sim import faults as flt
+
+    if not _emulated(config):
+        raise LayupError("registering a real cell needs its drivers' motion hooks, which "
+                         "no real robot driver implements yet; use an emulated configuration")
+    emu = InProcessCell(config, bundle, seed, ply=ply)
+    try:
+        if offset is not None:
+            dx, dy, dyaw = offset
+            emu.world.set_mold_pose(emu.world.T_world_mold_nominal
+                                    @ flt.MoldMisplacement(dx, dy, 0.0, dyaw).offset())  # fmt: skip
+        T = T_world_mold(bundle)
+        poses = {r: T @ bundle.T_mold_robot(r) for r in config.plan_roles}
+        cell = Cell.from_config(config, emu.devices, emu.clock, T_world_robot=poses)
+        cell.bring_up()
+    except BaseException:
+        emu.close()
+        raise
+    return emu, cell
+
+
 class RemoteCell:
     """An emulated cell in a process of its own (``cell.emulated``): it survives a crash here.
 
     A new run launches it; a resumed run reconnects to the one its folder names.
     """
 
-    def __init__(self, config, bundle, seed: int, run_dir: Path, resume: bool) -> None:
+    def __init__(self, config, bundle, seed: int, run_dir: Path, resume: bool,
+                 ply_at_start: bool = True) -> None:  # fmt: skip
         from cell.emulated import EmulatorSpec, connect, launch
 
         if resume:
             self.handle = connect(run_dir)
         else:
-            opts, poses, q0 = _emulator_inputs(config, bundle, seed)
+            opts, poses, q0 = _emulator_inputs(config, bundle, seed, ply_at_start=ply_at_start)
             self.handle = launch(EmulatorSpec(config.source, opts, poses, q0), run_dir)
         self.devices = self.handle.devices(config)
         self.clock = self.handle.clock()
@@ -206,39 +249,66 @@ def _load_ply(emu, config, bundle) -> None:
         nodes = np.asarray(first["nodes"], int)
         half = 0.5 * (draped[tuple(nodes[1])] - draped[tuple(nodes[0])])
         centre = np.asarray(first["location_m"], float)
-        p_world = np.stack([centre - half, centre + half])  # the mold stands at the origin
+        p_mold = np.stack([centre - half, centre + half])
+        T = T_world_mold(bundle)
+        p_world = p_mold @ T[:3, :3].T + T[:3, 3]
         emu.call("present_ply", grippers[config.plan_roles[robot["name"]]], nodes, p_world)
 
 
 def execute(setup: RunSetup) -> dict:
-    """Run (or resume) and return the summary."""
+    """Run (or resume) and return the summary.
+
+    A new run first registers the mold and re-plans for it (``setup.register``): the ply is
+    loaded after that, as in a real cell's setup phase. The registered bundle, in the run
+    folder's ``plan/``, is what the run executes and what a resume reads.
+    """
     from cell.execution.cell import Cell
     from cell.execution.manager import ExecutionManager
     from cell.execution.monitor import Monitor
     from cell.execution.operator import OperatorInput
-    from plans.mold import builtin as builtin_mold
 
     config, bundle, program, faults, script = setup.load()
     if not _emulated(config):
         raise LayupError("running a real cell needs its drivers' motion hooks, which no real "
                          "robot driver implements yet; use an emulated configuration")  # fmt: skip
-    if setup.in_process:
-        emu = InProcessCell(config, bundle, setup.seed)
-    else:
-        emu = RemoteCell(config, bundle, setup.seed, setup.run_dir, setup.resumed)
     journal = Journal.open(setup.run_dir / JOURNAL_FILE)
-    if not setup.resumed:
-        _load_ply(emu, config, bundle)
+    registered = next((r for r in journal.records if r.get("what") == "registered"), None)
+    if registered is not None and setup.plan != registered["plan"]:
+        # Cut between the registration's record and run.json's update: finish the update.
+        setup.plan = registered["plan"]
+        _save(setup)
+        config, bundle, program, faults, script = setup.load()
+    defer_ply = setup.register and registered is None
+    if setup.in_process:
+        emu = InProcessCell(config, bundle, setup.seed, ply_at_start=not defer_ply)
+    else:
+        emu = RemoteCell(config, bundle, setup.seed, setup.run_dir, setup.resumed,
+                         ply_at_start=not defer_ply)  # fmt: skip
     try:
-        T_world_mold = np.eye(4)
-        poses = {r: T_world_mold @ bundle.T_mold_robot(r) for r in config.plan_roles}
+        wiring = _FaultWiring(emu, faults, journal, config) if faults is not None else None
+        if wiring is not None:
+            if any(e.kind == "crash" for e in faults.entries) and setup.in_process:
+                raise LayupError("a crash fault needs the emulated cell in its own process; "
+                                 "drop --in-process")  # fmt: skip
+            wiring.start_faults(emu.clock.now_s())
+        if defer_ply:
+            emu.clock.sleep(0.01)  # the start-of-run faults (a misplaced mold) take effect
+            bundle, program = _register(setup, config, bundle, emu, journal)
+            emu.call("load_ply")
+        if not any(r.get("what") == "ply_loaded" for r in journal.records):
+            _load_ply(emu, config, bundle)
+            journal.event(what="ply_loaded")
+        T_wm = T_world_mold(bundle)
+        poses = {r: T_wm @ bundle.T_mold_robot(r) for r in config.plan_roles}
         cell = Cell.from_config(config, emu.devices, emu.clock, T_world_robot=poses)
-        cell.check_placement(T_world_mold, {r: bundle.T_mold_robot(r) for r in cell.robots})
-        with np.load(Path(setup.plan) / "drape.npz") as d:
+        cell.check_placement(T_wm, {r: bundle.T_mold_robot(r) for r in cell.robots})
+        with np.load(Path(bundle.folder) / "drape.npz") as d:
             nodes, stage, link = d["nodes"], d["stage"], float(d["link_m"])
-        mold = builtin_mold(bundle.manifest["mold"]["name"])
+        from cell.commands.register import bundle_mold
+
+        mold = bundle_mold(bundle)
         evidence = setup.run_dir / "evidence"
-        monitor = Monitor(program.drape_force_n, mold, T_world_mold, nodes, stage, link,
+        monitor = Monitor(program.drape_force_n, mold, T_wm, nodes, stage, link,
                           evidence, camera_check=setup.camera_check)  # fmt: skip
         operator = (EmulatedOperator(script, emu, config, bundle) if setup.emulated_operator
                     else OperatorInput(script))  # fmt: skip
@@ -246,13 +316,15 @@ def execute(setup: RunSetup) -> dict:
                                    evidence)  # fmt: skip
         if isinstance(operator, EmulatedOperator):
             operator.manager = manager
-        if faults is not None:
-            if any(e.kind == "crash" for e in faults.entries) and setup.in_process:
-                raise LayupError("a crash fault needs the emulated cell in its own process; "
-                                 "drop --in-process")  # fmt: skip
-            _FaultWiring(emu, faults, manager, config).install()
+        if wiring is not None:
+            wiring.install(manager)
         record = manager.run()
         summary = _summary(manager, record, program, emu, journal)
+        reg_file = Path(bundle.folder) / "registration.json"
+        if setup.register and reg_file.is_file():
+            reg = json.loads(reg_file.read_text())
+            summary["registration"] = {k: reg[k] for k in ("estimated", "camera_only",
+                                       "touch_points", "replanned", "time_s")}  # fmt: skip
         # For the run's record only (crash benchmarks compare it): the emulated ply as laid.
         snap = emu.call("ply_snapshot")
         np.savez_compressed(setup.run_dir / "ply_final.npz", **snap)
@@ -260,6 +332,43 @@ def execute(setup: RunSetup) -> dict:
     finally:
         journal.close()
         emu.close()
+
+
+def _register(setup: RunSetup, config, bundle, emu, journal):
+    """Register the mold, re-plan into ``RUN_DIR/plan`` and make the run use that bundle.
+
+    Returns the registered ``(bundle, program)``. ``run.json`` then names the registered
+    bundle, so that a resumed run continues with it.
+    """
+    from cell.commands.register import register_and_replan
+    from cell.execution.cell import Cell
+    from cell.execution.program import build_program
+    from plans.motion.bundle import load_bundle
+
+    T = T_world_mold(bundle)
+    poses = {r: T @ bundle.T_mold_robot(r) for r in config.plan_roles}
+    cell = Cell.from_config(config, emu.devices, emu.clock, T_world_robot=poses)
+    cell.bring_up()
+    out = setup.run_dir / "plan"
+    result = register_and_replan(cell, bundle, out, setup.seed,
+                                 lambda m: log.info("setup: %s", m))  # fmt: skip
+    # The journal first: a run cut after it resumes with the registered bundle (and fixes
+    # run.json), one cut before it registers again from the bundle run.json still names.
+    journal.event(what="registered", estimated=result["estimated"],
+                  replanned=result["replanned"], plan=str(out.resolve()),
+                  setup_s=result["time_s"])  # fmt: skip
+    setup.plan = str(out.resolve())
+    _save(setup)
+    bundle = load_bundle(out)
+    return bundle, build_program(bundle)
+
+
+def _save(setup: RunSetup) -> None:
+    """Write ``run.json`` for ``setup`` (what a resume reads)."""
+    d = asdict(setup)
+    d["run_dir"] = str(Path(setup.run_dir).resolve())
+    d.pop("resumed")
+    (Path(setup.run_dir) / RUN_FILE).write_text(json.dumps(d, indent=2) + "\n")
 
 
 class EmulatedOperator:
@@ -339,7 +448,8 @@ class EmulatedOperator:
         gripper = next(s.name for s in self.config.of_kind("gripper") if s.mounted_on == robot)
         with np.load(Path(self.bundle.folder) / "drape.npz") as d:
             draped = d["nodes"]
-        half = 0.5 * (draped[tuple(nodes[1])] - draped[tuple(nodes[0])])
+        half = T_world_mold(self.bundle)[:3, :3] @ (
+            0.5 * (draped[tuple(nodes[1])] - draped[tuple(nodes[0])]))
         tcp = self.emu.tcp(robot)[:3, 3]
         self.emu.call("present_ply", gripper, nodes, np.stack([tcp - half, tcp + half]))
         return f"put nodes {nodes.tolist()} back between the fingers of {gripper}"
@@ -354,24 +464,24 @@ class _FaultWiring:
     ``layup run --resume``.
     """
 
-    def __init__(self, emu, faults, manager, config) -> None:
-        self.emu, self.faults, self.manager, self.config = emu, faults, manager, config
+    def __init__(self, emu, faults, journal, config) -> None:
+        self.emu, self.faults, self.journal, self.config = emu, faults, journal, config
+        self.manager = None
         self._stages_seen: set[int] = set()
         self._crash_at: float | None = None
-        done = {r.get("fault") for r in manager.journal.records if r.get("what") == "fault"}
-        self._done = done
+        self._done = {r.get("fault") for r in journal.records if r.get("what") == "fault"}
 
-    def install(self) -> None:
-        """Hook into the manager's steps and ticks; inject the start-of-run faults."""
-        self.manager.step_hooks.append(self._on_step)
-        self.manager.tick_hooks.append(self._on_tick)
+    def start_faults(self, now_s: float) -> None:
+        """Inject the start-of-run faults (no stage): before the setup phase sees the cell."""
         for i, e in enumerate(self.faults.entries):
             if e.stage is None:
-                self._inject(i, e, self.emu_time())
+                self._inject(i, e, now_s)
 
-    def emu_time(self) -> float:
-        """The emulator's time now, s."""
-        return self.manager.cell.clock.now_s()
+    def install(self, manager) -> None:
+        """Hook into the manager's steps and ticks."""
+        self.manager = manager
+        manager.step_hooks.append(self._on_step)
+        manager.tick_hooks.append(self._on_tick)
 
     def _on_step(self, step, t_s: float) -> None:
         first = step.stage not in self._stages_seen
@@ -402,7 +512,7 @@ class _FaultWiring:
         if key in self._done:
             return  # injected before a crash: a resumed run does not repeat it
         self._done.add(key)
-        self.manager.journal.event(what="fault", fault=key, at_s=at_s)
+        self.journal.event(what="fault", fault=key, at_s=at_s)
         if e.kind == "crash":
             self._crash_at = at_s
             return
