@@ -18,6 +18,7 @@ BENCH_MODULES: tuple[str, ...] = (
     "cell.bench.sim",
     "cell.bench.motion",
     "cell.bench.run",
+    "cell.bench.register",
 )
 
 
