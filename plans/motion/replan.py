@@ -224,13 +224,13 @@ def _write_atomic(out: Path, fill: Callable[[Path], None]) -> None:
     replaced as a whole; on any error nothing of the new bundle is left and ``out`` is as it
     was.
     """
-    if out.exists() and not out.is_dir():
-        raise LayupError(f"'{out}' exists and is not a folder; choose another path")
-    if out.is_dir() and any(out.iterdir()) and not (out / "plan.json").is_file():
-        raise LayupError(f"'{out}' is a folder that is not a plan bundle; choose another path")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
+    _check_out(out)
     old = None
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
+    except OSError as exc:
+        raise LayupError(f"cannot write a bundle to '{out}': {exc}") from None
     try:
         fill(tmp)
         if out.exists():
@@ -238,13 +238,23 @@ def _write_atomic(out: Path, fill: Callable[[Path], None]) -> None:
             old.rmdir()
             out.rename(old)
         tmp.rename(out)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
         if old is not None and not out.exists():
             old.rename(out)
+        if isinstance(exc, OSError):
+            raise LayupError(f"cannot write a bundle to '{out}': {exc}") from None
         raise
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+
+
+def _check_out(out: Path) -> None:
+    """Refuse an ``out`` that a bundle may not replace."""
+    if out.exists() and not out.is_dir():
+        raise LayupError(f"'{out}' exists and is not a folder; choose another path")
+    if out.is_dir() and any(out.iterdir()) and not (out / "plan.json").is_file():
+        raise LayupError(f"'{out}' is a folder that is not a plan bundle; choose another path")
 
 
 def replan_bundle(
@@ -273,7 +283,8 @@ def replan_bundle(
     for, 4x4; execution puts the mold at ``T_world_mold_nominal @ T_nominal_measured``),
     ``measured`` (the displacement as given), ``tilt_dropped_deg``, ``source_bundle`` and
     ``replan_s``. A source that was itself re-planned is re-planned from its robots' poses
-    and joints, for a displacement still from the nominal pose.
+    and joints, for a displacement still from the nominal pose (its grasp tasks are built
+    beside its draping arm, as planning builds them beside the planned one).
 
     Args:
         src: the plan bundle (as ``layup plan`` writes it).
@@ -282,7 +293,8 @@ def replan_bundle(
             may be ``src``).
         workers: processes the strokes are timed on.
         log: called with a short line as each phase starts.
-        max_tilt_deg: largest roll or pitch of the mold dropped as noise (deg).
+        max_tilt_deg: largest tilt of the mold (its z axis from the vertical) dropped as
+            noise (deg).
         pictures: also draw ``layout.png`` and ``timeline.png`` (a second or two); the
             pictures that do not depend on the placement are copied either way, the others
             left out.
@@ -294,7 +306,8 @@ def replan_bundle(
         InfeasibleError: the mold is tilted, or a robot no longer verifies at its pose (one
             line: robot, waypoints, constraint), or a motion cannot be planned; nothing is
             written.
-        LayupError: the bundle cannot be read or ``out`` is not writable.
+        LayupError: the bundle cannot be read, ``out`` is a file or a folder that is not a
+            bundle (checked first), or it cannot be written.
     """
     say = log or (lambda msg: None)
     t_start = t = time.perf_counter()
@@ -308,6 +321,7 @@ def replan_bundle(
 
     src, out = Path(src), Path(out)
     T_used, tilt = floor_displacement(T_nominal_measured, max_tilt_deg)
+    _check_out(out)
     say("reading the bundle")
     from plans.drape.result import DrapeResult
 
@@ -323,14 +337,14 @@ def replan_bundle(
     job = _job(man)
     mold = job.mold.load()
     field = mold.distance_field()
-    result = DrapeResult.load(src / "drape.npz")
     try:
+        result = DrapeResult.load(src / "drape.npz")
         grasp_json = json.loads((src / "grasp.json").read_text())
         with np.load(src / "joint_paths.npz") as z:
             jp = {k: np.array(z[k]) for k in z.files}
         placed_json = json.loads((src / "placements.json").read_text())
     except (OSError, ValueError) as exc:
-        raise LayupError(f"plan bundle '{src}': cannot read its placement files: {exc}") from None
+        raise LayupError(f"plan bundle '{src}': cannot read its plan files: {exc}") from None
     lap("load")
 
     say("rebuilding the robots' tasks")

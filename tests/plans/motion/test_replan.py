@@ -68,6 +68,15 @@ def test_a_tilted_mold_is_refused_naming_the_tilt_and_nothing_is_written(tmp_pat
     assert not out.exists()
 
 
+def test_an_out_folder_that_is_not_a_bundle_is_refused_before_any_work(tmp_path):
+    out = tmp_path / "notes"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    with pytest.raises(LayupError, match="not a plan bundle"):
+        replan_bundle(tmp_path / "missing", np.eye(4), out)
+    assert [p.name for p in out.iterdir()] == ["keep.txt"]
+
+
 def test_a_non_rigid_displacement_is_refused(tmp_path):
     T = np.eye(4)
     T[0, 0] = 1.1
@@ -229,7 +238,7 @@ def test_a_failure_while_writing_leaves_an_existing_bundle_as_it_was(
         raise OSError("disk full")
 
     monkeypatch.setattr(replan, "write_bundle", broken)
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(LayupError, match="disk full"):
         replan_bundle(small_bundle, displacement(0.002, 0.0, 0.0), out)
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     assert [p.name for p in tmp_path.iterdir()] == ["bundle"]
