@@ -3,10 +3,6 @@
 FPFH features (Open3D), a seeded numpy RANSAC confined to the plan's prior, then
 point-to-plane ICP; refuses (:class:`RegistrationError`) rather than answer a pose it cannot
 vouch for. Talks to the camera through ``cell.hal`` only; never to the emulator or a driver.
-
-Frames: ``world`` (the cell's), ``nominal`` (the mold frame where the plan put it,
-``T_world_mold_nominal``) and ``mold`` (the mold frame where it really is). Everything is
-computed in the nominal frame, where the prior is simply a bound on the pose's size.
 """
 
 from __future__ import annotations
@@ -51,14 +47,14 @@ class Prior:
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"prior {name} must be finite and >= 0, got {v}")
 
-    def admits(self, T_nominal_mold: np.ndarray, slack: float = 1.0) -> bool:
-        """Whether a pose in the nominal frame lies inside the prior (bounds times ``slack``)."""
+    def admits(self, T_nominal_mold: np.ndarray) -> bool:
+        """Whether a pose ``T_nominal_mold`` (4x4, in the nominal frame) is inside the prior."""
         yaw, tilt = yaw_tilt(T_nominal_mold[:3, :3])
         return bool(
-            np.hypot(*T_nominal_mold[:2, 3]) <= slack * self.max_offset_m
-            and abs(yaw) <= slack * self.max_yaw_rad
-            and tilt <= slack * self.max_tilt_rad
-            and abs(T_nominal_mold[2, 3]) <= slack * self.max_lift_m
+            np.hypot(*T_nominal_mold[:2, 3]) <= self.max_offset_m
+            and abs(yaw) <= self.max_yaw_rad
+            and tilt <= self.max_tilt_rad
+            and abs(T_nominal_mold[2, 3]) <= self.max_lift_m
         )
 
 
@@ -92,7 +88,10 @@ class CameraParams:
             seen by the camera under the answer.
         max_rmse_m: Largest point-to-plane RMS residual of the explained points.
         ambiguity_margin: A distinct pose whose fitness is within this of the best's makes
-            the answer ambiguous.
+            the answer ambiguous. Look-alike poses of a symmetric mold (D turned 90 deg, A
+            or the cylinder turned 180 deg) score within 0.005 of each other, while a pose
+            5 mm off scores 0.005-0.07 below the truth: 0.05 refuses every look-alike and
+            any local optimum that ICP leaves distinct but nearly as good.
         distinct_m: Poses differing by more than this at any point of the mold's footprint
             are distinct.
     """
@@ -200,6 +199,10 @@ def register_camera(
 ) -> CameraEstimate:
     """Measure the mold's pose from a depth cloud of the cell.
 
+    Frames: ``world`` (the cell's), ``nominal`` (the mold frame where the plan put it,
+    ``T_world_mold_nominal``) and ``mold`` (where the mold really is). The work is done in
+    the nominal frame, where the prior is a bound on the size of ``T_nominal_mold``.
+
     Steps: crop the cloud to the region the prior allows above the table; voxelise; FPFH
     features against those of the reference's top skin; RANSAC (below); point-to-plane ICP of
     the best distinct hypotheses and of the nominal pose against the whole reference (top,
@@ -259,7 +262,7 @@ def register_camera(
     )
     region = f"{2e3 * half[0]:.0f} x {2e3 * half[1]:.0f} mm about the nominal mold"
     (scene,) = voxel_downsample(pts[crop], params.icp_voxel_m)
-    scene = _drop_isolated(scene, params.icp_voxel_m)
+    scene, edge = _clean_edges(scene, params.icp_voxel_m)
     voxel = feature_voxel(ref, params)
     (scene_feat,) = voxel_downsample(scene, voxel)
     expected = ref.top_area_m2 / voxel**2
@@ -283,7 +286,6 @@ def register_camera(
     starts = [np.eye(4), *hyps]
 
     trees = _reference_trees(ref)
-    edge = _edges(scene, params.icp_voxel_m)
     icp_src = Cloud(_subsample(scene[~edge], params.icp_points, rng),
                     _subsample(scene[edge], params.icp_points // 2, rng))  # fmt: skip
     scored = Cloud(_subsample(scene[~edge], 3 * params.icp_points, rng), scene[edge])
@@ -347,7 +349,7 @@ def register_camera(
         raise RegistrationError(
             f"camera registration is ambiguous: a second pose {off} and {yaw} away fits "
             f"nearly as well (fitness {second:.2f} against {fit:.2f}): narrow the prior "
-            "(the mold may be symmetric) or register by touch"
+            "(a symmetric mold looks the same turned) or place the mold closer to nominal"
         )
     return CameraEstimate(
         T_world_mold=T_wn @ H,
@@ -536,8 +538,8 @@ def _ransac(
     if len(yaw) == 0:
         return []
     # Score 1: correspondences explained (a fixed subsample of them, in chunks).
-    if len(s) > 3000:
-        pick = np.sort(rng.choice(len(s), 3000, replace=False))
+    if len(s) > 2000:
+        pick = np.sort(rng.choice(len(s), 2000, replace=False))
         s, r = s[pick], r[pick]
     votes = np.zeros(len(yaw), dtype=np.int64)
     thr2 = (2.0 * v) ** 2
@@ -548,10 +550,10 @@ def _ransac(
         py = sy * r[:, 0] + cy * r[:, 1] + t[sl, 1:2] - s[:, 1]
         pz = r[:, 2] + t[sl, 2:3] - s[:, 2]
         votes[sl] = np.count_nonzero(px * px + py * py + pz * pz <= thr2, axis=1)
-    order = np.argsort(-votes, kind="stable")[:100]
+    order = np.argsort(-votes, kind="stable")[:60]
     # Score 2: scene points explained, on a fixed subsample.
     tree = cKDTree(ref_pts)
-    sub = scene if len(scene) <= 1000 else scene[:: int(math.ceil(len(scene) / 1000))]
+    sub = scene if len(scene) <= 800 else scene[:: int(math.ceil(len(scene) / 800))]
     Hs = []
     for i in order:
         H = np.eye(4)
@@ -587,36 +589,33 @@ class Cloud:
         return len(self.surface) + len(self.edge)
 
 
-def _drop_isolated(points: np.ndarray, voxel: float) -> np.ndarray:
-    """Points with at least 3 others within two voxels (drops the table's noise spikes).
+def _clean_edges(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Drop isolated points, and find the edges of the cloud seen from above.
 
-    A table pixel whose noise lifts it over the cut stands alone: its neighbours stayed
-    below. Such spikes next to the mold's rim would otherwise pose as its edge.
-    """
-    if len(points) < 4:
-        return points
-    d, _ = cKDTree(points).query(points, k=4, distance_upper_bound=2.0 * voxel)
-    return points[np.isfinite(d[:, 3])]
+    Isolated: fewer than 3 others within two voxels. A table pixel whose noise lifts it over
+    the cut stands alone (its neighbours stayed below); next to the mold's rim it would
+    otherwise pose as its edge.
 
+    Edge: a point whose neighbours (within three voxels in 3-D) lie off to one side of it
+    in the horizontal is on the rim of what the camera saw: the mold's outline against the
+    table, or the top of a step. These carry the yaw of a mold whose skin is smooth (a
+    spherical cap, a pillow): they are matched to the reference's walls.
 
-def _edges(points: np.ndarray, voxel: float) -> np.ndarray:
-    """Which points lie on an edge of the cloud seen from above, mask (n,).
-
-    A point whose neighbours (within three voxels in 3-D) lie off to one side of it in the
-    horizontal is on the rim of what the camera saw: the mold's outline against the table,
-    or the top of a step. These carry the yaw of a mold whose skin is smooth (a spherical
-    cap, a pillow): they are matched to the reference's walls.
+    Returns:
+        ``(points (m, 3), edge mask (m,))``.
     """
     if len(points) < 13:
-        return np.zeros(len(points), dtype=bool)
+        return points, np.zeros(len(points), dtype=bool)
     r = 3.0 * voxel
     d, j = cKDTree(points).query(points, k=13, distance_upper_bound=r)
+    keep = d[:, 3] <= 2.0 * voxel
     m = np.isfinite(d[:, 1:])
     nb = points[np.where(m, j[:, 1:], 0)][:, :, :2]
     cnt = m.sum(axis=1)
     centroid = np.sum(nb * m[:, :, None], axis=1) / np.maximum(cnt, 1)[:, None]
     shift = np.linalg.norm(centroid - points[:, :2], axis=1)
-    return (shift > 0.25 * r) & (cnt >= 3)
+    edge = (shift > 0.25 * r) & (cnt >= 3)
+    return points[keep], edge[keep]
 
 
 def _matches(
