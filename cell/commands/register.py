@@ -161,9 +161,9 @@ def run(args: argparse.Namespace) -> int:
     from cell.config import load_config
     from plans.motion.bundle import load_bundle
 
+    offset = parse_offset(args.offset) if args.offset is not None else None
     config = load_config(args.config)
     bundle = load_bundle(args.plan)
-    offset = parse_offset(args.offset) if args.offset is not None else None
     out = Path(args.out) if args.out else Path(args.plan) / "registered"
     emu, cell = emulated_cell(config, bundle, args.seed, offset=offset, ply=False)
     try:

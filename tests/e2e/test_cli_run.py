@@ -1,7 +1,8 @@
 """``layup run``: a small ply run to Complete, faults noticed and repaired, kill -9 and resume.
 
 The job is mold D with a 150 mm ply in 3 stages (41 steps, about 2 min of cell time), so that
-the whole ply runs in CI. Every run is on the emulated cell of ``configs/sim.yaml``.
+the whole ply runs in CI (``conftest.small_plan``). Every run is on the emulated cell of
+``configs/sim.yaml``.
 """
 
 from __future__ import annotations
@@ -20,22 +21,12 @@ import pytest
 from cell.cli import main
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "sim.yaml"
-JOB = "mold: {builtin: D}\nply: {width_mm: 150, length_mm: 150, link_mm: 15}\nexpert: {stages: 3}\n"
 
 
 def run(capsys, *argv):
     code = main([str(a) for a in argv])
     out, err = capsys.readouterr()
     return code, out, err
-
-
-@pytest.fixture(scope="module")
-def small_plan(tmp_path_factory):
-    root = tmp_path_factory.mktemp("small")
-    job = root / "job.yaml"
-    job.write_text(JOB)
-    assert main(["plan", str(job), "--out", str(root / "plan")]) == 0
-    return root / "plan"
 
 
 @pytest.fixture(scope="module")
