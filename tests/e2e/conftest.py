@@ -7,7 +7,9 @@ import pytest
 from cell.cli import main
 
 #: Mold D with a 150 mm ply in 3 stages: 41 steps, about 2 min of cell time, planned in ~10 s.
-SMALL_JOB = "mold: {builtin: D}\nply: {width_mm: 150, length_mm: 150, link_mm: 15}\nexpert: {stages: 3}\n"
+SMALL_JOB = (
+    "mold: {builtin: D}\nply: {width_mm: 150, length_mm: 150, link_mm: 15}\nexpert: {stages: 3}\n"
+)
 
 
 @pytest.fixture(scope="session")
