@@ -59,15 +59,16 @@ def view_matrix(T_world_camera: np.ndarray) -> list[float]:
 def projection_matrix(k: Pinhole, near_m: float, far_m: float) -> list[float]:
     """PyBullet (column-major) projection whose pixel (u, v) centres match the pinhole model.
 
-    Derived from ``u = fx x / z + cx`` with pixel u covering NDC ``2 (u + 0.5) / W - 1`` and
-    image row 0 at the top, so an off-centre principal point is honoured too.
+    From ``u = fx x / z + cx`` and image row 0 at the top, so an off-centre principal point is
+    honoured too. PyBullet's renderer samples pixel u at NDC ``2 u / W - 1`` and row v at
+    ``1 - 2 (v + 1) / H`` (measured: a symmetric mold's image centres on it, tested).
     """
     W, H = k.width, k.height
     P = np.zeros((4, 4))
     P[0, 0] = 2.0 * k.fx / W
-    P[0, 2] = 1.0 - 2.0 * (k.cx + 0.5) / W
+    P[0, 2] = 1.0 - 2.0 * k.cx / W
     P[1, 1] = 2.0 * k.fy / H
-    P[1, 2] = 2.0 * (k.cy + 0.5) / H - 1.0
+    P[1, 2] = 2.0 * (k.cy + 1.0) / H - 1.0
     P[2, 2] = -(far_m + near_m) / (far_m - near_m)
     P[2, 3] = -2.0 * far_m * near_m / (far_m - near_m)
     P[3, 2] = -1.0

@@ -79,12 +79,27 @@ def run(args: argparse.Namespace) -> int:
             f"{g['colliding_particles']} particle contacts; robots placed "
             f"({', '.join(k for k, v in summary['placement']['robots'].items() if v['verified'])}"
             f" verified); motions timed: cycle {c:.0f} s ({c / 60:.1f} min) per ply\n"
+            f"{_registration_line(run.get('registration'))}"
             f"run on the emulated cell: {run['state']}, {run['steps']}/{run['steps_total']} "
             f"steps, roller {run['mean_roller_force_n']} N (std {run['force_std_n']} N), "
             f"{len(run['interventions'])} interventions, {run['realtime_factor']}x real time\n"
             f"bundle: {out / 'plan.json'}\nrun: {out / 'run'}\nreport: {out / 'report.html'}"
         )
     return 0
+
+
+def _registration_line(reg: dict | None) -> str:
+    if not reg:
+        return ""
+    e, c = reg["estimated"], reg["camera_only"]
+    return (f"setup phase: mold found at ({e['x_mm']:.2f}, {e['y_mm']:.2f}) mm, "
+            f"{e['yaw_deg']:.3f} deg (camera alone: ({c['x_mm']:.2f}, {c['y_mm']:.2f}) mm, "
+            f"{c['yaw_deg']:.3f} deg), {reg['touch_points']} touches, "
+            f"{'re-planned' if reg['replanned'] else 'plan kept'} in {reg['time_s']:.1f} s\n")
+
+
+#: Where the demo's mold really stands: off its planned place by this (the mold misplacement).
+DEMO_MISPLACEMENT = "mold_misplacement:dx_mm=12,dy_mm=-8,dyaw_deg=2"
 
 
 def _run_plan(out: Path) -> dict:
@@ -97,12 +112,16 @@ def _run_plan(out: Path) -> dict:
     config = Path(__file__).resolve().parents[2] / "configs" / "sim.yaml"
     run_dir = out / "run"
     shutil.rmtree(run_dir, ignore_errors=True)
-    setup = RunSetup.new(config, out, run_dir, in_process=True, emulated_operator=True)
+    # The mold stands off where the plan put it, as on a real cell: the run's setup phase
+    # registers it (camera, then touch) and re-plans for it before the ply is loaded.
+    setup = RunSetup.new(config, out, run_dir, in_process=True, emulated_operator=True,
+                         faults=DEMO_MISPLACEMENT)  # fmt: skip
     t = time.perf_counter()
     s = execute(setup)
     wall = time.perf_counter() - t
     s["wall_s"] = round(wall, 2)
-    s["realtime_factor"] = round((s["cycle_time_s"] or 0.0) / wall, 2)
+    setup_s = (s.get("registration") or {}).get("time_s", 0.0) or 0.0
+    s["realtime_factor"] = round((s["cycle_time_s"] or 0.0) / (wall - setup_s), 2)
     (run_dir / "summary.json").write_text(json.dumps(s, indent=2) + "\n")
     _force_plot(s, out / "run_force.png")
     return s
@@ -193,6 +212,25 @@ def _run_section(run: dict | None) -> str:
     return (
         "<h2>Run on the emulated cell</h2><p>layup run on this bundle, through the HAL, with "
         "an emulated operator answering the cell's calls (run/journal.jsonl, "
-        f"run/summary.json).</p>{_table({k: run.get(k) for k in keys})}"
+        f"run/summary.json).</p>{_registration_section(run.get('registration'))}"
+        f"{_table({k: run.get(k) for k in keys})}"
         f"{_img('run_force.png')}<p>Interventions:</p><ul>{ivs}</ul>"
+    )
+
+
+def _registration_section(reg: dict | None) -> str:
+    if not reg:
+        return ""
+    rows = "".join(
+        f"<tr><td>{name}</td>" + "".join(f"<td>{reg[key][k]:.3f}</td>" for k in
+                                         ("x_mm", "y_mm", "z_mm", "yaw_deg")) + "</tr>"
+        for name, key in (("camera only", "camera_only"), ("camera + touch", "estimated"))
+    )  # fmt: skip
+    return (
+        f"<h3>Setup phase</h3><p>The emulated mold stood off its planned place "
+        f"({html.escape(DEMO_MISPLACEMENT.split(':', 1)[1])}). The run registered it by depth "
+        f"camera and {reg['touch_points']} touches of the roller, then "
+        f"{'re-planned the bundle for it (run/plan)' if reg['replanned'] else 'kept the plan'}"
+        f", in {reg['time_s']:.1f} s.</p><table><tr><th></th><th>x mm</th><th>y mm</th>"
+        f"<th>z mm</th><th>yaw deg</th></tr>{rows}</table>"
     )

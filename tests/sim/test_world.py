@@ -78,6 +78,22 @@ def test_camera_sees_the_mold_top(quiet_world):
     assert depth[240, 320] == pytest.approx(1.4 - top, abs=2e-3)
 
 
+def test_the_mold_is_imaged_where_the_pinhole_model_puts_it(quiet_world):
+    # Mold D is symmetric about the origin: the back-projected points of its top must centre
+    # on it. A renderer half a pixel off the pinhole model shifts them by 1.4 mm per axis.
+    T = down_camera(0.0, 0.0, 1.4)
+    quiet_world.add_camera("centre", T, K)
+    depth, _ = quiet_world.capture("centre")
+    pts = backproject(depth, K, T)
+    top = pts[pts[:, 2] > 0.005]
+    fp = quiet_world.mold.footprint
+    assert len(top) > 5000
+    np.testing.assert_allclose(top[:, :2].mean(axis=0), 0.0, atol=2e-4)
+    # And its edges where the footprint's are, to a pixel's footprint (2.8 mm here).
+    assert top[:, 0].min() == pytest.approx(fp.u_min, abs=2.8e-3)
+    assert top[:, 0].max() == pytest.approx(fp.u_max, abs=2.8e-3)
+
+
 def test_noise_and_dropouts_are_seeded():
     frames = []
     for seed in (3, 3, 4):
@@ -408,7 +424,10 @@ def test_layered_rendering_gives_the_same_picture(k):
                 r.sync_ply(verts + [0, 0, 0.002 * frame], faces)
                 pics.append(r.depth(k, cam))
             full, layered = (np.where(np.isfinite(p), p, -1.0) for p in pics)
-            np.testing.assert_allclose(layered, full, atol=1e-5)
+            # The same to float rounding: a pixel sampled on a triangle's edge may interpolate
+            # its depth a few tens of micrometres differently in a cropped image.
+            diff = np.abs(layered - full)
+            assert diff.max() < 1e-4 and (diff > 1e-5).mean() < 1e-4
     finally:
         for r in renderers:
             r.close()

@@ -297,9 +297,8 @@ def test_emulated_camera_recovers_a_known_offset(emulated_d):
     est = register_camera(pts, world.mold, np.eye(4), seed=0,
                           viewpoint_world=cam.T_world_camera[:3, 3])  # fmt: skip
     d_mm, d_deg = errors(est.T_world_mold, T)
-    # The emulator's image sits half a pixel off the pinhole model (1.4 mm per axis on the
-    # table at 1.4 m); the registration itself is sub-millimetre on exact images.
-    assert d_mm < 3.0 and d_deg < 0.3
+    # Through the emulator's renderer and noise, as on exact images: sub-millimetre.
+    assert d_mm < 1.0 and d_deg < 0.2
     assert est.time_s < 5.0
 
 
