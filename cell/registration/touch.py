@@ -26,7 +26,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -757,9 +756,3 @@ def fit_touches(
                                 "planned one and clean, then register again")  # fmt: skip
     return fit
 
-
-def timed(fn, *args, **kw):
-    """``(result, seconds)`` of a call."""
-    t = time.perf_counter()
-    out = fn(*args, **kw)
-    return out, time.perf_counter() - t
