@@ -168,3 +168,39 @@ def test_touching_the_emulated_mold_finds_where_it_really_stands(mold, surface):
         for d in devices.values():
             d.close()
         world.close()
+
+
+def test_the_fit_places_a_mesh_mold_touched_as_the_real_object(tmp_path):
+    import trimesh
+
+    from plans.mold import Mold, heightfield_solid_mesh, load_mesh_mold
+    from plans.surface import AnalyticHeightField, Rect, Surface
+
+    def fn(x, y):  # a plate with a flange, an off-centre boss and a ridge
+        boss = 0.03 * np.exp(-(((x - 0.04) / 0.05) ** 2 + ((y + 0.02) / 0.04) ** 2))
+        ridge = 0.02 * np.exp(-((y - 0.05) / 0.03) ** 2) * (np.abs(x) < 0.12)
+        return 0.015 + boss + ridge, np.zeros_like(x), np.zeros_like(y)
+
+    solid = AnalyticHeightField(fn)
+    fp = Rect(-0.16, 0.16, -0.12, 0.12)
+    shape = Mold("plate", "test", solid, Surface(solid, fp), fp, 0.05, 0.0)
+    verts, faces = heightfield_solid_mesh(shape, 0.002)
+    path = tmp_path / "plate.stl"
+    trimesh.Trimesh(verts * 1e3, faces, process=False).export(path)
+    mold = load_mesh_mold(path, units="mm")
+    truth = tm.MoldSurface(verts, faces)  # the object as it is; the fit knows the loaded mold
+    model = tm.MoldSurface(*mold.mesh_arrays())
+    probes = tm.choose_probes(tm.candidate_probes(mold, radius_m=R, surface=model),
+                              lambda p: True, n=8, scale_m=0.16)  # fmt: skip
+    T_true = pose(-21.0, 14.0, 3.5)
+    touches = []
+    for p in probes:  # slide the roller along the probe's normal until it meets the object
+        s = 0.0
+        for _ in range(8):
+            a = p.axle_centre(R, s)
+            s -= np.linalg.norm(a - truth.closest(a[None])[0]) - R
+        a = T_true[:3, :3] @ p.axle_centre(R, s) + T_true[:3, 3]
+        touches.append(tm.Touch(p, a, 1.5, 0.01))
+    fit = tm.fit_touches(touches, model, R, T_true @ pose(2.5, -1.5, 0.4), scale_m=0.16)
+    dp, da = error(T_true, fit.T_world_mold)
+    assert dp < 5e-5 and da < 0.01
