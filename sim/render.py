@@ -300,6 +300,51 @@ class SceneRenderer:
         return out
 
 
+    # -- pictures for people (the run's video), not for the depth camera ---------------------
+
+    def _raw_rgb(self, client: int, k: Pinhole, T_world_camera: np.ndarray):
+        out = pb.getCameraImage(
+            k.width,
+            k.height,
+            viewMatrix=view_matrix(T_world_camera),
+            projectionMatrix=projection_matrix(k, self.near_m, self.far_m),
+            renderer=pb.ER_TINY_RENDERER,
+            flags=pb.ER_NO_SEGMENTATION_MASK,
+            shadow=0,
+            lightDirection=[0.4, -0.6, 1.0],
+            physicsClientId=client,
+        )
+        rgb = np.asarray(out[2], dtype=np.uint8).reshape(k.height, k.width, 4)[..., :3]
+        buf = np.asarray(out[3], dtype=np.float32).reshape(k.height, k.width)
+        return rgb, buffer_to_depth(buf, self.near_m, self.far_m)
+
+    def picture(self, k: Pinhole, T_world_camera: np.ndarray) -> np.ndarray:
+        """A lit colour picture of the whole scene, uint8 (H, W, 3).
+
+        Each layer is rendered inside the rectangle it can cover and composited by nearer
+        depth, as :meth:`depth` does; the static background is kept per camera and pose.
+        """
+        key = ("rgb", k, np.asarray(T_world_camera, float).tobytes(), self._static_version)
+        bg = self._cache.get(key)
+        if bg is None:
+            bg = self._raw_rgb(self._static.id, k, T_world_camera)
+            self._cache[key] = bg
+        rgb, depth = bg[0].copy(), bg[1].copy()
+        layers = [self._shared] if self._shared is not None else self._all_layers()
+        for layer in layers:
+            rect = (0, 0, k.width, k.height) if self._shared is not None else self._rect(
+                layer, k, T_world_camera)
+            if rect is None:
+                continue
+            u0, v0, u1, v1 = rect
+            sub = Pinhole(u1 - u0, v1 - v0, k.fx, k.fy, k.cx - u0, k.cy - v0)
+            c, d = self._raw_rgb(layer.client.id, sub, T_world_camera)
+            near = d < depth[v0:v1, u0:u1]
+            rgb[v0:v1, u0:u1][near] = c[near]
+            depth[v0:v1, u0:u1][near] = d[near]
+        return rgb
+
+
 def _quat(R: np.ndarray) -> list[float]:
     from scipy.spatial.transform import Rotation
 

@@ -41,6 +41,12 @@ MAX_RENDER_VERTICES = 60_000
 #: (100 Hz samples, `layup bench sim`) was 1.2 N at 2 cm and 0.7 N at 1 mm; the roller moves
 #: 0.03 mm a step, so 1 mm loses no contact. Bullet keeps it per process, not per client.
 CONTACT_BREAKING_THRESHOLD_M = 0.001
+#: Where the pictures of the cell (a run's video) are seen from and looked at, m, and their
+#: horizontal field of view, deg: the table's front corner, high enough to see the ply between
+#: the arms.
+PICTURE_EYE_M = np.array([0.9, -1.35, 1.25])
+PICTURE_TARGET_M = np.array([0.0, 0.0, 0.1])
+PICTURE_HFOV_DEG = 55.0
 #: A folded arm pose clear of the mold, rad.
 Q_PARK = np.array([0.0, 0.35, 0.0, -1.7, 0.0, 1.1, 0.0])
 
@@ -694,6 +700,28 @@ class World:
             self.render_time_s += time.perf_counter() - t0
             return out, t
 
+    def picture(self, width: int = 480, height: int = 360) -> np.ndarray:
+        """A colour picture of the cell for people (a run's video), uint8 (height, width, 3).
+
+        Seen from a fixed viewpoint above a corner of the table, noiseless; it is not a
+        camera of the cell and takes no emulated time.
+        """
+        if not isinstance(self.renderer, SceneRenderer):
+            raise LayupError("pictures of the cell need the in-process renderer "
+                             "(WorldOptions(render_worker=False))")  # fmt: skip
+        if not (16 <= int(width) <= 1920 and 16 <= int(height) <= 1080):
+            raise LayupError(f"a picture of {width} x {height} pixels; 16 to 1920 x 1080")
+        width, height = int(width), int(height)
+        f = 0.5 * width / np.tan(np.radians(PICTURE_HFOV_DEG) / 2)
+        k = Pinhole(width, height, f, f, (width - 1) / 2, (height - 1) / 2)
+        with self.lock:
+            for name, arm in self.arms.items():
+                self.renderer.sync_arm(name, arm.joint_state()[0])
+            if self.ply is not None:
+                self.renderer.sync_ply(self.ply.positions_world(self.T_world_mold),
+                                       self.ply.faces())  # fmt: skip
+            return self.renderer.picture(k, _look_at(PICTURE_EYE_M, PICTURE_TARGET_M))
+
     def worker_render_time(self) -> tuple[float, int, float] | None:
         """The render worker's ``(seconds, frames, cpu_seconds)`` so far, or None without one.
 
@@ -793,6 +821,18 @@ def _builtin_drape(name: str) -> tuple[Job, Mold, DrapeResult]:
     job = builtin_job(name)
     mold, drape = drape_job(job)
     return job, mold, drape
+
+
+def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """The optical frame (x right, y down, z forward) at ``eye`` looking at ``target``, 4x4."""
+    z = np.asarray(target, float) - np.asarray(eye, float)
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([x, np.cross(z, x), z])
+    T[:3, 3] = eye
+    return T
 
 
 def _pose(T: np.ndarray) -> tuple[list[float], list[float]]:
