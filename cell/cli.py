@@ -30,6 +30,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "cell.commands.bench",
     "cell.commands.cell_check",
     "cell.commands.sim",
+    "cell.commands.report",
 )
 
 log = logging.getLogger("layup")

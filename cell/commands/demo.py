@@ -13,6 +13,8 @@ import sys
 from pathlib import Path
 
 from cell.commands._common import staged_output
+from cell.report.html import img as _img
+from cell.report.html import table as _table
 from plans.errors import LayupError
 
 
@@ -153,21 +155,6 @@ def _force_plot(s: dict, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
-
-
-def _table(d: dict) -> str:
-    return (
-        "<table>"
-        + "".join(
-            f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(str(v))}</td></tr>"
-            for k, v in d.items()
-        )
-        + "</table>"
-    )
-
-
-def _img(name: str) -> str:
-    return f'<p><img src="{html.escape(name)}" style="max-width:100%"></p>'
 
 
 def _report(summary: dict) -> str:
