@@ -203,6 +203,8 @@ def _events(folder, rec, times, states, t0, facts) -> str:
         shifts = [rec[k] for k in range(i, len(rec)) if rec[k].get("what") == "shift"
                   and rec[k].get("intervention") == iv.get("id")]  # fmt: skip
         hold = next((x for x in held if x.t0_s >= t - 1e-6), None)
+        if hold is not None and iv.get("t_s") is not None:
+            t = hold.t0_s  # raised at the hold (its own record is placed by the wall clock)
         back = next((x for x in states if hold is not None and x.t0_s >= hold.t0_s
                      and x.what not in ("Holding", "Held", "Unholding")), None)  # fmt: skip
         if ack is not None:
