@@ -221,6 +221,12 @@ class ExecutionManager:
         if cmd.name == "heater":
             self.cell.heater.set_setpoint(float(cmd.args["setpoint_c"]))
             return
+        if cmd.name == "unhold" and self._open is not None:
+            # Refused here, in Held: Unholding has no Hold of its own to come back with.
+            reason = f"intervention {self._open.id} is not acknowledged"
+            self.journal.event(what="refused", command="unhold", reason=reason)
+            log.warning("Unhold refused: %s", reason)
+            return
         try:
             self.sm.command(Command.parse(cmd.name), "operator")
         except CommandRefused as exc:
@@ -347,7 +353,7 @@ class ExecutionManager:
             # An open intervention needs its acknowledgement before the cell moves again.
             self.journal.event(what="refused", command="unhold",
                                reason=f"intervention {self._open.id} is not acknowledged")
-            self._command_if_allowed(Command.HOLD, "intervention not acknowledged")
+            self._back_to_held("intervention not acknowledged")
             return
         self.cell.bring_up()
         for role, gripper in self.cell.grippers.items():
@@ -356,9 +362,18 @@ class ExecutionManager:
                 if gripper.close_fingers() is not GripState.HOLDING:
                     d = self.monitor.grip_defect(role, gripper.grip_state())
                     self._raise_intervention(None, d.kind, d.message, None, role)
-                    self._command_if_allowed(Command.HOLD, "the grip is still empty")
+                    self._back_to_held("the grip is still empty")
                     return
         self.sm.complete("devices ready", expected=PackState.UNHOLDING)
+
+    def _back_to_held(self, reason: str) -> None:
+        """From Unholding, nothing moved yet, back to Held: through Execute to Holding.
+
+        The state model accepts no Hold in Unholding; before this, the manager asked for one
+        and, refused, tried Unholding again for ever.
+        """
+        self.sm.complete(f"nothing moved: {reason}", expected=PackState.UNHOLDING)
+        self.sm.command(Command.HOLD, reason)
 
     def _suspended(self) -> None:
         if self._heater_ready():
