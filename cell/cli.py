@@ -26,6 +26,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "cell.commands.verify",
     "cell.commands.register",
     "cell.commands.run",
+    "cell.commands.ctl",
     "cell.commands.capability",
     "cell.commands.bench",
     "cell.commands.cell_check",

@@ -43,6 +43,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-register", action="store_true",
                    help="skip the setup phase: run the plan for the mold's nominal (or "
                    "already registered) pose without measuring it")  # fmt: skip
+    p.add_argument("--console", metavar="HOST:PORT", default="127.0.0.1:0",
+                   help="serve the operator console there (default 127.0.0.1 on a free port; "
+                   "any other address than loopback needs the token it prints)")  # fmt: skip
+    p.add_argument("--no-console", action="store_true", help="serve no operator console")
+    p.add_argument("--attended", action="store_true",
+                   help="a person is at the console: wait in Held, Suspended, Stopped and "
+                   "Aborted for their command instead of returning")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the run's summary as JSON")
     p.set_defaults(func=run)
 
@@ -65,8 +72,9 @@ def run(args: argparse.Namespace) -> int:
             camera_check=not args.no_camera_check, emulated_operator=args.emulated_operator,
             register=not args.no_register,
         )  # fmt: skip
+    console = _console(args, setup.run_dir)
     t0 = time.perf_counter()
-    summary = execute(setup)
+    summary = execute(setup, console)
     summary["wall_s"] = round(time.perf_counter() - t0, 3)
     cyc = summary.get("cycle_time_s") or 0.0
     # Of the execution: the setup phase (registration, re-plan) is not part of the cycle.
@@ -79,6 +87,19 @@ def run(args: argparse.Namespace) -> int:
     else:
         _table(summary)
     return 0 if summary["state"] in ("Complete", "Held", "Suspended", "Aborted", "Stopped") else 1
+
+
+def _console(args: argparse.Namespace, run_dir: Path):
+    """The operator console ``layup run`` serves (``cell.console``), or None."""
+    if args.no_console:
+        if args.attended:
+            raise LayupError("--attended needs the console: nobody could command the run "
+                             "with --no-console")  # fmt: skip
+        return None
+    from cell.console.server import ConsoleOptions, RunConsole, parse_bind
+
+    host, port = parse_bind(args.console)
+    return RunConsole(ConsoleOptions(host, port, attended=args.attended), run_dir)
 
 
 def _table(summary: dict) -> None:

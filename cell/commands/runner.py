@@ -255,12 +255,13 @@ def _load_ply(emu, config, bundle) -> None:
         emu.call("present_ply", grippers[config.plan_roles[robot["name"]]], nodes, p_world)
 
 
-def execute(setup: RunSetup) -> dict:
+def execute(setup: RunSetup, console=None) -> dict:
     """Run (or resume) and return the summary.
 
     A new run first registers the mold and re-plans for it (``setup.register``): the ply is
     loaded after that, as in a real cell's setup phase. The registered bundle, in the run
-    folder's ``plan/``, is what the run executes and what a resume reads.
+    folder's ``plan/``, is what the run executes and what a resume reads. ``console`` (a
+    ``cell.console.server.RunConsole``) serves the operator console while the manager runs.
     """
     from cell.execution.cell import Cell
     from cell.execution.manager import ExecutionManager
@@ -312,13 +313,21 @@ def execute(setup: RunSetup) -> dict:
                           evidence, camera_check=setup.camera_check)  # fmt: skip
         operator = (EmulatedOperator(script, emu, config, bundle) if setup.emulated_operator
                     else OperatorInput(script))  # fmt: skip
-        manager = ExecutionManager(cell, program, bundle.limits, journal, operator, monitor,
+        commands = console.wrap(operator) if console is not None else operator
+        manager = ExecutionManager(cell, program, bundle.limits, journal, commands, monitor,
                                    evidence)  # fmt: skip
         if isinstance(operator, EmulatedOperator):
             operator.manager = manager
         if wiring is not None:
             wiring.install(manager)
-        record = manager.run()
+        # The operator console serves while the manager runs, and only then.
+        if console is not None:
+            console.start(manager, Path(bundle.folder))
+        try:
+            record = manager.run()
+        finally:
+            if console is not None:
+                console.stop()
         summary = _summary(manager, record, program, emu, journal)
         reg_file = Path(bundle.folder) / "registration.json"
         if setup.register and reg_file.is_file():
