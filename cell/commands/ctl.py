@@ -42,7 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "command prints its reason and exits 2.",
     )
     p.add_argument("run_dir", metavar="RUN_DIR", help="the run's folder (its --out)")
-    p.add_argument("command", metavar="COMMAND", help="what to do (see above)")
+    p.add_argument("ctl_command", metavar="COMMAND", help="what to do (see above)")
     p.add_argument("args", nargs="*", metavar="ARG", help="shift: ROBOT DX DY DZ; heater: C")
     p.add_argument("--json", action="store_true", help="print the answers as JSON")
     p.add_argument("--no-wait", action="store_true",
@@ -54,9 +54,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Handle ``layup ctl``."""
-    name = args.command.strip().lower()
+    name = args.ctl_command.strip().lower()
     if name not in ARITY:
-        raise LayupError(f"unknown command {args.command!r}; one of {', '.join(ARITY)}")
+        raise LayupError(f"unknown command {args.ctl_command!r}; one of {', '.join(ARITY)}")
     if len(args.args) != ARITY[name]:
         raise LayupError(f"{name} takes {ARITY[name]} argument(s): "
                          f"layup ctl RUN_DIR {USAGE.get(name, name)}")  # fmt: skip
