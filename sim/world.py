@@ -18,7 +18,7 @@ import pybullet as pb
 
 from plans.drape.result import DrapeResult, drape_job
 from plans.errors import LayupError
-from plans.job import Job, builtin_job
+from plans.job import Job, builtin_job, load_job
 from plans.mold import Mold, heightfield_solid_mesh
 from sim import faults as flt
 from sim.arm import IIWA14_MAX_SPEED_DEG_S, IIWA14_MAX_TORQUE_NM, Arm
@@ -57,6 +57,8 @@ class WorldOptions:
 
     Attributes:
         mold: Built-in job (and mold) name whose ply is laid up.
+        job: The job whose ply is laid up instead: a job file's path or ``builtin:NAME`` (the
+            job a plan was made for, so that the emulated ply is the planned one).
         T_world_mold: Nominal mold pose on the table, 4x4.
         physics_hz: Physics and control rate, Hz.
         ply_hz: Rate at which the ply settles, Hz.
@@ -90,6 +92,7 @@ class WorldOptions:
     """
 
     mold: str = "D"
+    job: str | None = None
     T_world_mold: np.ndarray = field(default_factory=lambda: np.eye(4))
     physics_hz: float = 1000.0
     ply_hz: float = 25.0
@@ -183,11 +186,13 @@ class World:
                                       physicsClientId=c)  # fmt: skip
         self.table = pb.createMultiBody(0, box, -1, T_table[:3, 3].tolist(), physicsClientId=c)
         self.renderer.add_static_box("table", np.array(TABLE_HALF_EXTENTS_M), T_table)
+        source = opt.job or f"builtin:{opt.mold}"
+        self.job = _job(source)
         if mold is None or drape is None:
             if mold is None:
-                _, mold, drape = _builtin_drape(opt.mold)
+                _, mold, drape = _job_drape(source)
             else:
-                drape = drape_job(builtin_job(opt.mold), mold)[1]
+                drape = drape_job(self.job, mold)[1]
         self.mold, self.drape = mold, drape
         self.T_world_mold_nominal = np.array(opt.T_world_mold, dtype=float)
         self.T_world_mold = self.T_world_mold_nominal.copy()
@@ -242,7 +247,7 @@ class World:
         first = stage <= levels[min(int(np.searchsorted(counts, 9)), len(levels) - 1)]
         pairs = np.array([gp.nodes for gp in d.expert.grasp_points], dtype=int)
         dist = self.mold.distance_field() if self.options.ply_contact else None
-        job = _builtin_drape(self.options.mold)[0]
+        job = self.job
         return EmulatedPly(
             d.drape.nodes,
             job.ply.link_m,
@@ -815,10 +820,17 @@ class World:
         return depth, stamp, index
 
 
+def _job(source: str) -> Job:
+    """The job of ``source``: ``builtin:NAME`` or a job file's path."""
+    if source.startswith("builtin:"):
+        return builtin_job(source.split(":", 1)[1])
+    return load_job(source)
+
+
 @functools.lru_cache(maxsize=8)
-def _builtin_drape(name: str) -> tuple[Job, Mold, DrapeResult]:
-    """A built-in job, its mold and drape, computed once per process (all read-only)."""
-    job = builtin_job(name)
+def _job_drape(source: str) -> tuple[Job, Mold, DrapeResult]:
+    """A job (``builtin:NAME`` or a file), its mold and drape, once per process (read-only)."""
+    job = _job(source)
     mold, drape = drape_job(job)
     return job, mold, drape
 

@@ -7,12 +7,12 @@ import pytest
 
 from plans.material import Material
 from sim.ply import EmulatedPly, MaterialMismatch, RollerState
-from sim.world import _builtin_drape
+from sim.world import _job_drape
 
 
 @pytest.fixture(scope="module")
 def drape():
-    return _builtin_drape("D")
+    return _job_drape("builtin:D")
 
 
 def make_ply(drape, **kw):

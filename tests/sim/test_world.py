@@ -507,3 +507,14 @@ def test_a_ply_loaded_after_the_setup_phase_is_not_there_before():
         assert snap["positions"].ndim == 3 and snap["tacked"].any()
         w.load_ply()  # a second load changes nothing
         np.testing.assert_array_equal(w.ply_snapshot()["tacked"], snap["tacked"])
+
+
+def test_the_emulated_ply_is_the_job_s_not_the_built_in_one(tmp_path):
+    job = tmp_path / "small.yaml"
+    job.write_text("mold: {builtin: D}\nply: {width_mm: 150, length_mm: 150, link_mm: 15}\n"
+                   "expert: {stages: 3}\n")  # fmt: skip
+    with World(WorldOptions(mold="D", job=str(job))) as w:
+        assert w.ply_snapshot()["positions"].shape[:2] == (11, 11)
+        assert w.job.ply.link_m == pytest.approx(0.015)
+    with World(WorldOptions(mold="D")) as w:
+        assert w.ply_snapshot()["positions"].shape[:2] != (11, 11)
