@@ -40,6 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--emulated-operator", action="store_true",
                    help="on the emulator, a person repairs what each intervention asks for, "
                    "then acknowledges and unholds (unattended runs)")  # fmt: skip
+    p.add_argument("--video", action="store_true",
+                   help="on the emulator, also record pictures of the cell for the run "
+                   "report's video (2 per second of cell time; slows the run)")  # fmt: skip
     p.add_argument("--no-register", action="store_true",
                    help="skip the setup phase: run the plan for the mold's nominal (or "
                    "already registered) pose without measuring it")  # fmt: skip
@@ -70,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
             Path(args.config), Path(args.plan), Path(args.out), faults=args.faults,
             script=args.script, seed=args.seed, in_process=args.in_process,
             camera_check=not args.no_camera_check, emulated_operator=args.emulated_operator,
-            register=not args.no_register,
+            register=not args.no_register, video=args.video,
         )  # fmt: skip
     console = _console(args, setup.run_dir)
     t0 = time.perf_counter()

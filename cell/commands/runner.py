@@ -36,6 +36,7 @@ class RunSetup:
     camera_check: bool = True
     emulated_operator: bool = False
     register: bool = True
+    video: bool = False
     resumed: bool = False
 
     @classmethod
@@ -120,8 +121,10 @@ def _emulator_inputs(config, bundle, seed: int, ply: bool = True, ply_at_start: 
     T = T_world_mold(bundle)
     poses = {roles[r]: T @ bundle.T_mold_robot(r) for r in roles}
     q0 = {roles[r]: np.asarray(bundle.manifest["robots"][r]["home_q_rad"]) for r in roles}
-    opts = WorldOptions(mold=mold["name"], seed=seed, ply_worker=ply, ply=ply,
-                        ply_at_start=ply_at_start)  # fmt: skip
+    # The emulated ply is the plan's: the job the bundle was planned from, not the mold's
+    # built-in one.
+    opts = WorldOptions(mold=mold["name"], job=bundle.manifest["job"].get("source") or None,
+                        seed=seed, ply_worker=ply, ply=ply, ply_at_start=ply_at_start)  # fmt: skip
     return opts, poses, q0
 
 
@@ -320,12 +323,19 @@ def execute(setup: RunSetup, console=None) -> dict:
             operator.manager = manager
         if wiring is not None:
             wiring.install(manager)
+        from cell.report.recorder import Recorder
+
+        # Telemetry for the run report (HAL reads at 5 Hz of cell time); with ``video``, also
+        # pictures of the emulated cell (about 50 ms of rendering each).
+        picture = (lambda: emu.call("picture", 480, 360)) if setup.video else None
+        recorder = Recorder(setup.run_dir, picture=picture).install(manager)
         # The operator console serves while the manager runs, and only then.
         if console is not None:
             console.start(manager, Path(bundle.folder))
         try:
             record = manager.run()
         finally:
+            recorder.close()
             if console is not None:
                 console.stop()
         summary = _summary(manager, record, program, emu, journal)

@@ -6,14 +6,14 @@ import base64
 import json
 import re
 import shutil
+from pathlib import Path
 
 import pytest
-from report_wiring import recording
 
 from cell.cli import main
 from cell.report.build import SECTIONS
 
-CONFIG = "configs/sim.yaml"
+CONFIG = str(Path(__file__).resolve().parents[2] / "configs" / "sim.yaml")
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
@@ -21,9 +21,8 @@ PNG = b"\x89PNG\r\n\x1a\n"
 def reported(small_plan, tmp_path_factory):
     """A run with one wrinkle (an intervention with its picture), and its report."""
     out = tmp_path_factory.mktemp("report") / "run"
-    with recording(out):
-        assert main(["run", CONFIG, str(small_plan), "--out", str(out), "--in-process",
-                     "--emulated-operator", "--faults", "wrinkle@2:stroke=2,height_mm=8"]) == 0
+    assert main(["run", CONFIG, str(small_plan), "--out", str(out), "--in-process", "--video",
+                 "--emulated-operator", "--faults", "wrinkle@2:stroke=2,height_mm=8"]) == 0
     assert main(["report", str(out)]) == 0
     return out, (out / "report.html").read_text()
 
