@@ -85,7 +85,8 @@ def run(args: argparse.Namespace) -> int:
             f"run on the emulated cell: {run['state']}, {run['steps']}/{run['steps_total']} "
             f"steps, roller {run['mean_roller_force_n']} N (std {run['force_std_n']} N), "
             f"{len(run['interventions'])} interventions, {run['realtime_factor']}x real time\n"
-            f"bundle: {out / 'plan.json'}\nrun: {out / 'run'}\nreport: {out / 'report.html'}"
+            f"bundle: {out / 'plan.json'}\nrun: {out / 'run'}\nreport: {out / 'report.html'}, "
+            f"the run's: {out / 'run' / 'report.html'}"
         )
     return 0
 
@@ -102,6 +103,9 @@ def _registration_line(reg: dict | None) -> str:
 
 #: Where the demo's mold really stands: off its planned place by this (the mold misplacement).
 DEMO_MISPLACEMENT = "mold_misplacement:dx_mm=12,dy_mm=-8,dyaw_deg=2"
+#: A wrinkle ahead of the roller in stage 2's second stroke: the camera sees it at the stage's
+#: end and the cell calls for help (the emulated operator presses it down and acknowledges).
+DEMO_WRINKLE = "wrinkle@2:stroke=2,height_mm=8"
 
 
 def _run_plan(out: Path) -> dict:
@@ -117,7 +121,7 @@ def _run_plan(out: Path) -> dict:
     # The mold stands off where the plan put it, as on a real cell: the run's setup phase
     # registers it (camera, then touch) and re-plans for it before the ply is loaded.
     setup = RunSetup.new(config, out, run_dir, in_process=True, emulated_operator=True,
-                         faults=DEMO_MISPLACEMENT)  # fmt: skip
+                         faults=f"{DEMO_MISPLACEMENT};{DEMO_WRINKLE}", video=True)  # fmt: skip
     t = time.perf_counter()
     s = execute(setup)
     wall = time.perf_counter() - t
@@ -126,6 +130,12 @@ def _run_plan(out: Path) -> dict:
     s["realtime_factor"] = round((s["cycle_time_s"] or 0.0) / (wall - setup_s), 2)
     (run_dir / "summary.json").write_text(json.dumps(s, indent=2) + "\n")
     _force_plot(s, out / "run_force.png")
+    # The run's own report (layup report): time table, registration, interventions, video.
+    from cell.report.build import build_report
+    from cell.report.run_folder import read_run_folder
+
+    page, _ = build_report(read_run_folder(run_dir), video=True)
+    (run_dir / "report.html").write_text(page, encoding="utf-8")
     return s
 
 
