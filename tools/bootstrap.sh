@@ -9,8 +9,10 @@ VENV=.venv
 STAMP=$VENV/.installed
 
 # Open3D's wheel links libusb at import time; OpenCV/pybullet rendering need libGL and libgomp.
+# The headless-browser tests (operator console, run report) drive Debian's chromium through
+# Playwright, which never downloads a browser of its own here.
 need=()
-for pkg in libusb-1.0-0 libgl1 libgomp1; do
+for pkg in libusb-1.0-0 libgl1 libgomp1 chromium; do
     dpkg -s "$pkg" >/dev/null 2>&1 || need+=("$pkg")
 done
 if [ ${#need[@]} -gt 0 ]; then

@@ -82,7 +82,7 @@ def create_app(board: StatusBoard, commands: ConsoleInput, evidence_dir: Path, p
             if host not in _LOOPBACK_NAMES and not is_loopback(host):
                 return error(403, f"host {host!r} is not this machine's loopback")
         if token is not None:
-            given = request.query_params.get("token", "")
+            given = request.query_params.get("token") or request.cookies.get(_cookie(request), "")
             auth = request.headers.get("authorization", "")
             if auth.lower().startswith("bearer "):
                 given = auth[7:].strip()
@@ -95,8 +95,13 @@ def create_app(board: StatusBoard, commands: ConsoleInput, evidence_dir: Path, p
         return await call_next(request)
 
     @app.get("/")
-    def index():
-        return FileResponse(STATIC / "index.html", headers=no_cache)
+    def index(request: Request):
+        r = FileResponse(STATIC / "index.html", headers=no_cache)
+        if token is not None:
+            # The page's own assets, pictures and stream then carry the token by themselves;
+            # SameSite keeps other sites' pages from sending it.
+            r.set_cookie(_cookie(request), token, httponly=True, samesite="strict")
+        return r
 
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
 
@@ -200,6 +205,11 @@ def create_app(board: StatusBoard, commands: ConsoleInput, evidence_dir: Path, p
         return FileResponse(p)
 
     return app
+
+
+def _cookie(request) -> str:
+    # One per port: cookies do not tell ports apart, and two runs may serve on one machine.
+    return f"layup_console_{request.url.port}"
 
 
 def _settled(board: StatusBoard, ticket: int, seq: int, timeout_s: float) -> str | None:

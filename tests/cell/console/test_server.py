@@ -75,7 +75,14 @@ def test_a_non_loopback_console_serves_nothing_without_its_token(console):
     assert r.status_code == 401 and inner.poll(1e9) == []
     ok = {"Authorization": f"Bearer {token}"}
     assert httpx.get(url + "/api/status", headers=ok).json()["state"] == "Execute"
-    assert httpx.get(url + f"/?token={token}").status_code == 200
+    page = httpx.get(url + f"/?token={token}")
+    assert page.status_code == 200
+    # The page's assets come with the cookie it set; without it they are refused.
+    with httpx.Client(cookies=page.cookies) as browser:
+        assert browser.get(url + "/static/console.js").status_code == 200
+    assert httpx.get(url + "/static/console.js").status_code == 401
+    forged = {f"layup_console_{url.rsplit(':', 1)[1]}": "wrong"}
+    assert httpx.get(url + "/api/status", cookies=forged).status_code == 401
     r = httpx.post(url + "/api/command", json={"name": "hold"}, headers=ok)
     assert r.status_code == 202 and [c.name for c in inner.poll(1e9)] == ["hold"]
 
