@@ -150,3 +150,44 @@ def test_robots_not_where_the_plan_puts_them_are_refused():
     T[0, 3] = 0.01
     with pytest.raises(CellError, match=r"arm_grasp1.*10\.0 mm"):
         cell.check_placement(np.eye(4), {"drape": np.eye(4), "grasp1": T, "grasp2": np.eye(4)})
+
+
+def test_unhold_before_acknowledge_and_an_unrepaired_grip_come_back_to_held(tmp_path):
+    cell = _cell()
+    cell.grippers["grasp1"].object_present = False
+    said = []
+
+    def ops_poll(elapsed):
+        # The person: Unhold too early; then acknowledge without repairing; then repair.
+        iv = m.open_intervention
+        if m.sm.state is not PackState.HELD:
+            return []
+        said.append((iv.id if iv else None, m.sm.state.value))
+        if len(said) == 1:
+            return [OperatorCommand("unhold")]
+        if len(said) == 2:
+            return [OperatorCommand("acknowledge"), OperatorCommand("unhold")]
+        if iv is not None:
+            cell.grippers["grasp1"].object_present = True
+            return [OperatorCommand("acknowledge"), OperatorCommand("unhold")]
+        return []
+
+    m = _manager(tmp_path, cell=cell)
+    m.operator.poll = ops_poll
+    m.operator.interactive = True
+    event = m.journal.event
+
+    def bounded(**fields):  # the old manager retried a refused Hold from Unholding for ever
+        assert sum(1 for r in m.journal.records if r.get("what") == "refused") < 20
+        return event(**fields)
+
+    m.journal.event = bounded
+    m.run()
+    assert m.sm.state is PackState.COMPLETE
+    assert said[:2] == [(1, "Held"), (1, "Held")] and said[2] == (2, "Held")
+    refused = [r for r in m.journal.records if r.get("what") == "refused"]
+    assert [r["reason"] for r in refused] == ["intervention 1 is not acknowledged"]
+    states = _states(m)
+    i = states.index("Unholding")
+    assert states[i:i + 4] == ["Unholding", "Execute", "Holding", "Held"]
+    assert [iv.kind for iv in m.record.interventions] == ["slip", "slip"]
