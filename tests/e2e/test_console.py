@@ -65,20 +65,24 @@ def test_hold_held_unhold_and_refusals_that_change_nothing(run):
     r = run.command("unhold", wait=5)
     assert r.status_code == 202 and r.json()["state"] == "Execute", r.text
     assert states(run)[len(before):] == ["Unholding", "Execute"]
+    # Held again, so that the run cannot reach Complete before the next test commands it.
+    assert run.command("hold", wait=5).json()["state"] == "Held"
 
 
 @pytest.mark.slow
 def test_layup_ctl_status_commands_refusals_and_watch(run, capsys):
-    run.wait_for(lambda s: s["state"] == "Execute", what="Execute")
+    run.wait_for(lambda s: s["state"] == "Held", what="Held")
     watch = subprocess.Popen([sys.executable, "-m", "cell.cli", "ctl", str(run.run_dir),
                               "watch"], stdout=subprocess.PIPE, text=True)  # fmt: skip
     first = watch.stdout.readline()  # connected: it printed the state
     try:
-        assert " Execute " in first, first
+        assert " Held " in first, first
         code, out, _ = ctl(capsys, run.run_dir, "status")
-        assert code == 0 and out.startswith("state Execute") and "drape_robot" in out
+        assert code == 0 and out.startswith("state Held") and "drape_robot" in out
         code, out, _ = ctl(capsys, run.run_dir, "status", "--json")
-        assert code == 0 and json.loads(out)["state"] == "Execute"
+        assert code == 0 and json.loads(out)["state"] == "Held"
+        code, out, _ = ctl(capsys, run.run_dir, "unhold")
+        assert (code, out) == (0, "unhold: accepted; state Execute\n")
         code, out, _ = ctl(capsys, run.run_dir, "hold")
         assert (code, out) == (0, "hold: accepted; state Held\n")
         code, _, err = ctl(capsys, run.run_dir, "start")
@@ -95,8 +99,6 @@ def test_layup_ctl_status_commands_refusals_and_watch(run, capsys):
         assert code == 2 and "shift takes 4 argument(s)" in err
         assert ctl(capsys, run.run_dir, "heater", 44)[0] == 0
         run.wait_for(lambda s: s["heater"]["setpoint_c"] == 44.0, 10, "set-point 44")
-        code, out, _ = ctl(capsys, run.run_dir, "unhold")
-        assert (code, out) == (0, "unhold: accepted; state Execute\n")
         code, out, _ = ctl(capsys, run.run_dir, "estop")
         assert (code, out) == (0, "estop: accepted; state Aborted\n")
         assert ctl(capsys, run.run_dir, "release")[0] == 0
@@ -107,11 +109,11 @@ def test_layup_ctl_status_commands_refusals_and_watch(run, capsys):
         watch.kill()
     lines = text.splitlines()
     moves = [m.groups() for line in lines if (m := re.search(r"state (\w+) -> (\w+)", line))]
-    assert moves[-6:] == [("Execute", "Holding"), ("Holding", "Held"), ("Held", "Unholding"),
-                          ("Unholding", "Execute"), ("Execute", "Aborting"),
+    assert moves[-6:] == [("Held", "Unholding"), ("Unholding", "Execute"),
+                          ("Execute", "Holding"), ("Holding", "Held"), ("Held", "Aborting"),
                           ("Aborting", "Aborted")], text
     shown = [m.group(1) for line in lines if (m := re.match(r"\s*[\d.]+ s\s+(\w+)", line))]
-    assert shown[0] == "Execute" and "Held" in shown and shown[-1] == "Aborted", text
+    assert shown[0] == "Held" and "Execute" in shown and shown[-1] == "Aborted", text
     assert any("estop" in line for line in lines), text
     assert lines[-1] == "run ended in Aborted"
     info = json.loads((run.run_dir / "console.json").read_text())
@@ -124,8 +126,8 @@ def test_layup_ctl_status_commands_refusals_and_watch(run, capsys):
 def test_an_intervention_is_shown_shifted_and_acknowledged(small_plan, tmp_path, capsys):
     run = ConsoleRun(small_plan, tmp_path / "slip", "--faults", SLIP)
     try:
-        s = run.wait_for(lambda s: s["intervention"] is not None, 90, "an intervention")
-        assert s["state"] == "Held"
+        s = run.wait_for(lambda s: s["intervention"] is not None and s["state"] == "Held", 90,
+                         "Held for an intervention")  # fmt: skip
         iv = s["intervention"]
         assert iv["kind"] == "slip" and iv["role"] == "grasp1" and iv["evidence_url"] is None
         # A depth picture is taken on the manager's thread once someone asks for one.
