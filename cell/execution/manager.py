@@ -369,8 +369,8 @@ class ExecutionManager:
     def _back_to_held(self, reason: str) -> None:
         """From Unholding, nothing moved yet, back to Held: through Execute to Holding.
 
-        The state model accepts no Hold in Unholding; before this, the manager asked for one
-        and, refused, tried Unholding again for ever.
+        The state model accepts no Hold in Unholding (PackML), so the way back is the one a
+        completed Unholding takes, held at once.
         """
         self.sm.complete(f"nothing moved: {reason}", expected=PackState.UNHOLDING)
         self.sm.command(Command.HOLD, reason)
