@@ -249,7 +249,8 @@ def _ply(folder, facts) -> str:
     intro = "<p>ply_final.npz (the emulated ply as laid, mold frame) against the bundle's " \
             "drape.npz, node by node; a node counts as laid when it is tacked to the mold.</p>"
     if laid["positions"].shape != nodes.shape:
-        # The emulator lays its built-in job's ply of the mold, whatever size the plan's is.
+        # A run folder from before the emulator laid the plan's own ply: it laid the mold's
+        # built-in job's, whatever size the plan's was.
         from plans.drape.result import drape_job
         from plans.job import builtin_job
 
@@ -262,9 +263,9 @@ def _ply(folder, facts) -> str:
                                    f"is not the plan's ({nodes.shape[:2]}): {exc}"))
         intro = h.note(
             f"The emulated ply has {laid['positions'].shape[0]} x {laid['positions'].shape[1]} "
-            f"nodes, the plan's {nodes.shape[0]} x {nodes.shape[1]}: the emulator lays the "
-            f"built-in job's ply of mold {mold}, so it is compared with that job's drape and "
-            "stages (computed here), not with the bundle's.")
+            f"nodes, the plan's {nodes.shape[0]} x {nodes.shape[1]}: this run's emulator laid "
+            f"the built-in job's ply of mold {mold}, so it is compared with that job's drape "
+            "and stages (computed here), not with the bundle's.")
         nodes, stage = d.drape.nodes, np.asarray(d.expert.stage)
     pos, tacked = laid["positions"], laid["tacked"].astype(bool)
     dev = np.linalg.norm(pos - nodes, axis=-1) * 1e3
