@@ -75,9 +75,12 @@ def run(args: argparse.Namespace) -> int:
             camera_check=not args.no_camera_check, emulated_operator=args.emulated_operator,
             register=not args.no_register, video=args.video,
         )  # fmt: skip
+    from cell.commands._common import stage_progress
+
     console = _console(args, setup.run_dir)
     t0 = time.perf_counter()
-    summary = execute(setup, console)
+    with stage_progress() as progress:
+        summary = execute(setup, console, progress=progress)
     summary["wall_s"] = round(time.perf_counter() - t0, 3)
     cyc = summary.get("cycle_time_s") or 0.0
     # Of the execution: the setup phase (registration, re-plan) is not part of the cycle.

@@ -258,13 +258,14 @@ def _load_ply(emu, config, bundle) -> None:
         emu.call("present_ply", grippers[config.plan_roles[robot["name"]]], nodes, p_world)
 
 
-def execute(setup: RunSetup, console=None) -> dict:
+def execute(setup: RunSetup, console=None, progress=None) -> dict:
     """Run (or resume) and return the summary.
 
     A new run first registers the mold and re-plans for it (``setup.register``): the ply is
     loaded after that, as in a real cell's setup phase. The registered bundle, in the run
     folder's ``plan/``, is what the run executes and what a resume reads. ``console`` (a
-    ``cell.console.server.RunConsole``) serves the operator console while the manager runs.
+    ``cell.console.server.RunConsole``) serves the operator console while the manager runs;
+    ``progress(what, fraction)`` is told the share of steps done as each step starts.
     """
     from cell.execution.cell import Cell
     from cell.execution.manager import ExecutionManager
@@ -329,6 +330,10 @@ def execute(setup: RunSetup, console=None) -> dict:
         # pictures of the emulated cell (about 50 ms of rendering each).
         picture = (lambda: emu.call("picture", 480, 360)) if setup.video else None
         recorder = Recorder(setup.run_dir, picture=picture).install(manager)
+        if progress is not None:
+            total = max(1, len(program.steps))
+            manager.step_hooks.append(lambda step, t_s: progress(
+                "layup", len(journal.completed_steps()) / total))  # fmt: skip
         # The operator console serves while the manager runs, and only then.
         if console is not None:
             console.start(manager, Path(bundle.folder))
