@@ -677,6 +677,16 @@ def _fit(A_world: np.ndarray, surface: MoldSurface, radius_m: float, T0: np.ndar
     return T, dist - radius_m, _rows(a, u, centre, scale_m), it
 
 
+def _check_constrained(J: np.ndarray, min_eigenvalue: float) -> float:
+    """The smallest eigenvalue of ``J^T J``; raise if it is below ``min_eigenvalue``."""
+    eig = float(np.linalg.eigvalsh(J.T @ J).min())
+    if eig < min_eigenvalue:
+        raise RegistrationError(f"the touches leave the mold's pose unconstrained in one "
+                                f"direction (information {eig:.3f} < {min_eigenvalue}); "
+                                "touch more places, on walls and top")  # fmt: skip
+    return eig
+
+
 def fit_touches(
     touches: Sequence[Touch],
     surface: MoldSurface,
@@ -717,6 +727,9 @@ def fit_touches(
         return np.linalg.norm(a - surface.closest(a), axis=1) - radius_m
 
     T, _, J, iters = _fit(A, surface, radius_m, T0, centre, scale_m)
+    # Dropping touches only loses information: touches that leave a direction free now
+    # leave it free whatever is dropped.
+    _check_constrained(J, min_eigenvalue)
     all_res = residuals(T)
     # One bad touch pulls a least-squares fit towards it and spreads its error over the
     # others, so the worst residual need not be the bad touch: drop the touch without which
@@ -734,17 +747,13 @@ def fit_touches(
         _, k, T, J, iters, all_res = best
         keep[k] = False
     kept = np.abs(all_res[keep])
-    eig = float(np.linalg.eigvalsh(J.T @ J).min())
+    eig = _check_constrained(J, min_eigenvalue)
     full = np.full(len(touches), np.nan)
     full[idx] = all_res
     inl = np.zeros(len(touches), bool)
     inl[idx[keep]] = True
     rmse = float(np.sqrt(np.mean(all_res[keep] ** 2)))
     fit = TouchFit(T, full, inl, rmse, eig, iters, labels)
-    if eig < min_eigenvalue:
-        raise RegistrationError(f"the touches leave the mold's pose unconstrained in one "
-                                f"direction (information {eig:.3f} < {min_eigenvalue}); "
-                                "touch more places, on walls and top")  # fmt: skip
     shift = float(np.linalg.norm(T[:3, 3] - T0[:3, 3]))
     if shift > max_shift_m:
         raise RegistrationError(f"the touches put the mold {shift * 1e3:.1f} mm from where the "
