@@ -12,6 +12,7 @@ be refused. Last, registration plus re-plan of a plan bundle of mold D, end to e
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import time
@@ -82,7 +83,6 @@ class _Cell:
 
 def mold_trials(mold: str, trials: int, blind: int, seed: int) -> dict:
     """All trials of one mold: offsets, then blind ones; errors, refusals and times."""
-    from cell.registration.errors import RegistrationError
     from cell.registration.register import register_mold
     from plans.mold import builtin
     from plans.motion.limits import MotionLimits
@@ -97,9 +97,25 @@ def mold_trials(mold: str, trials: int, blind: int, seed: int) -> dict:
     rng = np.random.default_rng([seed, sum(map(ord, mold))])
     rows, refusals = [], []
 
+    robot = cell.robots["drape"]
+    arm = emu.world.arms[robot.name]
+    q_home = np.array(robot.commanded_position())
+
     def attempt(k: int):
-        return register_mold(cell.camera, cell.robots["drape"], cell.clock, m, roller,
-                             cell.T_world_robot["drape"], np.eye(4), limits, seed=k)  # fmt: skip
+        try:
+            return register_mold(cell.camera, robot, cell.clock, m, roller,
+                                 cell.T_world_robot["drape"], np.eye(4), limits, seed=k)
+        except LayupError:
+            # A refusal may leave the arm anywhere (a blocked probe): the next trial starts
+            # from home, in position control, as a person would put it back.
+            with contextlib.suppress(LayupError):
+                robot.wait()
+            with contextlib.suppress(LayupError):
+                robot.set_impedance(None)
+            with emu.world.lock:
+                arm.reset(q_home)
+                arm.hold()
+            raise
 
     try:
         for k in range(trials):
@@ -110,7 +126,7 @@ def mold_trials(mold: str, trials: int, blind: int, seed: int) -> dict:
             t = time.perf_counter()
             try:
                 reg = attempt(k)
-            except RegistrationError as exc:
+            except LayupError as exc:
                 refusals.append({"trial": k, "why": str(exc)})
                 continue
             cam = _errors(T_true, reg.camera.T_world_mold)
@@ -137,7 +153,7 @@ def mold_trials(mold: str, trials: int, blind: int, seed: int) -> dict:
                     err = _errors(T_true, reg.T_world_mold)
                     wrong = err[0] > TOUCH_MAX_MM or err[1] > TOUCH_MAX_DEG
                     blind_rows.append({"kind": kind, "refused": False, "wrong": wrong})
-                except RegistrationError as exc:
+                except LayupError as exc:
                     blind_rows.append({"kind": kind, "refused": True, "wrong": False,
                                        "why": str(exc)})  # fmt: skip
                 if dropout:
@@ -230,9 +246,16 @@ def run_bench(args: argparse.Namespace) -> int:
     if bad:
         raise LayupError(f"unknown mold {bad[0]!r}; built-in molds: {', '.join(names)}")
     t0 = time.perf_counter()
+    partial = Path("out/bench-register")
+    partial.mkdir(parents=True, exist_ok=True)
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         futures = [pool.submit(mold_trials, m, args.trials, args.blind, args.seed) for m in molds]
-        results = [f.result() for f in futures]
+        results = []
+        for f in futures:
+            results.append(f.result())
+            # Each mold's trials as they come: a long bench cut short keeps what it measured.
+            name = results[-1]["mold"]
+            (partial / f"{name}.json").write_text(json.dumps(results[-1]) + "\n")
     rows = [_summary(r, args.trials) for r in results]
     replan = None
     if args.replans:

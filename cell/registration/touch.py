@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cell.hal.clock import Clock
+from cell.hal.errors import MotionError
 from cell.hal.robot import MotionStatus, Robot
 from cell.hal.trajectory import ImpedanceCommand, JointTrajectory
 from cell.registration.errors import RegistrationError
@@ -506,7 +507,11 @@ def _run(robot: Robot, traj: JointTrajectory | None) -> None:
     if traj is None:
         return
     robot.start(traj)
-    status = robot.wait()
+    try:
+        status = robot.wait()
+    except MotionError as exc:  # blocked on the way: the arm met something it should not
+        raise RegistrationError(f"{robot.name}: a probe motion failed ({exc}); check what "
+                                "the arm met, then register again") from None  # fmt: skip
     if status is not MotionStatus.DONE:
         raise RegistrationError(f"{robot.name}: a probe motion ended {status.value}; check the "
                                 "arm and run the registration again")  # fmt: skip
@@ -562,7 +567,12 @@ def touch(
                 hit = True
                 break
             clock.sleep(POLL_S)
-        robot.wait()
+        try:
+            robot.wait()
+        except MotionError as exc:
+            raise RegistrationError(f"{robot.name}: the approach of {m.probe.label} failed "
+                                    f"({exc}); check what the arm met, then register "
+                                    "again") from None  # fmt: skip
         axle, travel = None, 0.0
         if hit:
             clock.sleep(SETTLE_S)
