@@ -102,7 +102,7 @@ def _registration_line(reg: dict | None) -> str:
 
 
 #: Where the demo's mold really stands: off its planned place by this (the mold misplacement).
-DEMO_MISPLACEMENT = "mold_misplacement:dx_mm=12,dy_mm=-8,dyaw_deg=2"
+DEMO_MISPLACEMENT = "mold_misplacement:dx_mm=-10,dy_mm=6,dyaw_deg=-1.5"
 #: A wrinkle ahead of the roller in stage 2's second stroke: the camera sees it at the stage's
 #: end and the cell calls for help (the emulated operator presses it down and acknowledges).
 DEMO_WRINKLE = "wrinkle@2:stroke=2,height_mm=8"
