@@ -42,7 +42,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("config", metavar="CONFIG.yaml", help="cell configuration")
     p.add_argument("plan", metavar="PLAN_DIR", help="plan bundle folder ('layup plan')")
     p.add_argument("--offset", metavar="DX_MM,DY_MM,DYAW_DEG",
-                   help="emulator only: move the emulated mold by this first")  # fmt: skip
+                   help="emulator only: move the emulated mold by this first (a first "
+                   "negative value needs '=': --offset=-10,6,-1.5)")  # fmt: skip
     p.add_argument("--out", metavar="DIR", help="registered bundle (default PLAN_DIR/registered)")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="seed (default 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
