@@ -120,3 +120,17 @@ def test_a_run_on_a_misplaced_mold_registers_first_and_completes(small_plan, tmp
     run_json = json.loads((out / "run.json").read_text())
     assert Path(run_json["plan"]) == (out / "plan").resolve()
     assert s["max_ply_deviation_mm"] <= 2.0
+
+
+@pytest.mark.slow
+def test_bench_register_compares_camera_with_camera_and_touch(capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # its per-mold results go to out/bench-register
+    code, text, err = run(capsys, "bench", "register", "--trials", "2", "--blind", "1",
+                          "--molds", "D", "--replans", "0", "--workers", "1", "--json")  # fmt: skip
+    assert code == 0, err
+    row = json.loads(text)["rows"][0]
+    assert row["mold"] == "D" and row["answered"] == 2 and row["false_accepts"] == 0
+    assert row["touch_max_mm"] < 0.2 and row["touch_p95_deg"] < 0.02
+    assert row["camera_p95_mm"] >= row["touch_p95_mm"]
+    assert row["blind_refused"] == "3/3" and row["targets_met"] is True
+    assert (tmp_path / "out" / "bench-register" / "D.json").is_file()
