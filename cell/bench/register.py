@@ -60,7 +60,11 @@ def _errors(T_true: np.ndarray, T_est: np.ndarray) -> tuple[float, float]:
 
 
 class _Cell:
-    """An emulated cell without a ply, its robots where the configuration puts them."""
+    """An emulated cell without a ply, its robots where the configuration puts them.
+
+    With no plan to take a home pose from, the draping robot starts upright over its base
+    (from its folded park pose the way to a tall mold's probes, F's, runs through the mold).
+    """
 
     def __init__(self, mold: str, seed: int) -> None:
         from cell.config import build_cell, load_config
@@ -70,7 +74,9 @@ class _Cell:
         from sim.world import WorldOptions
 
         config = load_config(CONFIG)
-        self.world = world_for_config(config, WorldOptions(mold=mold, ply=False, seed=seed))
+        drape = config.plan_roles["drape"]
+        self.world = world_for_config(config, WorldOptions(mold=mold, ply=False, seed=seed),
+                                      q0={drape: np.zeros(7)})  # fmt: skip
         self.devices = build_cell(config, world=self.world)
         self.cell = Cell.from_config(config, self.devices, SimClock(self.world))
         self.cell.bring_up()
