@@ -226,18 +226,8 @@ class SceneRenderer:
     _ply_body: int | None = None
 
     def _raw(self, client: int, k: Pinhole, T_world_camera: np.ndarray) -> np.ndarray:
-        out = pb.getCameraImage(
-            k.width,
-            k.height,
-            viewMatrix=view_matrix(T_world_camera),
-            projectionMatrix=projection_matrix(k, self.near_m, self.far_m),
-            renderer=pb.ER_TINY_RENDERER,
-            flags=pb.ER_NO_SEGMENTATION_MASK,
-            shadow=0,
-            physicsClientId=client,
-        )
-        buf = np.asarray(out[3], dtype=np.float32).reshape(k.height, k.width)
-        return buffer_to_depth(buf, self.near_m, self.far_m)
+        """Depth of what ``client`` holds, m (the light changes colours only)."""
+        return self._raw_rgb(client, k, T_world_camera)[1]
 
     def background(self, k: Pinhole, T_world_camera: np.ndarray) -> np.ndarray:
         """Depth of the static bodies alone (cached per camera and static pose), m."""

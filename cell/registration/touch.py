@@ -655,35 +655,33 @@ def _exp(xi: np.ndarray) -> np.ndarray:
     return T
 
 
+def _gaps(A_world: np.ndarray, T: np.ndarray, surface: MoldSurface):
+    """Axle centres in the mold frame at ``T``, unit directions from the solid, distances."""
+    Ti = np.linalg.inv(T)
+    a = A_world @ Ti[:3, :3].T + Ti[:3, 3]
+    d = a - surface.closest(a)
+    dist = np.linalg.norm(d, axis=1)
+    return a, d / np.maximum(dist, 1e-12)[:, None], dist
+
+
 def _fit(A_world: np.ndarray, surface: MoldSurface, radius_m: float, T0: np.ndarray,
          centre: np.ndarray, scale_m: float, iterations: int = 30):  # fmt: skip
     """Gauss-Newton on ``|closest(T^-1 a) - T^-1 a| - r``; returns (T, residuals, J, iters)."""
     T = T0.copy()
+    Tc = np.eye(4)
+    Tc[:3, 3] = centre
     it = 0
     for it in range(1, iterations + 1):  # noqa: B007 (the count is returned)
-        Ti = np.linalg.inv(T)
-        a = A_world @ Ti[:3, :3].T + Ti[:3, 3]
-        c = surface.closest(a)
-        d = a - c
-        dist = np.linalg.norm(d, axis=1)
-        u = d / np.maximum(dist, 1e-12)[:, None]
-        res = dist - radius_m
+        a, u, dist = _gaps(A_world, T, surface)
         # T <- T exp(xi): the axle in the new mold frame moves by -(v + w x a); scaled w.
         J = -_rows(a, u, centre, scale_m)
-        step, *_ = np.linalg.lstsq(J, -res, rcond=None)
+        step, *_ = np.linalg.lstsq(J, -(dist - radius_m), rcond=None)
         xi = np.concatenate([step[:3], step[3:] / scale_m])
         # a point a moves by -(v + w x (a - centre)) about the centre: T exp about the centre.
-        Tc = np.eye(4)
-        Tc[:3, 3] = centre
         T = T @ Tc @ _exp(xi) @ np.linalg.inv(Tc)
         if np.abs(step).max() < 1e-8:
             break
-    Ti = np.linalg.inv(T)
-    a = A_world @ Ti[:3, :3].T + Ti[:3, 3]
-    c = surface.closest(a)
-    d = a - c
-    dist = np.linalg.norm(d, axis=1)
-    u = d / np.maximum(dist, 1e-12)[:, None]
+    a, u, dist = _gaps(A_world, T, surface)
     return T, dist - radius_m, _rows(a, u, centre, scale_m), it
 
 
@@ -732,9 +730,7 @@ def fit_touches(
     T0 = np.asarray(T_world_mold_initial, float)
 
     def residuals(T: np.ndarray) -> np.ndarray:
-        Ti = np.linalg.inv(T)
-        a = A @ Ti[:3, :3].T + Ti[:3, 3]
-        return np.linalg.norm(a - surface.closest(a), axis=1) - radius_m
+        return _gaps(A, T, surface)[2] - radius_m
 
     T, _, J, iters = _fit(A, surface, radius_m, T0, centre, scale_m)
     # Dropping touches only loses information: touches that leave a direction free now
