@@ -23,6 +23,10 @@ from plans.motion.limits import MotionLimits
 KNOT_S = 0.01
 #: Share of the joint limits a retrace runs at: it goes back over the ply, so slowly.
 RETRACE_SHARE = 0.1
+#: Least spacing of the knots a retrace goes through, rad (max over joints).
+MIN_SPACING_RAD = 1e-3
+#: A retrace stops at rest where its path turns by more than this, deg.
+CORNER_DEG = 30.0
 
 
 class RecoveryError(LayupError):
@@ -41,17 +45,54 @@ def join_leg(q0: np.ndarray, q1: np.ndarray, limits: MotionLimits) -> JointTraje
 
 
 def retrace(positions: np.ndarray, limits: MotionLimits) -> JointTrajectory | None:
-    """A rest-to-rest motion through ``positions`` (m, 7) in order, slowly (TOPP-RA).
+    """A motion through ``positions`` (m, 7) in order, slowly, at rest where it starts and ends.
 
     Used to go back along a cut motion's path: the positions are that path's knots, reversed.
+    The knots are thinned to at least ``MIN_SPACING_RAD`` apart first (a planned motion's knots
+    crowd where it starts from rest, and a spline through steps a thousand times shorter than
+    their neighbours swings wildly, which TOPP-RA rightly cannot time), then the path is cut
+    where it turns by more than ``CORNER_DEG`` (where planned motions meet at rest) and each
+    piece is timed rest to rest: no spline rounds a corner the plan never checked.
     """
-    P = np.asarray(positions, float)
-    keep = np.concatenate([[True], np.linalg.norm(np.diff(P, axis=0), axis=1) > 1e-6])
-    P = P[keep]
+    P = _thin(np.asarray(positions, float))
     if len(P) < 2:
         return None
+    pieces = [_retrace_piece(P[a : b + 1], limits) for a, b in _corner_pieces(P)]
+    t, q, qd = [pieces[0].times_s], [pieces[0].positions_rad], [pieces[0].velocities_rad_s]
+    for p in pieces[1:]:
+        t.append(p.times_s[1:] + t[-1][-1])
+        q.append(p.positions_rad[1:])
+        qd.append(p.velocities_rad_s[1:])
+    return JointTrajectory(np.concatenate(t), np.concatenate(q), np.concatenate(qd))
+
+
+def _thin(P: np.ndarray) -> np.ndarray:
+    """The knots at least ``MIN_SPACING_RAD`` apart (max over joints), first and last kept."""
+    keep = [0]
+    for i in range(1, len(P)):
+        if np.max(np.abs(P[i] - P[keep[-1]])) >= MIN_SPACING_RAD:
+            keep.append(i)
+    if keep[-1] != len(P) - 1:
+        if len(keep) > 1:
+            keep[-1] = len(P) - 1  # the end replaces a kept knot too close to it
+        elif np.max(np.abs(P[-1] - P[0])) > 1e-9:
+            keep.append(len(P) - 1)
+    return P[keep]
+
+
+def _corner_pieces(P: np.ndarray) -> list[tuple[int, int]]:
+    """Index ranges ``(a, b)`` of the runs of ``P`` between turns sharper than ``CORNER_DEG``."""
+    d = np.diff(P, axis=0)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    turns = np.flatnonzero(np.sum(d[:-1] * d[1:], axis=1) < np.cos(np.radians(CORNER_DEG))) + 1
+    bounds = [0, *turns.tolist(), len(P) - 1]
+    return list(zip(bounds[:-1], bounds[1:], strict=True))
+
+
+def _retrace_piece(P: np.ndarray, limits: MotionLimits) -> JointTrajectory:
+    """One corner-free run of knots, timed by TOPP-RA at ``RETRACE_SHARE`` of the limits."""
     if len(P) == 2:
-        return join_leg(P[0], P[1], limits)
+        return join_leg(P[0], P[1], limits.scaled(RETRACE_SHARE, RETRACE_SHARE))
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))])
     s = s / s[-1]
     path = toppra.SplineInterpolator(s, P, bc_type="clamped")
@@ -67,7 +108,10 @@ def retrace(positions: np.ndarray, limits: MotionLimits) -> JointTrajectory | No
     )
     traj = algo.compute_trajectory(0.0, 0.0)
     if traj is None:
-        raise RecoveryError("no timing for the way back along the cut motion (TOPP-RA failed)")
+        raise RecoveryError(
+            f"no timing for the way back along the cut motion (TOPP-RA failed on {len(P)} "
+            "knots); bring the arm back by hand (jog) and resume"
+        )
     duration = float(traj.duration)
     n = max(2, int(np.ceil(duration / KNOT_S)) + 1)
     t = np.linspace(0.0, duration, n)
