@@ -35,7 +35,7 @@ from cell.execution.program import (
     Program,
     Step,
 )
-from cell.hal import GripState, HalError, ImpedanceCommand
+from cell.hal import GripState, HalError, ImpedanceCommand, JointTrajectory, Robot
 from plans.motion.limits import MotionLimits
 from plans.motion.schedule import ROBOTS
 
@@ -351,8 +351,11 @@ class ExecutionManager:
     def _unholding(self) -> None:
         if self._open is not None:
             # An open intervention needs its acknowledgement before the cell moves again.
-            self.journal.event(what="refused", command="unhold",
-                               reason=f"intervention {self._open.id} is not acknowledged")
+            self.journal.event(
+                what="refused",
+                command="unhold",
+                reason=f"intervention {self._open.id} is not acknowledged",
+            )
             self._back_to_held("intervention not acknowledged")
             return
         self.cell.bring_up()
@@ -563,8 +566,13 @@ class ExecutionManager:
         target = self.program.drape_force_n
         err = target - float(np.mean(self._ff_samples))
         self._ff_samples.clear()
-        ff = float(np.clip(self._ff_n + FORCE_LOOP_GAIN * err,
-                           target * (1 - FORCE_LOOP_RANGE), target * (1 + FORCE_LOOP_RANGE)))
+        ff = float(
+            np.clip(
+                self._ff_n + FORCE_LOOP_GAIN * err,
+                target * (1 - FORCE_LOOP_RANGE),
+                target * (1 + FORCE_LOOP_RANGE),
+            )
+        )
         if abs(ff - self._ff_n) > 1e-3:
             self.cell.robots["drape"].set_contact_force(ff)
             self._ff_n = ff
@@ -636,6 +644,18 @@ class ExecutionManager:
             except HalError as exc:
                 log.error("%s: braking did not end cleanly: %s", robot.name, exc)
 
+    def _watched(self, robot: Robot, trajectory: JointTrajectory) -> None:
+        """Run a motion of the manager's own to its end, listening to the operator meanwhile.
+
+        A Hold, Stop, Abort or Suspend interrupts it like any step's motion (the arm is then
+        braked by the state it leads to).
+        """
+        robot.start(trajectory)
+        while robot.motion_status().moving:
+            self._poll_during_step()
+            self.cell.clock.sleep(TICK_S)
+        robot.wait()
+
     def _back_to_start(self, step: Step) -> None:
         """Take every robot back along the way it came in a cut step, to the step's start.
 
@@ -668,6 +688,6 @@ class ExecutionManager:
                 self._set_mode(role, POSITION)
             back = retrace(np.array(path), self.limits)
             if back is not None:
-                robot.execute(back)
+                self._watched(robot, back)
             self._set_mode(role, POSITION)
             self.journal.event(what="retraced", step=step.id, role=role, motion=k, knot=i)

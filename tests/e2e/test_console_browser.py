@@ -31,8 +31,11 @@ pytestmark = pytest.mark.skipif(
 def test_the_page_follows_the_run_holds_and_acknowledges(small_plan, tmp_path):
     from playwright.sync_api import sync_playwright
 
+    # The drape robot goes silent mid-roll: the run holds with an intervention and, attended,
+    # waits there for the page however slow the machine is. Acknowledged, it goes on, and the
+    # page holds it again.
     run = ConsoleRun(small_plan, tmp_path / "page", "--console", "0.0.0.0:0", "--faults",
-                     "grasp_slip@1+8:robot=grasp1")  # fmt: skip
+                     "device_timeout@1+9:device=drape,duration_s=2")  # fmt: skip
     try:
         assert run.token
         assert httpx.get(run.url + "/", timeout=5).status_code == 401
@@ -43,33 +46,21 @@ def test_the_page_follows_the_run_holds_and_acknowledges(small_plan, tmp_path):
             failed = []
             page.on("requestfailed", lambda r: failed.append(r.url))
             # Refused commands answer 409 on purpose; anything else failing is a missing asset.
-            page.on("response", lambda r: failed.append(r.url)
-                    if r.status >= 400 and not r.url.endswith("/api/command") else None)
+            page.on(
+                "response",
+                lambda r: (
+                    failed.append(r.url)
+                    if r.status >= 400 and not r.url.endswith("/api/command")
+                    else None
+                ),
+            )
             page.goto(f"{run.url}/?token={run.token}")
             page.wait_for_function("document.getElementById('link').textContent === 'live'")
-            # See the state change: whatever it is now, the heater or the start moves it on.
-            page.wait_for_function("window.layupShown.length >= 1")
-            run.wait_for(lambda s: s["state"] == "Execute", 60, "Execute")
-            page.wait_for_function("document.getElementById('state').textContent === 'Execute'")
 
-            # Hold: click to Held shown.
-            t0 = time.monotonic()
-            page.get_by_role("button", name="Hold", exact=True).click()
-            page.wait_for_function("document.getElementById('state').textContent === 'Held'",
-                                   timeout=10_000)  # fmt: skip
-            round_trip_s = time.monotonic() - t0
-            assert run.status()["state"] == "Held"
-            # Unhold: on again until the slip below (or straight back to Held, if the slip
-            # came while held and the gripper closes on nothing).
-            page.get_by_role("button", name="Unhold").click()
-            page.wait_for_function("document.getElementById('state').textContent !== 'Held'"
-                                   " || document.getElementById('intervention').hidden === false",
-                                   timeout=15_000)  # fmt: skip
-
-            # The slip (injected at 8 s into stage 1) calls for a person: Held, with its panel.
-            page.wait_for_selector("#intervention:not([hidden])", timeout=60_000)
+            # The intervention: Held, with its panel, evidence and controls.
+            page.wait_for_selector("#intervention:not([hidden])", timeout=90_000)
             page.wait_for_function("document.getElementById('state').textContent === 'Held'")
-            assert "grasp1" in page.locator("#iv-message").inner_text()
+            assert "drape_robot" in page.locator("#iv-message").inner_text()
             page.get_by_role("button", name="Unhold").click()  # refused, the page says why
             page.wait_for_function("document.getElementById('message').textContent"
                                    ".includes('acknowledged first')")  # fmt: skip
@@ -82,6 +73,7 @@ def test_the_page_follows_the_run_holds_and_acknowledges(small_plan, tmp_path):
             assert shot.stat().st_size > 20_000  # not blank
             if os.environ.get("LAYUP_CONSOLE_SCREENSHOT"):  # how docs/console.png is made
                 shutil.copy(shot, os.environ["LAYUP_CONSOLE_SCREENSHOT"])
+            page.select_option("#shift-robot", "grasp1")
             page.fill("#shift-dx", "5")
             page.fill("#shift-dz", "-2")
             page.get_by_role("button", name="Shift").click()
@@ -90,6 +82,21 @@ def test_the_page_follows_the_run_holds_and_acknowledges(small_plan, tmp_path):
             page.get_by_role("button", name="Acknowledge").click()
             page.wait_for_selector("#intervention", state="hidden", timeout=5_000)
             assert run.status()["intervention"] is None
+            done = run.status()["steps_done"]
+
+            # Unhold: on again (Unholding brings the devices up first, which takes its time);
+            # the cut stroke is retraced and rolled again, then the run goes on.
+            page.get_by_role("button", name="Unhold", exact=True).click()
+            page.wait_for_function("document.getElementById('state').textContent === 'Execute'",
+                                   timeout=15_000)  # fmt: skip
+            run.wait_for(lambda s: s["steps_done"] > done, 60, "the cut stroke done again")
+            # Hold: click to Held shown.
+            t0 = time.monotonic()
+            page.get_by_role("button", name="Hold", exact=True).click()
+            page.wait_for_function("document.getElementById('state').textContent === 'Held'",
+                                   timeout=10_000)  # fmt: skip
+            round_trip_s = time.monotonic() - t0
+            assert run.status()["state"] == "Held"
 
             shown = page.evaluate("window.layupShown")
             browser.close()
@@ -97,8 +104,10 @@ def test_the_page_follows_the_run_holds_and_acknowledges(small_plan, tmp_path):
     finally:
         run.end()
     lags = [s["shownMs"] / 1e3 - s["changedS"] for s in shown[1:] if s["changedS"]]
-    print(f"state changes shown {len(lags)}, latency max {max(lags):.3f} s, "
-          f"round trip {round_trip_s:.3f} s")
+    print(
+        f"state changes shown {len(lags)}, latency max {max(lags):.3f} s, "
+        f"round trip {round_trip_s:.3f} s"
+    )
     assert len(lags) >= 3
     assert max(lags) <= SHOWN_S, lags
     assert round_trip_s <= ROUND_TRIP_S

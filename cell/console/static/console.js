@@ -166,7 +166,9 @@ function renderIntervention(iv) {
     img.hidden = true; img.removeAttribute("src");
     $("iv-evidence-cap").textContent = "no picture for this kind; see the depth camera";
   }
-  if (iv.role) $("shift-robot").value = iv.role;
+  // Preselect the robot the intervention names, if it is one whose grasp can be shifted.
+  const robots = Array.from($("shift-robot").options, (o) => o.value);
+  if (robots.includes(iv.role)) $("shift-robot").value = iv.role;
 }
 
 function addEvent(ev) {

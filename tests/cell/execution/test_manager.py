@@ -44,16 +44,30 @@ def _cell():
     for g in grippers.values():
         g.object_present = True
     clock = MemoryClock(list(robots.values()))
-    return Cell(robots, grippers, MemoryHeater("heater"), MemoryCamera("camera"), clock,
-                {r: np.eye(4) for r in robots})
+    return Cell(
+        robots,
+        grippers,
+        MemoryHeater("heater"),
+        MemoryCamera("camera"),
+        clock,
+        {r: np.eye(4) for r in robots},
+    )
 
 
 def _manager(tmp_path, cell=None, script=(), journal=None):
     bundle = _bundle()
     program = build_program(bundle)
     cell = cell or _cell()
-    monitor = Monitor(program.drape_force_n, None, np.eye(4), np.zeros((2, 2, 3)),
-                      np.ones((2, 2)), 0.01, tmp_path, camera_check=False)
+    monitor = Monitor(
+        program.drape_force_n,
+        None,
+        np.eye(4),
+        np.zeros((2, 2, 3)),
+        np.ones((2, 2)),
+        0.01,
+        tmp_path,
+        camera_check=False,
+    )
     journal = journal or Journal.open(tmp_path / "journal.jsonl")
     ops = OperatorInput(list(script))
     return ExecutionManager(cell, program, bundle.limits, journal, ops, monitor, tmp_path)
@@ -76,14 +90,17 @@ def test_an_unattended_run_goes_through_packml_to_complete(tmp_path):
 
 
 def test_a_hold_brakes_waits_and_unhold_finishes_the_run(tmp_path):
-    script = [OperatorCommand("hold", at_s=2.5), OperatorCommand("start", at_s=3.0),
-              OperatorCommand("unhold", at_s=4.0)]
+    script = [
+        OperatorCommand("hold", at_s=2.5),
+        OperatorCommand("start", at_s=3.0),
+        OperatorCommand("unhold", at_s=4.0),
+    ]
     m = _manager(tmp_path, script=script)
     m.run()
     states = _states(m)
     assert "Held" in states and states[-1] == "Complete"
     i = states.index("Held")
-    assert states[i - 1] == "Holding" and states[i + 1:i + 3] == ["Unholding", "Execute"]
+    assert states[i - 1] == "Holding" and states[i + 1 : i + 3] == ["Unholding", "Execute"]
     # Start is not a command Held takes: it was refused, with the reason kept.
     refused = [r for r in m.journal.records if r.get("what") == "refused"]
     assert refused and "Start is not allowed in Held" in refused[0]["reason"]
@@ -144,6 +161,47 @@ def test_a_crash_midway_resumes_at_the_cut_step_with_no_step_lost_or_twice(tmp_p
     assert any(r.get("what") == "retraced" for r in journal.records)
 
 
+def test_a_hold_during_the_way_back_stops_it_there_and_unhold_finishes_it(tmp_path):
+    cell = _cell()
+    m = _manager(tmp_path, cell=cell)
+    target = m.program.steps[4].id
+
+    def crash(step, t):
+        if step.id == target and m.cell.robots["drape"].motion_status().moving:
+            raise Crash
+
+    m.tick_hooks.append(crash)
+    with pytest.raises(Crash):
+        m.run()
+    m.journal.close()
+    journal = Journal.open(tmp_path / "journal.jsonl")
+    resumed = _manager(tmp_path, cell=cell, journal=journal)
+    held_at = []
+
+    def poll(elapsed):
+        # Hold as soon as the drape robot is on its way back; unhold once it is held.
+        retraced = any(r.get("what") == "retraced" for r in journal.records)
+        drape = cell.robots["drape"]
+        if not held_at and not retraced and drape.motion_status().moving:
+            held_at.append(len(journal.records))
+            return [OperatorCommand("hold")]
+        if len(held_at) == 1 and resumed.sm.state is PackState.HELD:
+            held_at.append(len(journal.records))
+            return [OperatorCommand("unhold")]
+        return []
+
+    resumed.operator.poll = poll
+    resumed.operator.interactive = True
+    resumed.run()
+    assert resumed.sm.state is PackState.COMPLETE and len(held_at) == 2
+    # Held came before the way back was finished: no retrace was journalled until the unhold.
+    between = journal.records[held_at[0] : held_at[1]]
+    assert not any(r.get("what") == "retraced" for r in between)
+    assert any(r.get("what") == "state" and r.get("state") == "Held" for r in between)
+    done = [r["step"] for r in journal.records if r["kind"] == "done"]
+    assert done == [s.id for s in m.program.steps]
+
+
 def test_robots_not_where_the_plan_puts_them_are_refused():
     cell = _cell()
     T = np.eye(4)
@@ -189,5 +247,5 @@ def test_unhold_before_acknowledge_and_an_unrepaired_grip_come_back_to_held(tmp_
     assert [r["reason"] for r in refused] == ["intervention 1 is not acknowledged"]
     states = _states(m)
     i = states.index("Unholding")
-    assert states[i:i + 4] == ["Unholding", "Execute", "Holding", "Held"]
+    assert states[i : i + 4] == ["Unholding", "Execute", "Holding", "Held"]
     assert [iv.kind for iv in m.record.interventions] == ["slip", "slip"]
