@@ -59,8 +59,10 @@ FAST_SPEED_MPS = 0.03
 #: External force that means contact, N; the impedance spring's stiffness while touching, N/m.
 CONTACT_FORCE_N = 1.5
 TOUCH_STIFFNESS_N_M = 1500.0
-#: Height of the free moves between probes above the probe point, m.
+#: Height of the free moves between probes above the probe point, m; and of the hub the
+#: tour starts from, above the highest candidate probe, m.
 ABOVE_M = 0.05
+HUB_ABOVE_M = 0.15
 #: How often the force is read during an approach, s (the roller travels 25 um meanwhile),
 #: and how long the roller settles on its contact before the joints are read, s.
 POLL_S = 0.005
@@ -70,6 +72,11 @@ FLAT_CURVATURE_M_INV = 2.0
 #: A candidate's roller may come this much closer to the mold elsewhere than at the probe
 #: point, m (the check that the touch meets what it is meant to).
 CONTACT_CHECK_M = 5e-5
+#: Smallest eigenvalue of the touches' scaled information (:func:`information`, unit-variance
+#: touches, rotations as motion at a mold-sized lever) the fit accepts, and the one the
+#: choice of probes aims for (twice as much: one outlier dropped still leaves enough).
+MIN_INFORMATION = 0.05
+PLAN_INFORMATION = 2 * MIN_INFORMATION
 #: Candidate spacing along edges and on the top, m; and the inset from corners and walls.
 CANDIDATE_SPACING_M = 0.025
 INSET_M = 0.03
@@ -212,13 +219,20 @@ def choose_probes(
     centre: np.ndarray | None = None,
     scale_m: float = 0.15,
     min_gap_m: float = 0.04,
+    n_max: int | None = None,
+    min_information: float = 0.0,
 ) -> list[Probe]:
-    """Up to ``n`` probes, greedily the one that most raises ``log det`` of the information.
+    """``n`` probes or more, greedily the one that most raises ``log det`` of the information.
 
     ``usable`` says whether the arm can take a probe (it is asked lazily, best first, so the
     expensive reach test runs on few candidates). Probes closer than ``min_gap_m`` to one
-    already chosen are skipped: two touches side by side say little more than one.
+    already chosen are skipped: two touches side by side say little more than one. Past
+    ``n``, probes are added (up to ``n_max``) while the information's smallest eigenvalue is
+    below ``min_information``: where the arm cannot take the best probes for a direction,
+    several lesser ones make up for them (the ``log det`` gain is largest along the weakest
+    direction, so the greedy step aims at it).
     """
+    n_max = n if n_max is None else max(n, n_max)
     centre = np.zeros(3) if centre is None else np.asarray(centre, float)
     P = np.array([p.point_mold for p in candidates])
     N = np.array([p.normal_mold for p in candidates])
@@ -226,7 +240,9 @@ def choose_probes(
     A = 1e-6 * np.eye(6)
     chosen: list[int] = []
     refused: set[int] = set()
-    while len(chosen) < n:
+    while len(chosen) < n or (
+        len(chosen) < n_max and np.linalg.eigvalsh(A).min() < min_information
+    ):
         # log det(A + j j^T) = log det A + log(1 + j^T A^-1 j): rank by the second term.
         Ainv = np.linalg.inv(A)
         gain = np.einsum("ki,ij,kj->k", J, Ainv, J)
@@ -259,11 +275,15 @@ class ProbeMotion:
     Attributes:
         probe: The probe.
         q_above: Configuration :data:`ABOVE_M` above the approach start (7,).
+        q_over: Configuration higher up over it, at the hub's height, with the same
+            orientation (7,), or None: the way in and out goes through it.
         q_path: Configurations along the slow approach (m, 7), from :data:`STANDOFF_M` off the
             expected contact to :data:`OVERTRAVEL_M` past it.
         s_m: Distance along the approach of each row of ``q_path`` (m,), m, from 0.
-        via_home: Reach ``q_above`` by way of the start configuration (no clear direct move
-            from the previous probe).
+        from_home: Planned from, and reached by way of, the start pose rather than the hub
+            (the straight move from the hub is not clear, from home it is).
+        via_base: Reach ``q_above`` by way of its base, the hub or home (no clear direct
+            move from the previous probe).
         direct: Go from the previous probe's approach start straight to this one's (the
             joint-space line between them is clear), not up and over.
     """
@@ -272,8 +292,30 @@ class ProbeMotion:
     q_above: np.ndarray
     q_path: np.ndarray
     s_m: np.ndarray
-    via_home: bool = False
+    q_over: np.ndarray | None = None
+    from_home: bool = False
+    via_base: bool = False
     direct: bool = False
+
+
+@dataclass(frozen=True)
+class TouchTour:
+    """The touches in the order they are taken, and the hub the tour starts and ends at.
+
+    Attributes:
+        q_home: Where the arm stands before and after (7,).
+        q_hub: A pose high over the mold (7,), reached from home by a clear straight move,
+            from which the probes are planned and reached (those whose way from it is not
+            clear, from home; it is ``q_home`` where no such pose solves).
+        motions: The touches.
+    """
+
+    q_home: np.ndarray
+    q_hub: np.ndarray
+    motions: tuple[ProbeMotion, ...]
+
+    def __len__(self) -> int:
+        return len(self.motions)
 
 
 class ProbePlanner:
@@ -374,6 +416,23 @@ class ProbePlanner:
             Q.append(q)
         return np.array(Q)
 
+    def hub(self, points_mold: np.ndarray, q_home: np.ndarray) -> np.ndarray | None:
+        """The tour's hub: the roller high over ``points_mold``, looking down; None if none.
+
+        :data:`HUB_ABOVE_M` over the highest of the points, above their centre, where a
+        straight move from ``q_home`` reaches it clear of the mold (axle along x or y,
+        warm-started at home).
+        """
+        P = np.asarray(points_mold, float).reshape(-1, 3)
+        lo, hi = P.min(axis=0), P.max(axis=0)
+        centre = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, hi[2] + HUB_ABOVE_M])
+        up = np.array([0.0, 0.0, 1.0])
+        for axle in (np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])):
+            q = self._solve(Probe(centre, up, axle, "hub"), 0.0, q_home)
+            if q is not None and self.line_clear(q_home, q):
+                return q
+        return None
+
     def plan(self, probe: Probe, q_guess: np.ndarray) -> ProbeMotion | None:
         """The motions of one touch, or None where the arm cannot take it safely."""
         p_above = probe.point_mold + np.array([0.0, 0.0, ABOVE_M]) + STANDOFF_M * probe.normal_mold
@@ -396,49 +455,94 @@ class ProbePlanner:
             return None
         return ProbeMotion(probe, q_above, Q, s)
 
+    def over(self, m: ProbeMotion, z_m: float) -> np.ndarray | None:
+        """The pose over ``m``'s above pose at height ``z_m`` (mold frame); None if none.
+
+        It has the same orientation, and a straight move down from it is clear: the way to a
+        probe turns the roller into its attitude high over the mold, where no part of the
+        tool can meet it, then goes straight down.
+        """
+        p = m.probe
+        rise = z_m - (p.point_mold[2] + ABOVE_M + STANDOFF_M * p.normal_mold[2])
+        if rise <= 0.0:
+            return None
+        p_over = p.point_mold + np.array([0.0, 0.0, ABOVE_M + rise]) + STANDOFF_M * p.normal_mold
+        q = self._solve(Probe(p_over, p.normal_mold, p.axle_mold, p.label), 0.0, m.q_above)
+        if q is None or not self.line_clear(q, m.q_above):
+            return None
+        return q
+
 
 def plan_touches(
     planner: ProbePlanner, candidates: Sequence[Probe], q_home: np.ndarray, n: int = 8,
-    scale_m: float = 0.15,
-) -> list[ProbeMotion]:  # fmt: skip
-    """Choose up to ``n`` probes the arm can take and order them into one clear tour.
+    scale_m: float = 0.15, n_max: int | None = None,
+) -> TouchTour:  # fmt: skip
+    """Choose ``n`` probes the arm can take and order them into one clear tour.
 
-    A probe is usable when its motions solve (:meth:`ProbePlanner.plan`, warm-started from
-    ``q_home``). The tour goes from ``q_home`` to the nearest probe in joint space, and so on;
-    every free move between the poses above two probes, and from and back to ``q_home``, is
-    checked clear of the mold; a probe no clear move reaches is left out.
+    Probes are planned from two bases: a hub high over the mold (:meth:`ProbePlanner.hub`)
+    and the start pose. From where the arm stands (folded, upright, at a plan's home) the way
+    to a probe on the mold's far side or top often runs through the mold, and an IK
+    warm-started there lands in far-off configurations; from over the mold, looking down,
+    both are short. A probe on the near side is often reached better from the start pose. A
+    probe is usable when its motions solve (:meth:`ProbePlanner.plan`, warm-started at the
+    base) and the straight moves from its base to the pose over it at the hub's height and
+    down (:meth:`ProbePlanner.over`), or else straight to the pose above it, are clear; the
+    hub is tried first. More probes (up to ``n_max``, default ``2 n``) are taken while the
+    chosen ones would leave a direction less than :data:`PLAN_INFORMATION` constrained: the
+    fit refuses below :data:`MIN_INFORMATION`, and the margin lets it drop an outlier and
+    still answer.
+    The tour goes to the nearest probe in joint space, and so on; a probe no clear move
+    reaches from the last is reached by way of the bases.
     """
+    q_home = np.asarray(q_home, float)
+    top = np.array([p.point_mold for p in candidates])
+    q_hub = planner.hub(top, q_home)
+    hub_z = float(top[:, 2].max()) + HUB_ABOVE_M
+    if q_hub is None:
+        log.info("no clear hub over the mold: probes are planned from the start pose")
+        q_hub = q_home  # the one base (``from_home`` stays False: the same pose)
     planned: dict[int, ProbeMotion] = {}
 
+    bases = [(q_hub, False)] + ([(q_home, True)] if q_hub is not q_home else [])
+
     def usable(p: Probe) -> bool:
-        m = planner.plan(p, q_home)
-        if m is not None and planner.line_clear(q_home, m.q_above):
-            planned[id(p)] = m
-            return True
+        for base, from_home in bases:
+            m = planner.plan(p, base)
+            if m is None:
+                continue
+            q_over = planner.over(m, hub_z)
+            if q_over is not None and planner.line_clear(base, q_over):
+                planned[id(p)] = dataclasses.replace(m, q_over=q_over, from_home=from_home)
+                return True
+            if planner.line_clear(base, m.q_above):
+                planned[id(p)] = dataclasses.replace(m, from_home=from_home)
+                return True
         return False
 
-    chosen = choose_probes(candidates, usable, n, scale_m=scale_m)
+    chosen = choose_probes(candidates, usable, n, scale_m=scale_m,
+                           n_max=2 * n if n_max is None else n_max,
+                           min_information=PLAN_INFORMATION)  # fmt: skip
     todo = [planned[id(p)] for p in chosen]
     tour: list[ProbeMotion] = []
-    q = np.asarray(q_home, float)
+    q = q_home
     while todo:
         todo.sort(key=lambda m: float(np.abs(m.q_above - q).sum()))
         for k, m in enumerate(todo):
-            if planner.line_clear(q, m.q_above):
+            if tour and planner.line_clear(q, m.q_above):
                 tour.append(todo.pop(k))
                 q = m.q_above
                 break
-        else:  # nothing reachable from here directly: by way of home (clear both ways)
+        else:  # the first, or nothing reachable from here directly: by way of the bases
             m = todo.pop(0)
-            tour.append(dataclasses.replace(m, via_home=True))
+            tour.append(dataclasses.replace(m, via_base=True))
             q = m.q_above
     # Between neighbours, the way along the mold (start to start) where it keeps clear: half
     # the moves of going up and over.
     for k in range(1, len(tour)):
         a, b = tour[k - 1], tour[k]
-        if not b.via_home and planner.line_clear(a.q_path[0], b.q_path[0], margin_m=0.005):
+        if not b.via_base and planner.line_clear(a.q_path[0], b.q_path[0], margin_m=0.005):
             tour[k] = dataclasses.replace(b, direct=True)
-    return tour
+    return TouchTour(q_home, q_hub, tuple(tour))
 
 
 def _path_trajectory(
@@ -526,36 +630,53 @@ def _leg(q0: np.ndarray, q1: np.ndarray, limits: MotionLimits) -> JointTrajector
 def touch(
     robot: Robot,
     clock: Clock,
-    motions: Sequence[ProbeMotion],
+    tour: TouchTour,
     planner: ProbePlanner,
     T_world_robot: np.ndarray,
     limits: MotionLimits,
 ) -> list[Touch]:
     """Take every planned touch through the HAL and return what each measured.
 
-    For each: a free move to the pose above it (or straight from the last approach start, where
-    :attr:`ProbeMotion.direct`), down to the approach start, then under impedance
+    For each touch: a free move to the pose above it (or straight from the last approach
+    start, where :attr:`ProbeMotion.direct`; by way of the bases, the hub or home, where
+    :attr:`ProbeMotion.via_base`), down to the approach start, then under impedance
     (:data:`TOUCH_STIFFNESS_N_M`, no contact force) an approach, slow near the contact, that is
     stopped the moment the external force passes :data:`CONTACT_FORCE_N`; the joints then
     measured give the axle centre. Back to the approach start under impedance, then on in
-    position control. The arm ends where it started.
+    position control. Back by its base, the arm ends where it started.
     """
     q_home = np.array(robot.commanded_position())
+    if np.max(np.abs(q_home - tour.q_home)) > 1e-6:
+        raise RegistrationError(f"{robot.name} is not where its touches were planned from; "
+                                "plan them again")  # fmt: skip
     out: list[Touch] = []
     q_here = q_home
     prev: ProbeMotion | None = None
     stiff = np.full(3, TOUCH_STIFFNESS_N_M)
     R_world_base = np.asarray(T_world_robot, float)[:3, :3]
-    for m in motions:
+
+    def base(m: ProbeMotion | None) -> np.ndarray:
+        return tour.q_home if m is None or m.from_home else tour.q_hub
+
+    def goto(q: np.ndarray) -> None:
+        nonlocal q_here
+        _run(robot, _leg(q_here, q, limits))
+        q_here = q
+
+    for m in tour.motions:
         if not m.direct:
             if prev is not None:
-                _run(robot, _leg(q_here, prev.q_above, limits))
-                q_here = prev.q_above
-            if m.via_home:
-                _run(robot, _leg(q_here, q_home, limits))
-                q_here = q_home
-            _run(robot, _leg(q_here, m.q_above, limits))
-            q_here = m.q_above
+                goto(prev.q_above)
+            if m.via_base:
+                # Every move here was checked clear: a pose above a probe to its base (by
+                # the pose over it, if it has one), and between the two bases.
+                if prev is not None and prev.q_over is not None:
+                    goto(prev.q_over)
+                goto(base(prev))
+                goto(base(m))
+                if m.q_over is not None:
+                    goto(m.q_over)
+            goto(m.q_above)
         _run(robot, _leg(q_here, m.q_path[0], limits))
         robot.set_impedance(ImpedanceCommand(stiff, 0.0))
         robot.start(_path_trajectory(m.q_path, m.s_m, approach_speed))
@@ -593,9 +714,11 @@ def touch(
         prev = m
         out.append(Touch(m.probe, axle, force, travel))
     if prev is not None:
-        _run(robot, _leg(q_here, prev.q_above, limits))
-        q_here = prev.q_above
-    _run(robot, _leg(q_here, q_home, limits))
+        goto(prev.q_above)
+        if prev.q_over is not None:
+            goto(prev.q_over)
+        goto(base(prev))
+    goto(q_home)
     return out
 
 
@@ -703,7 +826,7 @@ def fit_touches(
     centre_mold: np.ndarray | None = None,
     scale_m: float = 0.15,
     outlier_m: float = 0.5e-3,
-    min_eigenvalue: float = 0.05,
+    min_eigenvalue: float = MIN_INFORMATION,
     max_shift_m: float = 0.01,
 ) -> TouchFit:
     """The mold pose that puts every touched axle centre one roller radius from its solid.

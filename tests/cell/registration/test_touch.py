@@ -157,7 +157,7 @@ def test_touching_the_emulated_mold_finds_where_it_really_stands(mold, surface):
         planner = tm.ProbePlanner(mold, Roller(), np.linalg.inv(camera) @ T_wr, limits)
         q_home = np.array(robot.commanded_position())
         tour = tm.plan_touches(planner, tm.candidate_probes(mold), q_home, n=8)
-        assert len(tour) == 8
+        assert 8 <= len(tour) <= 16
         touches = tm.touch(robot, clock, tour, planner, T_wr, limits)
         assert all(t.axle_world is not None for t in touches)
         fit = tm.fit_touches(touches, surface, R, camera)
