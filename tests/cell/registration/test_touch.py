@@ -76,6 +76,28 @@ def test_chosen_probes_constrain_every_direction_better_than_random_ones(mold):
     assert all(p.label.startswith("top") for p in tops)
 
 
+def test_more_probes_are_taken_while_a_direction_stays_weak(mold):
+    # The arm reaches the top and a single y wall: 8 probes leave y (and yaw) weak, more of
+    # what it can reach make up for it, up to the cap; with every probe usable, 8 suffice.
+    cands = tm.candidate_probes(mold)
+
+    def usable(p):
+        return p.label.startswith("top") or p.label.startswith("edge -y")
+
+    def eig(ps):
+        return np.linalg.eigvalsh(tm.information(ps, np.zeros(3), 0.15)).min()
+
+    few = tm.choose_probes(cands, usable, n=8)
+    assert len(few) == 8 and eig(few) < tm.PLAN_INFORMATION
+    more = tm.choose_probes(cands, usable, n=8, n_max=16, min_information=tm.PLAN_INFORMATION)
+    assert 8 < len(more) <= 16 and eig(more) > eig(few)
+    assert len(more) == 16 or eig(more) >= tm.PLAN_INFORMATION
+    assert more[:8] == few  # the same greedy choice, continued
+    enough = tm.choose_probes(cands, lambda p: True, n=8, n_max=16,
+                              min_information=tm.PLAN_INFORMATION)  # fmt: skip
+    assert len(enough) == 8 and eig(enough) >= tm.PLAN_INFORMATION
+
+
 def test_the_fit_recovers_a_known_pose_from_a_camera_estimate_mm_off(mold, surface):
     probes = tm.choose_probes(tm.candidate_probes(mold), lambda p: True, n=8)
     T_true = pose(23.0, -17.0, 6.0)
@@ -105,8 +127,9 @@ def test_touches_that_leave_a_direction_free_are_refused():
     tops = tm.choose_probes(tops, lambda p: True, n=8)
     assert len(tops) == 8
     with pytest.raises(RegistrationError, match="unconstrained"):
-        tm.fit_touches(touches_at(tops, np.eye(4)), tm.MoldSurface(*cylinder.mesh_arrays()), R,
-                       pose(1, 1, 0.1))
+        tm.fit_touches(
+            touches_at(tops, np.eye(4)), tm.MoldSurface(*cylinder.mesh_arrays()), R, pose(1, 1, 0.1)
+        )
 
 
 def test_too_few_touches_meeting_the_mold_are_refused(mold, surface):
@@ -133,6 +156,54 @@ def test_the_approach_is_fast_then_slow_through_the_expected_contact():
     assert np.abs(np.diff(speed) / np.diff(traj.times_s)).max() <= 0.5 * 1.05
 
 
+def _route(tour):
+    """Every straight move ``touch`` makes between the tour's poses, in order (no touches)."""
+
+    def base(m):
+        return tour.q_home if m is None or m.from_home else tour.q_hub
+
+    poses, prev = [tour.q_home], None
+    for m in tour.motions:
+        if not m.direct:
+            if prev is not None:
+                poses.append(prev.q_above)
+            if m.via_base:
+                if prev is not None and prev.q_over is not None:
+                    poses.append(prev.q_over)
+                poses += [base(prev), base(m)] + ([m.q_over] if m.q_over is not None else [])
+            poses.append(m.q_above)
+        poses.append(m.q_path[0])
+        prev = m
+    poses += [prev.q_above] + ([prev.q_over] if prev.q_over is not None else [])
+    poses += [base(prev), tour.q_home]
+    return list(zip(poses[:-1], poses[1:], strict=True))
+
+
+@pytest.mark.slow
+def test_from_upright_the_tour_reaches_the_near_walls_and_every_move_is_clear():
+    # Mold B from the draping robot standing upright: the straight way down to the near
+    # (-y) wall's edge runs the roller through the mold; from the hub over the mold, turned
+    # high up and lowered, it does not.
+    from cell.config import load_config
+    from plans.motion.limits import MotionLimits
+
+    mold_b = builtin("B")
+    T_wr = load_config(CONFIG).devices["drape_robot"].T_world_device
+    T_true = pose(-33.2, 39.6, -2.13)
+    planner = tm.ProbePlanner(mold_b, Roller(), np.linalg.inv(T_true) @ T_wr,
+                              MotionLimits.iiwa14())  # fmt: skip
+    cands = tm.candidate_probes(mold_b, radius_m=R, surface=tm.MoldSurface(*mold_b.mesh_arrays()))
+    tour = tm.plan_touches(planner, cands, np.zeros(7), n=8)
+    assert tour.q_hub is not tour.q_home
+    near = [m for m in tour.motions if m.probe.label.startswith("edge -y")]
+    assert near and all(m.q_over is not None for m in near)
+    eig = np.linalg.eigvalsh(tm.information([m.probe for m in tour.motions],
+                                            np.zeros(3), 0.15)).min()  # fmt: skip
+    assert eig >= tm.PLAN_INFORMATION
+    for a, b in _route(tour):
+        assert planner.line_clear(a, b, margin_m=0.0)
+
+
 @pytest.mark.slow
 def test_touching_the_emulated_mold_finds_where_it_really_stands(mold, surface):
     from cell.config import build_cell, load_config
@@ -140,6 +211,7 @@ def test_touching_the_emulated_mold_finds_where_it_really_stands(mold, surface):
     from drivers.pybullet.worlds import world_for_config
     from plans.motion.limits import MotionLimits
     from sim.world import WorldOptions
+
     config = load_config(CONFIG)
     world = world_for_config(config, WorldOptions(mold="D", ply=False, seed=0))
     devices = build_cell(config, world=world)
@@ -178,7 +250,7 @@ def test_the_fit_places_a_mesh_mold_touched_as_the_real_object(tmp_path):
 
     def fn(x, y):  # a plate with a flange, an off-centre boss and a ridge
         boss = 0.03 * np.exp(-(((x - 0.04) / 0.05) ** 2 + ((y + 0.02) / 0.04) ** 2))
-        ridge = 0.02 * np.exp(-((y - 0.05) / 0.03) ** 2) * (np.abs(x) < 0.12)
+        ridge = 0.02 * np.exp(-(((y - 0.05) / 0.03) ** 2)) * (np.abs(x) < 0.12)
         return 0.015 + boss + ridge, np.zeros_like(x), np.zeros_like(y)
 
     solid = AnalyticHeightField(fn)
