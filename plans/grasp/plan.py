@@ -23,6 +23,11 @@ from plans.grasp.search import Evaluator, NodeResult, RobotSearch, plan_robot
 log = logging.getLogger(__name__)
 
 HOLD_TOLERANCE_M = 1e-6
+#: How far from the fingers' centre a closing gripper still takes a ply edge, m (half the
+#: open jaw); and how far off the mold or table an edge must hang for the fingers to close
+#: round it, m.
+GRASP_REACH_M = 0.02
+PICKUP_CLEARANCE_M = 0.02
 
 
 @dataclass(frozen=True)
@@ -41,6 +46,8 @@ class StageGrasp:
         energy_j: Energy of the robot's own plan at this stage, J.
         colliding_fraction: Its ``n_c / n_f``.
         max_strain: Its largest link strain.
+        pickup: For a ``regrasp``, where the new grasp point's centre hangs once the gripper
+            has let go of its old one (mold frame, m; :func:`pickups`). None otherwise.
     """
 
     stage: int
@@ -51,6 +58,7 @@ class StageGrasp:
     energy_j: float
     colliding_fraction: float
     max_strain: float = 0.0
+    pickup: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -170,6 +178,11 @@ class GraspPlan:
                         "colliding_fraction": g.colliding_fraction,
                         "max_link_strain": round(g.max_strain, 5),
                         "action": g.action,
+                        **(
+                            {"pickup_m": [round(float(v), 6) for v in g.pickup]}
+                            if g.pickup is not None
+                            else {}
+                        ),
                     }
                     for g in self.robots[r]
                 ],
@@ -220,6 +233,66 @@ def classify(seq: list[tuple[int, np.ndarray]]) -> list[str]:
     return acts
 
 
+def pickups(
+    problem: GraspProblem, holds: list[list[tuple]], acts: list[list[str]]
+) -> dict[tuple[int, int], np.ndarray]:
+    """Where each regrasp finds its new grasp point: ``{(robot, stage): centre (3,)}``.
+
+    At the start of stage ``k`` the ply's stages before ``k`` are tacked on the mold and the
+    regrasping gripper has let go of its old point, so the ply hangs from the other gripper
+    where it held in stage ``k - 1``, or from nothing when that one lets go at the same time
+    (the schedule moves both grasping robots at once). The new point's two nodes in that
+    equilibrium (the drape model the planner prices stages with) give the centre.
+
+    Args:
+        problem: The grasp problem.
+        holds: Per stage (index 0 is stage 1), each robot's ``(grasp point, lattice yz)``.
+        acts: Per robot, the action into each stage (:func:`classify`).
+    """
+    out: dict[tuple[int, int], np.ndarray] = {}
+    for k in range(1, len(holds)):
+        for r in (0, 1):
+            if acts[r][k] != "regrasp":
+                continue
+            other = 1 - r
+            lets_go = acts[other][k] in ("regrasp", "release", "released")
+            state = problem.solve(None, k + 1, [] if lets_go else [holds[k - 1][other]])
+            a, b = problem.grasp_points[holds[k][r][0]].nodes
+            out[(r, k + 1)] = 0.5 * (state.positions[a] + state.positions[b])
+    return out
+
+
+def _unsupported_regrasps(problem: GraspProblem, robots: list[list[StageGrasp]]) -> str | None:
+    """One line on the regrasps whose new point is not where the fingers close, or None.
+
+    The motion plan closes a regrasping gripper at the stage's location; once the old point
+    is let go, the new one hangs where :func:`pickups` found it. Farther than
+    :data:`GRASP_REACH_M` from the location the fingers close on nothing, and the run calls
+    for a person to present the edge.
+    """
+    off = []
+    for r, seq in enumerate(robots):
+        for g in seq:
+            if g.pickup is None:
+                continue
+            d = float(np.linalg.norm(g.pickup - g.location))
+            if d > GRASP_REACH_M:
+                clear = float(problem.field.distance(g.pickup[None])[0])
+                off.append((g.stage, ROBOT_NAMES[r], d, clear < PICKUP_CLEARANCE_M))
+    if not off:
+        return None
+    ds = [d for _, _, d, _ in off]
+    down = sum(1 for *_, low in off if low)
+    stages = sorted({st for st, *_ in off})
+    return (
+        f"stages {', '.join(map(str, stages))}: {len(off)} regrasps find no ply between the "
+        f"fingers: once the old point is let go the new one falls {min(ds) * 1e3:.0f}-"
+        f"{max(ds) * 1e3:.0f} mm from where the gripper closes ({down} of them onto the "
+        "mold or table, where no gripper can take it); the run calls for a person to "
+        "present the edge at each; holds and repositions keep the ply supported"
+    )
+
+
 def plan_grasps(
     problem: GraspProblem,
     time_limit_s: float = 60.0,
@@ -251,9 +324,12 @@ def plan_grasps(
         )
         t2 = time.perf_counter()
     robots: list[list[StageGrasp]] = []
+    all_holds = [holds for holds, _, _ in refined]
+    all_acts = [classify([(h[r][0], problem.location(*h[r])) for h in all_holds]) for r in (0, 1)]
+    picks = pickups(problem, all_holds, all_acts)
     for r in (0, 1):
         seq = [(holds[r][0], problem.location(*holds[r])) for holds, _, _ in refined]
-        acts = classify(seq)
+        acts = all_acts[r]
         own: dict[int, NodeResult] = nominal[r]
         robots.append(
             [
@@ -268,6 +344,7 @@ def plan_grasps(
                     if own[st].n_tested
                     else 0.0,
                     max_strain=own[st].max_strain,
+                    pickup=picks.get((r, st)),
                 )
                 for st, (gp, loc), act in zip(stages, seq, acts, strict=True)
             ]
@@ -295,6 +372,9 @@ def plan_grasps(
                 f"stage {st}: {ev_.n_colliding} unconformed particles still touch the mold "
                 f"with both grippers refined; {reason}"
             )
+    lost = _unsupported_regrasps(problem, robots)
+    if lost:
+        problems.append(lost)
     for p in problems:
         log.warning("%s", p)
     return GraspPlan(searches, robots, combined, time.perf_counter() - t0, t2 - t1, problems)

@@ -5,7 +5,7 @@ import pytest
 
 from plans.drape.result import drape_job
 from plans.errors import InfeasibleError, JobError
-from plans.grasp.plan import classify, plan_grasps
+from plans.grasp.plan import classify, pickups, plan_grasps
 from plans.grasp.problem import RELEASE, STRAIN_PENALTY, GraspProblem, GraspSettings
 from plans.grasp.search import (
     Evaluator,
@@ -256,7 +256,7 @@ def test_release_lowers_the_optimum_and_only_ends_a_sequence(small):
         assert free.path.cost <= fixed.path.cost + 1e-12
         gps = [n.gp for n in free.path.nodes]
         if RELEASE in gps:
-            assert set(gps[gps.index(RELEASE):]) == {RELEASE}
+            assert set(gps[gps.index(RELEASE) :]) == {RELEASE}
             assert free.path.cost < fixed.path.cost
             let_go += 1
         assert all(n.gp == RELEASE or n.gp >= 0 for n in free.path.nodes)
@@ -306,3 +306,24 @@ def test_each_robot_holds_the_ply_on_its_own_side_when_told_where_it_stands(smal
             assert all(sign * (p.grasp_points[g].position[1] - centre[1]) >= 0 for g in gps)
         everywhere = {g for st in range(1, p.n_stages + 1) for g in small.nodes_of(robot, st)}
         assert seen < everywhere - {RELEASE}  # its grasp points on the far side are left out
+
+
+def test_a_regrasp_finds_its_new_point_where_the_let_go_ply_hangs(small):
+    p = small
+    g0 = [g for g in p.nodes_of(0, 1) if g != RELEASE]
+    new = [g for g in p.nodes_of(0, 2) if g != RELEASE and g != g0[0]][0]
+    other = [g for g in p.nodes_of(1, 1) if g != RELEASE][0]
+    high = (0.0, 0.04)
+    holds = [[(g0[0], high), (other, high)], [(new, high), (other, high)]]
+    supported = pickups(p, holds, [["grasp", "regrasp"], ["grasp", "hold"]])[(0, 2)]
+    alone = pickups(p, holds, [["grasp", "regrasp"], ["grasp", "regrasp"]])
+    unsupported = alone[(0, 2)]
+    assert set(alone) == {(0, 2), (1, 2)}
+    # Let go of, the new point hangs below where it is to be held; held by nothing at all,
+    # no higher than with the other gripper holding the ply up.
+    assert supported[2] < p.location(new, high)[2] - 0.01
+    assert unsupported[2] <= supported[2] + 1e-6
+    # It is the point's place in that equilibrium.
+    a, b = p.grasp_points[new].nodes
+    state = p.solve(None, 2, [(other, high)])
+    np.testing.assert_allclose(supported, 0.5 * (state.positions[a] + state.positions[b]))
