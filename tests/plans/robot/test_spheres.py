@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 from robot_test_fields import Ball, HalfSpace
 
 from plans.robot.model import Iiwa14
@@ -65,3 +66,53 @@ def test_wrist_spheres_follow_the_flange_pose_whatever_the_configuration():
             assert np.min(np.linalg.norm(c - p, axis=1)) < 1e-9
     both = with_wrist(Roller().spheres(), robot)
     assert len(both.radii) == len(Roller().spheres().radii) + len(w.radii)
+
+
+def _collision_hull_points(link: int) -> np.ndarray:
+    """Vertices of link ``link``'s collision mesh in the emulated arm (link frame, m)."""
+    from pathlib import Path
+
+    import trimesh
+
+    from plans.robot.model import default_urdf_path
+
+    mesh = trimesh.load(Path(default_urdf_path()).parent / "meshes" / f"link_{link}.stl")
+    return np.asarray(mesh.convex_hull.vertices)  # PyBullet collides a moving mesh's hull
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="the arm's spheres follow each link's axis segment and "
+    "miss the joint housings by up to ~50 mm (issue 16); flip when refitted",
+)
+def test_the_arm_spheres_cover_the_links_the_emulator_collides():
+    # Every vertex of links 1-7's collision hulls inside the arm's spheres (1 mm slack), at
+    # configurations PyBullet poses: the clearance the planners compute is a lower bound.
+    import pybullet as pb
+
+    from plans.robot.model import default_urdf_path
+    from plans.robot.spheres import arm_spheres
+
+    robot = Iiwa14()
+    s = arm_spheres(robot)
+    hulls = {i: _collision_hull_points(i) for i in range(1, 8)}
+    cid = pb.connect(pb.DIRECT)
+    try:
+        body = pb.loadURDF(default_urdf_path(), useFixedBase=True, physicsClientId=cid)
+        worst = 0.0
+        for q in robot.random_configurations(np.random.default_rng(0), 5):
+            for j in range(7):
+                pb.resetJointState(body, j, q[j], physicsClientId=cid)
+            T = robot.fk_links(q)
+            centres = np.einsum("mij,mj->mi", T[s.link][:, :3, :3], s.centers_link)
+            centres += T[s.link][:, :3, 3]
+            for i, V in hulls.items():
+                st = pb.getLinkState(body, i - 1, computeForwardKinematics=True,
+                                     physicsClientId=cid)  # fmt: skip
+                R = np.array(pb.getMatrixFromQuaternion(st[5])).reshape(3, 3)
+                W = V @ R.T + np.array(st[4])
+                out = np.linalg.norm(W[:, None] - centres[None], axis=2) - s.radii[None]
+                worst = max(worst, float(out.min(axis=1).max()))
+    finally:
+        pb.disconnect(cid)
+    assert worst <= 1e-3, f"a link's collision hull reaches {worst * 1e3:.1f} mm past the spheres"
