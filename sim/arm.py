@@ -186,13 +186,6 @@ class Arm:
         T[:3, 3] = ls[4]
         return T
 
-    def tcp_kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(T_world_tcp, J_world (6, 7))`` from the planner's model at ``q``."""
-        T_base_tcp, J = self.model.kinematics(q, self.T_flange_tcp)
-        R = self.T_world_robot[:3, :3]
-        Jw = np.vstack([R @ J[:3], R @ J[3:]])
-        return self.T_world_robot @ T_base_tcp, Jw
-
     @property
     def busy(self) -> bool:
         """True while a trajectory is being followed."""

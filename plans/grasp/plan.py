@@ -51,7 +51,7 @@ class StageGrasp:
     """
 
     stage: int
-    gp: int
+    gp: int | None
     nodes: tuple[tuple[int, int], tuple[int, int]] | None
     location: np.ndarray
     action: str

@@ -23,8 +23,8 @@ from plans.material import Material
 
 ROBOT_NAMES = ("grasp1", "grasp2")
 #: The node "let go": the robot holds nothing in this stage and in every later one. Its
-#: location is NaN (no location).
-RELEASE = -1
+#: location is NaN (no location). None, not an integer: it can never index a grasp point.
+RELEASE = None
 #: Stage cost added per unit of link strain beyond ``GraspSettings.max_link_strain``,
 #: relative to that limit: 1 % over the limit costs as much as a stage with every free
 #: particle on the mold. A graded penalty, not an infinite one, so a location search that
@@ -289,7 +289,7 @@ class GraspProblem:
         ey /= np.linalg.norm(ey)
         return np.column_stack([ex, ey, [0.0, 0.0, 1.0]])
 
-    def location(self, gp: int, yz: tuple[float, float] | None) -> np.ndarray:
+    def location(self, gp: int | None, yz: tuple[float, float] | None) -> np.ndarray:
         """Grasp location (mold frame, m) of grasp point ``gp`` at lattice offsets ``(y, z)``.
 
         NaN for :data:`RELEASE`.

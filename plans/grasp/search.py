@@ -41,7 +41,7 @@ class Probe:
         cost: Its stage cost.
     """
 
-    gp: int
+    gp: int | None
     yz: YZ | None
     cost: float
 
@@ -66,7 +66,7 @@ class NodeResult:
     """
 
     stage: int
-    gp: int
+    gp: int | None
     yz: YZ | None
     location: np.ndarray
     cost: float
@@ -547,7 +547,7 @@ def _probe_all(
     for st in stages:
         for gp in problem.nodes_of(robot, st):
             chains.setdefault(gp, []).append(st)
-    order = sorted(chains, key=lambda g: (-len(chains[g]), g))
+    order = sorted(chains, key=lambda g: (-len(chains[g]), -1 if g is RELEASE else g))
     out = ev.map([(0, "probe", (robot, gp, chains[gp], heights)) for gp in order], any_worker=True)
     by_gp = {gp: r[0] for gp, r in zip(order, out, strict=True)}
     seeds = {(st, gp): r[1][st] for gp, r in zip(order, out, strict=True) for st in r[1]}

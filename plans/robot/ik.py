@@ -1188,14 +1188,6 @@ def pinv_apply(J: np.ndarray, v: np.ndarray) -> np.ndarray:
     return J.T @ y
 
 
-def _spd_solve_many(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """Solve A X = B for SPD A (7, 7) and several right-hand sides B (7, k)."""
-    _, X, info = _dposv(A, B)
-    if info != 0:
-        return np.linalg.lstsq(A, B, rcond=None)[0]
-    return X
-
-
 _NONE_HELD = np.zeros(N_JOINTS, dtype=bool)
 _NONE_HELD.setflags(write=False)
 _NO_ROWS = np.zeros(0)

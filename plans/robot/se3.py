@@ -92,16 +92,6 @@ def log3_batch(R: np.ndarray) -> np.ndarray:
     return out
 
 
-def left_jacobian_inverse(phi: np.ndarray) -> np.ndarray:
-    """Return J_l^{-1}(phi) of SO(3): d log(exp(phi)) for a left (world-frame) perturbation."""
-    theta = float(np.linalg.norm(phi))
-    K = skew(phi)
-    if theta < 1e-6:
-        return np.eye(3) - 0.5 * K + K @ K / 12.0
-    coef = 1.0 / theta**2 - (1.0 + np.cos(theta)) / (2.0 * theta * np.sin(theta))
-    return np.eye(3) - 0.5 * K + coef * (K @ K)
-
-
 def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Return the angle (rad) between vectors along the last axis, accurate at 0 and pi."""
     a = np.asarray(a, dtype=float)
