@@ -16,6 +16,7 @@ from cell.commands._common import staged_output
 from cell.report.html import img as _img
 from cell.report.html import table as _table
 from plans.errors import LayupError
+from plans.grasp import GRASP_TIME_LIMIT_S
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -26,9 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--grasp-time-limit",
         type=float,
-        default=20.0,
+        default=GRASP_TIME_LIMIT_S,
         metavar="S",
-        help="time limit of each grasping robot's search, s (default 20)",
+        help="time limit of each grasping robot's search, s (default 60)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.set_defaults(func=run)

@@ -12,6 +12,7 @@ import sys
 
 from cell.commands._common import add_job_arguments, job_from_args, staged_output
 from plans.errors import LayupError
+from plans.grasp import GRASP_TIME_LIMIT_S
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -58,9 +59,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--grasp-time-limit",
         type=float,
-        default=20.0,
+        default=GRASP_TIME_LIMIT_S,
         metavar="S",
-        help="when planning the grasps: time limit of each grasping robot's search, s (default 20)",
+        help="when planning the grasps: time limit of each grasping robot's search, s (default 60)",
     )
     p.add_argument("--seed", type=int, default=0, metavar="N", help="random seed (default 0)")
     p.set_defaults(func=run)

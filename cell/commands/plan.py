@@ -15,6 +15,7 @@ from pathlib import Path
 
 from cell.commands._common import add_job_arguments, job_from_args, staged_output
 from plans.errors import LayupError
+from plans.grasp import GRASP_TIME_LIMIT_S
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -40,9 +41,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--grasp-time-limit",
         type=float,
-        default=20.0,
+        default=GRASP_TIME_LIMIT_S,
         metavar="S",
-        help="time limit of each grasping robot's grasp search, s (default 20)",
+        help="time limit of each grasping robot's grasp search, s (default 60)",
     )
     p.add_argument("--seed", type=int, default=0, metavar="N", help="random seed (default 0)")
     p.set_defaults(func=run)
@@ -63,7 +64,7 @@ class PlannedCell:
     times_s: dict
 
 
-def plan_cell(job, time_limit_s: float = 30.0, grasp_time_limit_s: float = 20.0,
+def plan_cell(job, time_limit_s: float = 30.0, grasp_time_limit_s: float = GRASP_TIME_LIMIT_S,
               seed: int = 0, log=None) -> PlannedCell:  # fmt: skip
     """Drape, grasp plan, placement and motion of a job; raises a one-line error if infeasible."""
     from plans.drape.result import drape_job

@@ -372,6 +372,13 @@ def plan_grasps(
                 f"stage {st}: {ev_.n_colliding} unconformed particles still touch the mold "
                 f"with both grippers refined; {reason}"
             )
+    for srch in searches:
+        if srch.stop_reason == "time limit":
+            problems.append(
+                f"{ROBOT_NAMES[srch.robot]}'s grasp search stopped at its time limit "
+                f"({srch.time_s:.0f} s) before converging: the plan depends on this machine's "
+                "speed and load; give it more time (--grasp-time-limit) for a reproducible plan"
+            )
     lost = _unsupported_regrasps(problem, robots)
     if lost:
         problems.append(lost)

@@ -327,3 +327,11 @@ def test_a_regrasp_finds_its_new_point_where_the_let_go_ply_hangs(small):
     a, b = p.grasp_points[new].nodes
     state = p.solve(None, 2, [(other, high)])
     np.testing.assert_allclose(supported, 0.5 * (state.positions[a] + state.positions[b]))
+
+
+def test_a_search_cut_by_its_time_limit_says_the_plan_depends_on_the_machine(small):
+    cut = plan_grasps(small, time_limit_s=1e-3, workers=1)
+    assert all(s.stop_reason == "time limit" for s in cut.searches)
+    assert sum("stopped at its time limit" in p for p in cut.problems) == 2
+    converged = plan_grasps(small, time_limit_s=60.0, workers=1)
+    assert not any("time limit" in p for p in converged.problems)
