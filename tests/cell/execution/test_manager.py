@@ -138,10 +138,12 @@ def test_a_run_that_ends_held_with_nobody_to_answer_returns(tmp_path):
     assert m.open_intervention is not None and m.open_intervention.kind == "slip"
 
 
-def test_a_crash_midway_resumes_at_the_cut_step_with_no_step_lost_or_twice(tmp_path):
+def _crashed_mid_roll(tmp_path, step_index=4):
+    """A run killed while the drape robot moves in step ``step_index``: its cell, program
+    steps, the cut step's id and the reopened journal."""
     cell = _cell()
     m = _manager(tmp_path, cell=cell)
-    target = m.program.steps[4].id
+    target = m.program.steps[step_index].id
 
     def crash(step, t):
         if step.id == target and m.cell.robots["drape"].motion_status().moving:
@@ -151,30 +153,22 @@ def test_a_crash_midway_resumes_at_the_cut_step_with_no_step_lost_or_twice(tmp_p
     with pytest.raises(Crash):
         m.run()
     m.journal.close()
-    journal = Journal.open(tmp_path / "journal.jsonl")
+    return cell, m.program.steps, target, Journal.open(tmp_path / "journal.jsonl")
+
+
+def test_a_crash_midway_resumes_at_the_cut_step_with_no_step_lost_or_twice(tmp_path):
+    cell, steps, target, journal = _crashed_mid_roll(tmp_path)
     assert journal.open_step() == target
     resumed = _manager(tmp_path, cell=cell, journal=journal)
     resumed.run()
     assert resumed.sm.state is PackState.COMPLETE
     done = [r["step"] for r in journal.records if r["kind"] == "done"]
-    assert done == [s.id for s in m.program.steps]
+    assert done == [s.id for s in steps]
     assert any(r.get("what") == "retraced" for r in journal.records)
 
 
 def test_a_hold_during_the_way_back_stops_it_there_and_unhold_finishes_it(tmp_path):
-    cell = _cell()
-    m = _manager(tmp_path, cell=cell)
-    target = m.program.steps[4].id
-
-    def crash(step, t):
-        if step.id == target and m.cell.robots["drape"].motion_status().moving:
-            raise Crash
-
-    m.tick_hooks.append(crash)
-    with pytest.raises(Crash):
-        m.run()
-    m.journal.close()
-    journal = Journal.open(tmp_path / "journal.jsonl")
+    cell, steps, _, journal = _crashed_mid_roll(tmp_path)
     resumed = _manager(tmp_path, cell=cell, journal=journal)
     held_at = []
 
@@ -199,7 +193,7 @@ def test_a_hold_during_the_way_back_stops_it_there_and_unhold_finishes_it(tmp_pa
     assert not any(r.get("what") == "retraced" for r in between)
     assert any(r.get("what") == "state" and r.get("state") == "Held" for r in between)
     done = [r["step"] for r in journal.records if r["kind"] == "done"]
-    assert done == [s.id for s in m.program.steps]
+    assert done == [s.id for s in steps]
 
 
 def test_robots_not_where_the_plan_puts_them_are_refused():
