@@ -416,16 +416,13 @@ class ProbePlanner:
             Q.append(q)
         return np.array(Q)
 
-    def hub(self, points_mold: np.ndarray, q_home: np.ndarray) -> np.ndarray | None:
-        """The tour's hub: the roller high over ``points_mold``, looking down; None if none.
+    def hub(self, p_mold: np.ndarray, q_home: np.ndarray) -> np.ndarray | None:
+        """The tour's hub: the roller's underside at ``p_mold``, looking down; None if none.
 
-        :data:`HUB_ABOVE_M` over the highest of the points, above their centre, where a
-        straight move from ``q_home`` reaches it clear of the mold (axle along x or y,
-        warm-started at home).
+        The pose must be reached from ``q_home`` by a straight move clear of the mold (axle
+        along x or y, warm-started at home).
         """
-        P = np.asarray(points_mold, float).reshape(-1, 3)
-        lo, hi = P.min(axis=0), P.max(axis=0)
-        centre = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, hi[2] + HUB_ABOVE_M])
+        centre = np.asarray(p_mold, float)
         up = np.array([0.0, 0.0, 1.0])
         for axle in (np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])):
             q = self._solve(Probe(centre, up, axle, "hub"), 0.0, q_home)
@@ -495,9 +492,11 @@ def plan_touches(
     reaches from the last is reached by way of the bases.
     """
     q_home = np.asarray(q_home, float)
-    top = np.array([p.point_mold for p in candidates])
-    q_hub = planner.hub(top, q_home)
-    hub_z = float(top[:, 2].max()) + HUB_ABOVE_M
+    # The hub: over the candidates' centre, HUB_ABOVE_M over the highest of them.
+    P = np.array([p.point_mold for p in candidates]).reshape(-1, 3)
+    lo, hi = P.min(axis=0), P.max(axis=0)
+    hub_z = float(hi[2]) + HUB_ABOVE_M
+    q_hub = planner.hub(np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, hub_z]), q_home)
     if q_hub is None:
         log.info("no clear hub over the mold: probes are planned from the start pose")
         q_hub = q_home  # the one base (``from_home`` stays False: the same pose)
@@ -893,4 +892,3 @@ def fit_touches(
                                 f"{kept.max() * 1e3:.2f} mm off); check the mold is the "
                                 "planned one and clean, then register again")  # fmt: skip
     return fit
-

@@ -73,6 +73,13 @@ def _manager(tmp_path, cell=None, script=(), journal=None):
     return ExecutionManager(cell, program, bundle.limits, journal, ops, monitor, tmp_path)
 
 
+def _attended(m, poll):
+    """``m`` with a person answering through ``poll`` (the run waits for them)."""
+    m.operator.poll = poll
+    m.operator.interactive = True
+    return m
+
+
 def _states(manager):
     return [e["state"] for e in manager.record.events]
 
@@ -120,9 +127,7 @@ def test_a_grip_that_closes_on_nothing_holds_for_a_person_then_goes_on(tmp_path)
             return [OperatorCommand("acknowledge"), OperatorCommand("unhold")]
         return []
 
-    m = _manager(tmp_path, cell=cell)
-    m.operator.poll = ops_poll
-    m.operator.interactive = True
+    m = _attended(_manager(tmp_path, cell=cell), ops_poll)
     m.run()
     assert m.sm.state is PackState.COMPLETE
     assert seen and seen[0].kind == "slip" and seen[0].role == "grasp1"
@@ -184,8 +189,7 @@ def test_a_hold_during_the_way_back_stops_it_there_and_unhold_finishes_it(tmp_pa
             return [OperatorCommand("unhold")]
         return []
 
-    resumed.operator.poll = poll
-    resumed.operator.interactive = True
+    _attended(resumed, poll)
     resumed.run()
     assert resumed.sm.state is PackState.COMPLETE and len(held_at) == 2
     # Held came before the way back was finished: no retrace was journalled until the unhold.
@@ -224,9 +228,7 @@ def test_unhold_before_acknowledge_and_an_unrepaired_grip_come_back_to_held(tmp_
             return [OperatorCommand("acknowledge"), OperatorCommand("unhold")]
         return []
 
-    m = _manager(tmp_path, cell=cell)
-    m.operator.poll = ops_poll
-    m.operator.interactive = True
+    m = _attended(_manager(tmp_path, cell=cell), ops_poll)
     event = m.journal.event
 
     def bounded(**fields):  # the old manager retried a refused Hold from Unholding for ever
