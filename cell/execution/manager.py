@@ -299,10 +299,11 @@ class ExecutionManager:
             return
         cut = self.journal.open_step() == step.id
         resume = None
-        if self._resume is not None and self._resume[0] == step.id:
-            resume = self._continue_from(self._resume[1])
-        self._resume = None
+        held, self._resume = self._resume, None
         try:
+            if held is not None and held[0] == step.id:
+                # Finishing a braked leg moves a robot: a fault there is the step's, too.
+                resume = self._continue_from(held[1])
             if cut and resume is None:
                 self._back_to_start(step)
             self._run_step(step, resume)

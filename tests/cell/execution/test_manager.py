@@ -245,3 +245,41 @@ def test_unhold_before_acknowledge_and_an_unrepaired_grip_come_back_to_held(tmp_
     i = states.index("Unholding")
     assert states[i : i + 4] == ["Unholding", "Execute", "Holding", "Held"]
     assert [iv.kind for iv in m.record.interventions] == ["slip", "slip"]
+
+
+def test_a_fault_finishing_a_braked_leg_calls_for_a_person_instead_of_ending_the_run(tmp_path):
+    from cell.hal.errors import MotionError
+
+    cell = _cell()
+    robot = cell.robots["grasp1"]
+    real_execute = robot.execute
+    failed, seen = [], []
+
+    def blocked(traj, *a, **kw):
+        # The arm cannot finish the leg it was braked in (it meets something on the way).
+        failed.append(traj)
+        raise MotionError("robot 'arm_grasp1': motion did not end within 0.63 s; braking")
+
+    def ops_poll(elapsed):
+        if m.sm.state is PackState.EXECUTE and not seen and elapsed >= 0.3:
+            return [OperatorCommand("hold")]
+        if m.sm.state is not PackState.HELD:
+            return []
+        if not seen:
+            seen.append(m._resume)
+            robot.execute = blocked
+            return [OperatorCommand("unhold")]
+        robot.execute = real_execute
+        if m.open_intervention is not None:
+            seen.append(m.open_intervention)
+            return [OperatorCommand("acknowledge"), OperatorCommand("unhold")]
+        return []
+
+    m = _attended(_manager(tmp_path, cell=cell), ops_poll)
+    m.run()
+    # Held in the middle of grasp1's first leg: the unhold finishes it first, and that fails.
+    assert seen[0] is not None and seen[0][1].running.get("grasp1") is not None
+    assert failed
+    iv = seen[1]
+    assert iv.kind == "device" and "did not end" in iv.message
+    assert m.sm.state is PackState.COMPLETE
