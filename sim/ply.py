@@ -61,6 +61,19 @@ class _Hold:
     offsets_tcp: np.ndarray  # (k, 3) positions in the TCP frame at the grasp
 
 
+@dataclass
+class _Gap:
+    """A ply edge lying between open fingers: it slides along them, the fingers confine it.
+
+    ``line`` is the boundary row or column the edge belongs to, in order; ``s`` the edge's
+    parameter (node index along ``line``, fractional) that lies between the fingers.
+    """
+
+    line: np.ndarray  # (m, 2) grid indices
+    s: float
+    nodes: np.ndarray  # (2, 2) the two line nodes held last, straddling s
+
+
 class PlySettler:
     """The ply's solver and its warm start: settles the free nodes for given fixed ones.
 
@@ -154,7 +167,12 @@ class EmulatedPly:
         distance: The mold's distance field (mold frame) to keep free nodes off it, or None.
         tack_force_n: Roller force above which nodes under it tack (before the tack scale), N.
         tack_band_m: How far outside the roller's surface a node still counts as under it, m.
-        reach_m: Largest distance from the fingers' TCP to a node the fingers can take, m.
+        reach_m: Largest distance from the fingers' TCP to a node the fingers can take, m;
+            also how far open fingers may move off an edge before it is out of their gap.
+        gap_half_m: Half the open fingers' gap (the TCP frame's y, the closing axis), m.
+        gap_depth_m: Depth of the gap from the fingertips (the TCP) to the palm, m.
+        jaw_half_width_m: Half the fingers' width along the jaw (the TCP's x), m: an edge's
+            end node this close to the jaw's mid-plane is still between them.
         max_iter: Newton steps per update (warm-started, so a handful suffices).
         accept_force_n: Largest residual force on a particle accepted from an unfinished update,
             N; above it the update solves on with a full Newton budget. 0.05 N stretches a link
@@ -182,6 +200,9 @@ class EmulatedPly:
         tack_force_n: float = 5.0,
         tack_band_m: float = 0.004,
         reach_m: float = 0.025,
+        gap_half_m: float = 0.020,
+        gap_depth_m: float = 0.050,
+        jaw_half_width_m: float = 0.010,
         max_iter: int = 8,
         accept_force_n: float = 0.05,
         gtol_rel: float = 1e-2,
@@ -202,6 +223,8 @@ class EmulatedPly:
             self._settle = _InProcess(PlySettler(*args))
         self.tack_force_n = float(tack_force_n) / self.mismatch.tack_scale
         self.tack_band_m, self.reach_m = float(tack_band_m), float(reach_m)
+        self.gap_half_m, self.gap_depth_m = float(gap_half_m), float(gap_depth_m)
+        self.jaw_half_width_m = float(jaw_half_width_m)
         self.grasp_pairs = None if grasp_pairs is None else np.asarray(grasp_pairs, dtype=int)
         self.tacked = np.zeros((rows, cols), bool)
         if initially_tacked is not None:
@@ -214,6 +237,8 @@ class EmulatedPly:
         self._normals = _grid_normals(self.draped)
         self.holds: dict[str, _Hold] = {}
         self.stuck: dict[str, _Hold] = {}
+        #: Edges lying between open fingers after the air jet (see :meth:`air_jet`).
+        self.gaps: dict[str, _Gap] = {}
         self._positions = self.draped.copy()
         self.updates = 0
         self._solve(None, {})
@@ -291,7 +316,7 @@ class EmulatedPly:
     def _attached(self) -> np.ndarray:
         """Nodes held by or stuck to fingers, (rows, cols) bool."""
         out = np.zeros(self.shape, bool)
-        for hold in list(self.holds.values()) + list(self.stuck.values()):
+        for hold in [*self.holds.values(), *self.stuck.values(), *self.gaps.values()]:
             out[hold.nodes[:, 0], hold.nodes[:, 1]] = True
         return out
 
@@ -375,13 +400,21 @@ class EmulatedPly:
         self.bridged &= ~np.asarray(nodes, bool)
 
     def grasp(self, name: str, T_world_tcp: np.ndarray, T_world_mold: np.ndarray) -> int:
-        """Take the grasp point nearest the closed fingers; return the number of nodes held."""
+        """Close the fingers; return the number of nodes they hold.
+
+        They take the edge lying in their gap (an edge slid along them), else the planned grasp
+        point nearest them within :attr:`reach_m`, else the nearest two free nodes within it.
+        """
         p_world = self.positions.reshape(-1, 3) @ T_world_mold[:3, :3].T + T_world_mold[:3, 3]
         tcp = T_world_tcp[:3, 3]
         d = np.linalg.norm(p_world - tcp, axis=1).reshape(self.shape)
         free = ~(self.tacked | self.wrinkled)
         nodes = None
-        if self.grasp_pairs is not None:
+        gap = self.gaps.get(name)
+        if gap is not None and free[gap.nodes[:, 0], gap.nodes[:, 1]].all():
+            # An edge lying in the open fingers' gap is what they close on.
+            nodes = gap.nodes.copy()
+        elif self.grasp_pairs is not None:
             pairs = self.grasp_pairs
             ok = free[pairs[:, :, 0], pairs[:, :, 1]].all(axis=1)
             dist = d[pairs[:, :, 0], pairs[:, :, 1]].max(axis=1)
@@ -401,6 +434,7 @@ class EmulatedPly:
         pw = p_world.reshape(*self.shape, 3)[nodes[:, 0], nodes[:, 1]]
         offsets = pw @ T_tcp_world[:3, :3].T + T_tcp_world[:3, 3]
         self.stuck.pop(name, None)
+        self.gaps.pop(name, None)
         self.holds[name] = _Hold(nodes, offsets)
         return len(nodes)
 
@@ -424,14 +458,36 @@ class EmulatedPly:
             self.stuck[name] = hold
 
     def air_jet(self, name: str) -> int:
-        """Blow the nodes stuck to opened fingers off them; return how many were released."""
+        """Blow the nodes stuck to opened fingers off them; return how many were released.
+
+        Released from the finger faces, an edge still lies in the open fingers' gap: it
+        slides along them as the gripper moves along it and leaves when the gripper backs
+        away (:meth:`_gap_targets`). That is how the paper regrasps (Sec. 6.3: open, slide
+        along the edge to the next grasp point, close).
+        """
         hold = self.stuck.pop(name, None)
-        return 0 if hold is None else len(hold.nodes)
+        if hold is None:
+            return 0
+        line = self._edge_line(hold.nodes)
+        if line is not None:
+            idx = [int(np.flatnonzero((line == n).all(axis=1))[0]) for n in hold.nodes]
+            self.gaps[name] = _Gap(line, 0.5 * (min(idx) + max(idx)), hold.nodes.copy())
+        return len(hold.nodes)
+
+    def _edge_line(self, nodes: np.ndarray) -> np.ndarray | None:
+        """The boundary row or column holding all ``nodes`` (k, 2), in order; None if none."""
+        rows, cols = self.shape
+        r, c = nodes[:, 0], nodes[:, 1]
+        if (r == r[0]).all() and r[0] in (0, rows - 1):
+            return np.column_stack([np.full(cols, r[0]), np.arange(cols)])
+        if (c == c[0]).all() and c[0] in (0, cols - 1):
+            return np.column_stack([np.arange(rows), np.full(rows, c[0])])
+        return None
 
     def release(self, name: str) -> int:
         """Drop whatever the fingers hold or carry (a grasp slip); return the node count."""
         n = 0
-        for d in (self.holds, self.stuck):
+        for d in (self.holds, self.stuck, self.gaps):
             hold = d.pop(name, None)
             n += 0 if hold is None else len(hold.nodes)
         return n
@@ -440,6 +496,48 @@ class EmulatedPly:
         """Grid indices (k, 2) of the nodes attached to gripper ``name`` (held or stuck)."""
         hold = self.holds.get(name) or self.stuck.get(name)
         return np.zeros((0, 2), int) if hold is None else hold.nodes.copy()
+
+    def _gap_targets(
+        self, gap: _Gap, T_mold_tcp: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Where open fingers at ``T_mold_tcp`` put the edge in their gap: (nodes, targets).
+
+        The fingers are frictionless along their jaw (the TCP's x): the edge point between
+        them is where the edge, as it lies now, crosses the jaw's mid-plane, the crossing
+        nearest the last one (so the point slides along the edge as the gripper does).
+        Across the jaw they confine it: a point outside the gap (``|y|`` over half the
+        opening) or beyond the palm is pushed back in, the two line nodes round it moved
+        together. Nothing pulls it out of the open front: a gripper that backs away leaves
+        the edge where it lies, and once the crossing is more than :attr:`reach_m` in front
+        of the fingertips (or the jaw has slid off the edge's end) the gap holds nothing:
+        None.
+        """
+        p = self.positions[gap.line[:, 0], gap.line[:, 1]]
+        R, t = T_mold_tcp[:3, :3], T_mold_tcp[:3, 3]
+        local = (p - t) @ R  # the line in the TCP frame
+        x = local[:, 0]
+        cross = np.flatnonzero(np.sign(x[:-1]) != np.sign(x[1:]))
+        s_all = cross + x[cross] / (x[cross] - x[cross + 1])
+        # The edge's end nodes still lie between the fingers within half the jaw's width.
+        ends = [e for e in (0, len(x) - 1) if abs(x[e]) <= self.jaw_half_width_m]
+        s_all = np.concatenate([s_all, np.array(ends, float)])
+        if s_all.size == 0:
+            return None
+        j = int(np.argmin(np.abs(s_all - gap.s)))
+        if abs(s_all[j] - gap.s) > 2.0:
+            return None  # no crossing near the last: the jaw is past the edge's end
+        i = int(min(np.floor(s_all[j]), len(x) - 2))
+        fi = float(s_all[j] - i)
+        point = (1.0 - fi) * local[i] + fi * local[i + 1]
+        if point[2] > self.reach_m:
+            return None  # in front of the fingertips by more than they take: out of the gap
+        want = point.copy()
+        want[1] = np.clip(point[1], -self.gap_half_m, self.gap_half_m)
+        want[2] = max(point[2], -self.gap_depth_m)
+        shift = R @ (want - point)
+        gap.s = float(s_all[j])
+        gap.nodes = gap.line[[i, i + 1]]
+        return gap.nodes, p[[i, i + 1]] + shift
 
     # -- settling -----------------------------------------------------------------------------
 
@@ -463,6 +561,18 @@ class EmulatedPly:
                 p = hold.offsets_tcp @ T_mold_tcp[:3, :3].T + T_mold_tcp[:3, 3]
                 fixed[hold.nodes[:, 0], hold.nodes[:, 1]] = True
                 targets[hold.nodes[:, 0], hold.nodes[:, 1]] = p
+            for name, gap in list(self.gaps.items()):
+                T = tcp_poses.get(name)
+                if T is None:
+                    continue
+                got = self._gap_targets(gap, T_mold_world @ T)
+                if got is None:
+                    del self.gaps[name]  # the edge is out of the gap: it hangs free
+                    continue
+                nodes, p = got
+                free = ~fixed[nodes[:, 0], nodes[:, 1]]
+                fixed[nodes[free, 0], nodes[free, 1]] = True
+                targets[nodes[free, 0], nodes[free, 1]] = p[free]
         if not fixed.any():
             # Nothing holds the ply: it has no equilibrium; leave it where it is.
             return

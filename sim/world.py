@@ -544,11 +544,14 @@ class World:
                 if force >= ply.tack_force_n:
                     ply.tack_under(self.roller_state(arm, force), self.T_world_mold)
         # Only grippers the ply hangs from bound it (the others' poses cost link-state reads).
-        attached = self._tcp_poses([*ply.holds, *ply.stuck])
+        attached = self._tcp_poses([*ply.holds, *ply.stuck, *ply.gaps])
         # A quasi-static ply whose boundary conditions did not change is still in equilibrium.
-        key = ply.tacked.tobytes() + ply.wrinkled.tobytes() + b"".join(
-            np.round(attached[n], 6).tobytes() + n.encode() for n in sorted(attached)
-        ) + self.T_world_mold.tobytes()
+        key = (
+            ply.tacked.tobytes()
+            + ply.wrinkled.tobytes()
+            + b"".join(np.round(attached[n], 6).tobytes() + n.encode() for n in sorted(attached))
+            + self.T_world_mold.tobytes()
+        )
         if key != self._ply_key:
             # A frame still waiting for the solve in flight gets it before the next solve.
             self._send_deferred()

@@ -119,3 +119,90 @@ def test_a_lost_ply_worker_is_reported_not_waited_for(drape):
             _ = ply.positions
     finally:
         ply.close()
+
+
+def _jaw_on_edge(ply, a, b, lift_m):
+    """TCP frame on the x_max edge between nodes ``a`` and ``b``: x along the edge, z into the
+    ply, lifted by ``lift_m``."""
+    p = ply.positions
+    x = p[b] - p[a]
+    x /= np.linalg.norm(x)
+    z = p[a[0], a[1] - 1] - p[a]
+    z -= (z @ x) * x
+    z /= np.linalg.norm(z)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([x, np.cross(z, x), z])
+    T[:3, 3] = 0.5 * (p[a] + p[b]) + [0.0, 0.0, lift_m]
+    return T
+
+
+def _held_edge(drape):
+    """Grasp (3, 16)-(4, 16) and lift it 40 mm; return the ply and the TCP pose."""
+    pairs = np.array([[[r, 16], [r + 1, 16]] for r in range(16)])
+    ply = make_ply(drape, grasp_pairs=pairs)
+    T = _jaw_on_edge(ply, (3, 16), (4, 16), 0.0)
+    assert ply.grasp("g", T, np.eye(4)) == 2
+    for dz in np.linspace(0.005, 0.04, 8):
+        lifted = T.copy()
+        lifted[2, 3] += dz
+        ply.update(np.eye(4), {"g": lifted})
+    return ply, lifted
+
+
+def test_an_edge_slides_through_open_fingers_to_the_next_grasp_point(drape):
+    ply, T = _held_edge(drape)
+    ply.open_fingers("g")
+    assert ply.air_jet("g") == 2
+    link = drape[0].ply.link_m
+    # Slide three links along the jaw (the TCP's x), 2 mm a step.
+    for step in np.arange(0.002, 3 * link + 1e-9, 0.002):
+        moved = T.copy()
+        moved[:3, 3] += step * T[:3, 0]
+        ply.update(np.eye(4), {"g": moved})
+        # The edge stays in the gap: some edge point lies within the fingers' reach.
+        d = np.linalg.norm(ply.positions[:, 16] - moved[:3, 3], axis=1)
+        assert d.min() < ply.reach_m
+    assert ply.gaps["g"].s == pytest.approx(6.5, abs=0.6)
+    # The edge did not fall: the point now between the fingers lies in their gap, where a
+    # ply let go of hangs 40 mm from them (measured).
+    jaw = ply.positions[6:8, 16].mean(axis=0)
+    assert np.linalg.norm(jaw - moved[:3, 3]) < ply.gap_half_m
+    fallen, _ = _held_edge(drape)
+    fallen.release("g")
+    fallen.update(np.eye(4), {})
+    assert np.linalg.norm(fallen.positions[6:8, 16].mean(axis=0) - moved[:3, 3]) > 0.03
+    assert ply.grasp("g", moved, np.eye(4)) == 2
+    assert {tuple(n) for n in ply.held_nodes("g")} in ({(6, 16), (7, 16)}, {(5, 16), (6, 16)},
+                                                          {(7, 16), (8, 16)})  # fmt: skip
+    assert "g" not in ply.gaps
+
+
+def test_backing_out_of_open_fingers_lets_the_edge_fall(drape):
+    ply, T = _held_edge(drape)
+    ply.open_fingers("g")
+    ply.air_jet("g")
+    before = ply.positions[3:5, 16, 2].mean()
+    for back in np.linspace(0.005, 0.06, 12):
+        out = T.copy()
+        out[:3, 3] -= back * T[:3, 2]
+        ply.update(np.eye(4), {"g": out})
+        if back < 0.02:
+            # Backing away does not drag the edge: it lies where it was.
+            assert ply.positions[3:5, 16, 2].mean() == pytest.approx(before, abs=1e-3)
+    assert "g" not in ply.gaps
+    assert ply.positions[3:5, 16, 2].mean() < before - 0.01
+
+
+def test_open_fingers_pushed_across_the_edge_carry_it(drape):
+    ply, T = _held_edge(drape)
+    ply.open_fingers("g")
+    ply.air_jet("g")
+    before = ply.positions[3:5, 16, 2].mean()
+    up = T.copy()
+    # The jaw's y axis is across the ply: 30 mm along it, 10 mm past half the opening.
+    up[:3, 3] += 0.03 * T[:3, 1]
+    ply.update(np.eye(4), {"g": up})
+    # The finger on that side pushed the edge along: it lies at the gap's edge, 10 mm on.
+    c = ply.positions[3:5, 16].mean(axis=0)
+    assert (c - T[:3, 3]) @ T[:3, 1] == pytest.approx(0.03 - ply.gap_half_m, abs=2e-3)
+    assert abs(ply.positions[3:5, 16, 2].mean() - before) > 5e-3
