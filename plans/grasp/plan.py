@@ -46,8 +46,12 @@ class StageGrasp:
         energy_j: Energy of the robot's own plan at this stage, J.
         colliding_fraction: Its ``n_c / n_f``.
         max_strain: Its largest link strain.
-        pickup: For a ``regrasp``, where the new grasp point's centre hangs once the gripper
-            has let go of its old one (mold frame, m; :func:`pickups`). None otherwise.
+        pickup: For a ``regrasp`` that cannot slide, where the new grasp point's centre
+            hangs once the gripper has let go of its old one (mold frame, m; :func:`pickups`).
+            None otherwise.
+        slide: For a ``regrasp`` along the edge, the way the open fingers' centre slides
+            from the old grasp point to the new one, (n, 3) mold frame, m (:func:`slides`);
+            the gripper closes at its end and carries the new point to ``location``.
     """
 
     stage: int
@@ -59,6 +63,7 @@ class StageGrasp:
     colliding_fraction: float
     max_strain: float = 0.0
     pickup: np.ndarray | None = None
+    slide: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -183,6 +188,11 @@ class GraspPlan:
                             if g.pickup is not None
                             else {}
                         ),
+                        **(
+                            {"slide_m": [[round(float(v), 6) for v in p] for p in g.slide]}
+                            if g.slide is not None
+                            else {}
+                        ),
                     }
                     for g in self.robots[r]
                 ],
@@ -231,6 +241,86 @@ def classify(seq: list[tuple[int, np.ndarray]]) -> list[str]:
         else:
             acts.append("hold")
     return acts
+
+
+def _edge_run(problem: GraspProblem, gp_from: int, gp_to: int) -> list[tuple] | None:
+    """The edge nodes from one grasp point's first node to the other's last, in order.
+
+    None when the two are not on the same edge (a slide cannot turn a corner of the ply).
+    """
+    a, b = problem.grasp_points[gp_from], problem.grasp_points[gp_to]
+    if a.edge != b.edge:
+        return None
+    axis = 0 if a.edge in ("x_min", "x_max") else 1  # the grid index that runs along the edge
+    fixed_idx = a.nodes[0][1 - axis]
+    lo_a, lo_b = min(n[axis] for n in a.nodes), min(n[axis] for n in b.nodes)
+    step = 1 if lo_b >= lo_a else -1
+    out = []
+    for i in range(lo_a, lo_b + step, step):
+        pair = []
+        for j in (i, i + 1):
+            rc = [0, 0]
+            rc[axis], rc[1 - axis] = j, fixed_idx
+            pair.append(tuple(rc))
+        out.append(tuple(pair))
+    return out
+
+
+def slides(
+    problem: GraspProblem, holds: list[list[tuple]], acts: list[list[str]]
+) -> dict[tuple[int, int], np.ndarray]:
+    """How each regrasp along an edge slides: ``{(robot, stage): centres (n, 3)}``.
+
+    The paper's regrasp (Sec. 6.3): the gripper opens, slides along the edge to the next
+    grasp point and closes, the edge lying in the open fingers' gap all the way, so the ply
+    stays supported. At the start of stage ``k`` the stages before it are tacked and the
+    other gripper holds where it held in stage ``k - 1`` (unless it lets go then). The open
+    fingers move one link at a time: each step's edge pair is held where the previous
+    equilibrium put it and the one before is let go, so the way follows the edge as it
+    hangs while the support moves along it. A slide exists only along one edge (not round
+    a corner) and over edge nodes the roller has not tacked; other regrasps are left to
+    :func:`pickups`.
+
+    Args:
+        problem: The grasp problem.
+        holds: Per stage (index 0 is stage 1), each robot's ``(grasp point, lattice yz)``.
+        acts: Per robot, the action into each stage (:func:`classify`).
+    """
+    out: dict[tuple[int, int], np.ndarray] = {}
+    for k in range(1, len(holds)):
+        st = k + 1
+        for r in (0, 1):
+            if acts[r][k] != "regrasp":
+                continue
+            run = _edge_run(problem, holds[k - 1][r][0], holds[k][r][0])
+            if run is None or any(problem.stage[n] < st for pair in run for n in pair):
+                continue
+            fixed = problem.fixed_mask(None, st).copy()
+            targets = problem.nodes.copy()
+            other = 1 - r
+            if acts[other][k] not in ("release", "released") and holds[k - 1][other][0] != RELEASE:
+                gp, yz = holds[k - 1][other]
+                (a, b), (pa, pb) = problem.grasp_points[gp].nodes, problem.grasp_targets(gp, yz)
+                fixed[a] = fixed[b] = True
+                targets[a], targets[b] = pa, pb
+            (a, b), (pa, pb) = run[0], problem.grasp_targets(*holds[k - 1][r])
+            state = None
+            centres = [0.5 * (pa + pb)]
+            for pair in run[1:]:
+                if state is None:
+                    f, t = fixed.copy(), targets.copy()
+                    f[a] = f[b] = True
+                    t[a], t[b] = pa, pb
+                    state = problem.solver.solve(f, t)
+                x = state.positions
+                f, t = fixed.copy(), targets.copy()
+                for n in pair:
+                    f[n] = True
+                    t[n] = x[n]
+                centres.append(0.5 * (x[pair[0]] + x[pair[1]]))
+                state = problem.solver.solve(f, t, warm=state)
+            out[(r, st)] = np.array(centres)
+    return out
 
 
 def pickups(
@@ -289,7 +379,8 @@ def _unsupported_regrasps(problem: GraspProblem, robots: list[list[StageGrasp]])
         f"fingers: once the old point is let go the new one falls {min(ds) * 1e3:.0f}-"
         f"{max(ds) * 1e3:.0f} mm from where the gripper closes ({down} of them onto the "
         "mold or table, where no gripper can take it); the run calls for a person to "
-        "present the edge at each; holds and repositions keep the ply supported"
+        "present the edge at each; slides along an edge, holds and repositions keep the ply "
+        "supported"
     )
 
 
@@ -326,7 +417,8 @@ def plan_grasps(
     robots: list[list[StageGrasp]] = []
     all_holds = [holds for holds, _, _ in refined]
     all_acts = [classify([(h[r][0], problem.location(*h[r])) for h in all_holds]) for r in (0, 1)]
-    picks = pickups(problem, all_holds, all_acts)
+    slid = slides(problem, all_holds, all_acts)
+    picks = {key: p for key, p in pickups(problem, all_holds, all_acts).items() if key not in slid}
     for r in (0, 1):
         seq = [(holds[r][0], problem.location(*holds[r])) for holds, _, _ in refined]
         acts = all_acts[r]
@@ -345,6 +437,7 @@ def plan_grasps(
                     else 0.0,
                     max_strain=own[st].max_strain,
                     pickup=picks.get((r, st)),
+                    slide=slid.get((r, st)),
                 )
                 for st, (gp, loc), act in zip(stages, seq, acts, strict=True)
             ]

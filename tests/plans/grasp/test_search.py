@@ -5,7 +5,7 @@ import pytest
 
 from plans.drape.result import drape_job
 from plans.errors import InfeasibleError, JobError
-from plans.grasp.plan import classify, pickups, plan_grasps
+from plans.grasp.plan import classify, pickups, plan_grasps, slides
 from plans.grasp.problem import RELEASE, STRAIN_PENALTY, GraspProblem, GraspSettings
 from plans.grasp.search import (
     Evaluator,
@@ -335,3 +335,65 @@ def test_a_search_cut_by_its_time_limit_says_the_plan_depends_on_the_machine(sma
     assert sum("stopped at its time limit" in p for p in cut.problems) == 2
     converged = plan_grasps(small, time_limit_s=60.0, workers=1)
     assert not any("time limit" in p for p in converged.problems)
+
+
+def _edge_neighbour(p, gp, steps):
+    """The grasp point ``steps`` pairs along the same edge from ``gp``, or None."""
+    g = p.grasp_points[gp]
+    axis = 0 if g.edge in ("x_min", "x_max") else 1
+    lo = min(n[axis] for n in g.nodes) + steps
+    for h in p.grasp_points:
+        if h.edge == g.edge and min(n[axis] for n in h.nodes) == lo:
+            return h.index
+    return None
+
+
+def test_a_regrasp_slides_along_the_edge_and_keeps_the_ply_up(small):
+    p = small
+    link = p.link_m
+    high = (0.0, 0.04)
+    for g0 in (g for g in p.nodes_of(0, 1) if g != RELEASE):
+        for steps in (2, -2, 3, -3):
+            new = _edge_neighbour(p, g0, steps)
+            if new is not None and p.grasp_points[new].available(2):
+                break
+        else:
+            continue
+        break
+    other = [g for g in p.nodes_of(1, 1) if g != RELEASE][0]
+    holds = [[(g0, high), (other, high)], [(new, high), (other, high)]]
+    acts = [["grasp", "regrasp"], ["grasp", "hold"]]
+    way = slides(p, holds, acts)[(0, 2)]
+    # From the old point where it is held, one link a step along the edge to the new one.
+    np.testing.assert_allclose(way[0], p.location(g0, high), atol=1e-9)
+    assert len(way) == abs(steps) + 1
+    np.testing.assert_allclose(np.linalg.norm(np.diff(way, axis=0), axis=1), link, rtol=0.1)
+    # Supported all the way, the new point ends higher than where it falls when let go of.
+    fallen = pickups(p, holds, acts)[(0, 2)]
+    assert way[-1][2] > fallen[2] + 0.005
+
+
+def test_no_slide_from_one_edge_to_another_or_over_a_tacked_edge(small):
+    p = small
+    high = (0.0, 0.04)
+    g0 = [g for g in p.nodes_of(0, 1) if g != RELEASE][0]
+    other = [g for g in p.nodes_of(1, 1) if g != RELEASE][0]
+    acts = [["grasp", "regrasp"], ["grasp", "hold"]]
+    edge = p.grasp_points[g0].edge
+    # The small ply's robots hold one edge each: a point on the other edge stands for a
+    # regrasp that would have to turn a corner.
+    far = next(g.index for g in p.grasp_points if g.edge != edge)
+    assert slides(p, [[(g0, high), (other, high)], [(far, high), (other, high)]], acts) == {}
+    new = _edge_neighbour(p, g0, 2) or _edge_neighbour(p, g0, -2)
+    holds = [[(g0, high), (other, high)], [(new, high), (other, high)]]
+    assert (0, 2) in slides(p, holds, acts)
+    # The same run with one of its edge nodes tacked before stage 2: no slide.
+    (a, b), (c, d) = p.grasp_points[g0].nodes, p.grasp_points[new].nodes
+    between = sorted({a, b, c, d})[1]
+    saved = p.stage
+    try:
+        p.stage = saved.copy()
+        p.stage[between] = 1
+        assert slides(p, holds, acts) == {}
+    finally:
+        p.stage = saved
