@@ -114,6 +114,7 @@ def manifest(job, mold, plan: MotionPlan, extra: dict | None = None) -> dict:
         ],  # fmt: skip
         "cycle_time_s": round(plan.cycle_time_s, 6),
         "lifts_skipped": list(plan.lifts_skipped),
+        "regrasps": [dict(r) for r in plan.regrasps],
         "trajectories": "trajectories.npz",
     }
     if extra:

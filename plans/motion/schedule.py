@@ -8,6 +8,7 @@ surface normal, move over and descend, as Ruckig legs checked against the mold.
 
 from __future__ import annotations
 
+import logging
 import math
 import zlib
 from dataclasses import dataclass, field
@@ -24,6 +25,8 @@ from plans.placement.tasks import placement_roller
 from plans.robot.ik import IkTarget
 from plans.robot.model import Iiwa14
 from plans.robot.tools import Gripper
+
+log = logging.getLogger(__name__)
 
 #: Lift of the roller off the surface before moving between strokes, along the normal (m).
 LIFT_M = 0.03
@@ -47,6 +50,9 @@ GRIPPER_OPEN_S = 0.4
 AIR_JET_S = 0.3
 #: Speed at which a held ply is carried to its next location (m/s).
 CARRY_SPEED_MPS = 0.05
+#: Largest distance of a regrasp's slide from the straight legs that make it (m): well within
+#: the open fingers' half gap (20 mm), so the edge stays between them.
+SLIDE_CHORD_M = 0.003
 #: Largest motion of any sphere between two collision samples of a leg (m).
 SAMPLE_STEP_M = 0.002
 #: Distance from any joint axis that bounds every sphere's lever (m): link 1 to the tool tip.
@@ -151,6 +157,9 @@ class MotionPlan:
         phase_s: planning time of the motion (s).
         lifts_skipped: strokes after which the roller could not lift along the normal (joints
             on their limits) and leaves the surface by the next move.
+        regrasps: how each regrasp is made, ``{robot, stage, how}``: ``slide`` (the open
+            fingers slide along the edge, the ply supported) or ``let go`` (open, back out,
+            take the new point where it was planned; ``why`` says why it does not slide).
     """
 
     timelines: dict[str, Timeline]
@@ -163,6 +172,7 @@ class MotionPlan:
     tools: dict[str, object]
     phase_s: float = 0.0
     lifts_skipped: tuple[int, ...] = ()
+    regrasps: tuple[dict, ...] = ()
 
     def schedule(self) -> list[dict]:
         """``{stage, robot, action, t0_s, t1_s}`` entries, consecutive equal actions merged.
@@ -533,6 +543,7 @@ def plan_motion(
     # --- the grasping robots' configurations per stage --------------------------------------
     n_stages = int(max(p.stage for p in result.paths))
     plans = {}
+    slides: dict[str, dict[int, np.ndarray]] = {}
     g_cone = {n: cell.robot(n).task.cone_rad for n in ("grasp1", "grasp2")}
     for gi, name in ((0, "grasp1"), (1, "grasp2")):
         g = cell.robot(name)
@@ -549,6 +560,8 @@ def plan_motion(
                                   f"backing out of grasp location {i + 1}")  # fmt: skip
             per_stage[int(s["stage"])] = (q_loc, T_loc, q_back, T_back)
         actions = {int(s["stage"]): s.get("action", "hold") for s in stages}
+        slides[name] = {int(s["stage"]): np.asarray(s["slide_m"], float).reshape(-1, 3)
+                        for s in stages if s.get("slide_m")}  # fmt: skip
         plans[name] = (per_stage, actions, T_tcp)
 
     # The grasping robots start and end upright over their bases, out of every other arm's
@@ -575,6 +588,7 @@ def plan_motion(
         tl.add(stage, dwell(tl.q_end, seconds, action, f"{command} the gripper"))
 
     held = {"grasp1": None, "grasp2": None}  # the stage whose location a robot holds
+    regrasps: list[dict] = []  # how each regrasp was made
     lifts_skipped: list[int] = []  # strokes left without a lift along the normal
 
     def standing(names) -> Obstacles:
@@ -618,32 +632,87 @@ def plan_motion(
         gripper(name, stage, "close", GRIPPER_CLOSE_S, action)
         held[name] = stage
 
+    def carry_to(name: str, stage: int, q_a: np.ndarray, way: _Way) -> None:
+        """Carry the held ply from ``q_a`` to the stage's grasp location."""
+        per_stage, _, T_tcp = plans[name]
+        T_loc = per_stage[stage][1]
+        # The same location on the held configuration's branch, so the carried ply is not
+        # turned over by a change of branch (a wrist flip).
+        q_b = per_stage[stage][0]
+        try:
+            q_near = arms[name].solve(T_loc, T_tcp, q_a, f"stage {stage}'s location")
+            if np.abs(q_near - q_a).max() < np.abs(q_b - q_a).max():
+                q_b = q_near
+                q_back, T_back = _off(arms[name], T_loc, T_tcp, q_b, RETREAT_M,
+                                      g_cone[name], "backing out")  # fmt: skip
+                per_stage[stage] = (q_b, T_loc, q_back, T_back)
+        except InfeasibleError:
+            pass
+        _carry(arms[name], timelines[name], stage, q_a, q_b, T_tcp, limits, way)
+        held[name] = stage
+
+    def slide(name: str, stage: int, way: _Way) -> None:
+        """Regrasp along the edge: open, slide the open fingers to the new point, close.
+
+        The fingers keep the old location's orientation (the jaw along the edge) and follow
+        the grasp plan's slide (``slide_m``), a straight leg wherever it runs within
+        :data:`SLIDE_CHORD_M` of a line; then the new point is carried to its location.
+        """
+        per_stage, _, T_tcp = plans[name]
+        q, T_old = per_stage[held[name]][0], per_stage[held[name]][1]
+        gripper(name, stage, "open", GRIPPER_OPEN_S, "regrasp")
+        gripper(name, stage, "air_jet", AIR_JET_S, "regrasp")
+        path = slides[name][stage]
+        for i in _chord_points(path, SLIDE_CHORD_M)[1:]:
+            T = T_old.copy()
+            T[:3, 3] = path[i]
+            what = f"the regrasp slide of stage {stage} ({i} links along the edge)"
+            try:
+                q_next = arms[name].solve(T, T_tcp, q, what)
+            except InfeasibleError:
+                q_next = arms[name].solve(T, T_tcp, q, what, g_cone[name])
+            _carry(arms[name], timelines[name], stage, q, q_next, T_tcp, limits, way,
+                   "regrasp", f"{name} sliding along the ply edge")  # fmt: skip
+            q = q_next
+        gripper(name, stage, "close", GRIPPER_CLOSE_S, "regrasp")
+        carry_to(name, stage, q, way)
+
+    def try_slide(name: str, stage: int, way: _Way) -> bool:
+        """Slide the regrasp if the arm can; else undo what was added and say why."""
+        per_stage, tl = plans[name][0], timelines[name]
+        mark = (len(tl.pieces), len(events), held[name], dict(per_stage))
+        try:
+            slide(name, stage, way)
+        except InfeasibleError as exc:
+            del tl.pieces[mark[0] :]
+            del events[mark[1] :]
+            held[name] = mark[2]
+            per_stage.clear()
+            per_stage.update(mark[3])
+            log.warning("%s: stage %d's regrasp lets go of the ply instead of sliding: %s",
+                        name, stage, exc)  # fmt: skip
+            regrasps.append({"robot": name, "stage": stage, "how": "let go", "why": str(exc)})
+            return False
+        regrasps.append({"robot": name, "stage": stage, "how": "slide"})
+        return True
+
     def stage_actions(name: str, stage: int, also: tuple[str, ...] = ()) -> None:
         """What the grasp plan has grasping robot ``name`` do at the start of ``stage``."""
         per_stage, actions, T_tcp = plans[name]
         way = grasp_way(name, also)
         act = actions.get(stage, "released")
+        if act == "regrasp" and held[name] is not None and stage in slides[name]:
+            if try_slide(name, stage, way):
+                return
         if act in ("grasp", "regrasp") or (act == "reposition" and held[name] is None):
             if held[name] is not None:
                 let_go(name, stage, "regrasp", way)
+                if stage not in slides[name]:
+                    regrasps.append({"robot": name, "stage": stage, "how": "let go",
+                                     "why": "the grasp plan has no slide for it"})  # fmt: skip
             take(name, stage, "grasp" if act == "grasp" else "regrasp", way)
         elif act == "reposition":
-            q_a = per_stage[held[name]][0]
-            T_loc = per_stage[stage][1]
-            # The same location on the held configuration's branch, so the carried ply is
-            # not turned over by a change of branch (a wrist flip).
-            q_b = per_stage[stage][0]
-            try:
-                q_near = arms[name].solve(T_loc, T_tcp, q_a, f"stage {stage}'s location")
-                if np.abs(q_near - q_a).max() < np.abs(q_b - q_a).max():
-                    q_b = q_near
-                    q_back, T_back = _off(arms[name], T_loc, T_tcp, q_b, RETREAT_M,
-                                          g_cone[name], "backing out")  # fmt: skip
-                    per_stage[stage] = (q_b, T_loc, q_back, T_back)
-            except InfeasibleError:
-                pass
-            _carry(arms[name], timelines[name], stage, q_a, q_b, T_tcp, limits, way)
-            held[name] = stage
+            carry_to(name, stage, per_stage[held[name]][0], way)
         elif act == "release" and held[name] is not None:
             let_go(name, stage, "release", way)
             tl = timelines[name]
@@ -658,7 +727,7 @@ def plan_motion(
             tl.wait_until(t_stage, stage, "wait" if tl.name == "drape" else "hold")
         # Both grasping robots act at once; if they would meet, grasp2 goes after grasp1.
         mark = (len(timelines["grasp2"].pieces), len(events), held["grasp2"],
-                dict(plans["grasp2"][0]))  # fmt: skip
+                dict(plans["grasp2"][0]), len(regrasps))  # fmt: skip
         for name in ("grasp1", "grasp2"):
             stage_actions(name, stage)
         if _pair_gap(arms, timelines, t_stage) < ARM_CLEARANCE_M:
@@ -668,6 +737,8 @@ def plan_motion(
             held["grasp2"] = mark[2]
             plans["grasp2"][0].clear()
             plans["grasp2"][0].update(mark[3])
+            regrasps[:] = [r for i, r in enumerate(regrasps)
+                           if i < mark[4] or r["robot"] != "grasp2"]  # fmt: skip
             tl2.wait_until(timelines["grasp1"].end_s, stage,
                            "hold" if held["grasp2"] is not None else "wait")  # fmt: skip
             stage_actions("grasp2", stage, also=("grasp1",))
@@ -735,6 +806,7 @@ def plan_motion(
         tools=tools,
         phase_s=time.perf_counter() - t_start,
         lifts_skipped=tuple(lifts_skipped),
+        regrasps=tuple(sorted(regrasps, key=lambda r: (r["stage"], r["robot"]))),
     )
 
 
@@ -812,19 +884,38 @@ def _map_strokes(job: _StrokeJob, n: int, workers: int) -> list[TimedStroke]:
     return out
 
 
-def _carry(arm: _Arm, tl: Timeline, stage, q_a, q_b, T_tcp, limits,
-           way: _Way) -> None:  # fmt: skip
+def _chord_points(path: np.ndarray, tol_m: float) -> list[int]:
+    """Indices of ``path`` (n, 3) to keep so that each chord stays within ``tol_m`` of it."""
+    keep, i = [0], 0
+    while i < len(path) - 1:
+        j = i + 1
+        while j + 1 < len(path):
+            a, b = path[i], path[j + 1]
+            ab = b - a
+            t = np.clip((path[i + 1 : j + 1] - a) @ ab / max(float(ab @ ab), 1e-18), 0.0, 1.0)
+            off = np.linalg.norm(path[i + 1 : j + 1] - (a + t[:, None] * ab), axis=1)
+            if off.max() > tol_m:
+                break
+            j += 1
+        keep.append(j)
+        i = j
+    return keep
+
+
+def _carry(arm: _Arm, tl: Timeline, stage, q_a, q_b, T_tcp, limits, way: _Way,
+           action: str = "reposition", label: str = "") -> None:  # fmt: skip
     """Carry the held ply from one location to the next, the TCP at most CARRY_SPEED_MPS.
 
     The leg is stretched until its fastest sample is that slow.
     """
     ok, c = arm.line_clear(q_a, q_b, way.obstacles)
     if not ok:
+        what = label or f"carrying the ply to its stage-{stage} location"
         raise InfeasibleError(
-            f"{arm.name}: carrying the ply to its stage-{stage} location comes "
-            f"{-c * 1e3:.1f} mm too close to the mold or another arm"
+            f"{arm.name}: {what} (stage {stage}) comes {-c * 1e3:.1f} mm too close to the "
+            "mold or another arm"
         )
-    p = leg(q_a, q_b, limits, "reposition", f"{arm.name} reposition for stage {stage}")
+    p = leg(q_a, q_b, limits, action, label or f"{arm.name} reposition for stage {stage}")
     for _ in range(4):
         if p.duration_s <= 0.0:
             break
@@ -834,6 +925,6 @@ def _carry(arm: _Arm, tl: Timeline, stage, q_a, q_b, T_tcp, limits,
                 zip(q, qd, strict=True))  # fmt: skip
         if v <= CARRY_SPEED_MPS:
             break
-        p = leg(q_a, q_b, limits, "reposition", p.label,
+        p = leg(q_a, q_b, limits, action, p.label,
                 min_duration_s=p.duration_s * v / CARRY_SPEED_MPS * 1.02)  # fmt: skip
     tl.add(stage, p)
