@@ -190,3 +190,44 @@ def test_changed_mold_is_refused(bundle_d, tmp_path):
     (dst / "plan.json").write_text(json.dumps(m))
     with pytest.raises(BundleError, match="mold 'builtin:D' changed"):
         load_bundle(dst)
+
+
+def _to_polyline(p, line):
+    """Distance (m) from point ``p`` (3,) to the polyline ``line`` (n, 3)."""
+    a, b = line[:-1], line[1:]
+    ab = b - a
+    t = np.clip(((p - a) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-18), 0.0, 1.0)
+    return float(np.linalg.norm(a + t[:, None] * ab - p, axis=1).min())
+
+
+@pytest.mark.slow
+def test_sliding_regrasps_follow_the_edge_and_close_at_the_new_point(bundle_d):
+    from plans.robot.model import Iiwa14
+
+    _, out, man, _ = bundle_d
+    b = load_bundle(out)
+    grasp = json.loads((out / "grasp.json").read_text())
+    robot = Iiwa14()
+    T_tcp = np.asarray(man["gripper"]["T_flange_tcp"], float)
+    slid = [r for r in man["regrasps"] if r["how"] == "slide"]
+    assert slid, man["regrasps"]
+    assert all(r["why"] for r in man["regrasps"] if r["how"] != "slide")
+    for r in slid:
+        name, stage = r["robot"], r["stage"]
+        row = next(s for s in grasp["robots_plan"][int(name[-1]) - 1]["stages"]
+                   if s["stage"] == stage)  # fmt: skip
+        way = np.asarray(row["slide_m"], float)
+        ev = [e for e in man["gripper_events"] if e["robot"] == name and e["stage"] == stage]
+        assert [e["command"] for e in ev] == ["open", "air_jet", "close"]
+        t0 = ev[1]["t_s"] + ev[1]["duration_s"]
+        t1 = ev[2]["t_s"]
+        t, q, _ = b.knots[name]
+        T_mr = np.asarray(man["robots"][name]["T_mold_robot"], float)
+        ts = np.linspace(t0, t1, 40)
+        Q = np.column_stack([np.interp(ts, t, q[:, j]) for j in range(7)])
+        tcp = np.array([(T_mr @ robot.fk(qi) @ T_tcp)[:3, 3] for qi in Q])
+        # The open fingers stay on the edge's way (well inside their 20 mm half gap) and
+        # close where the new point is, not where it is to be held.
+        assert max(_to_polyline(p, way) for p in tcp) < 0.005
+        assert np.linalg.norm(tcp[-1] - way[-1]) < 0.002
+        assert np.linalg.norm(tcp[0] - way[0]) < 0.002
