@@ -674,6 +674,23 @@ class World:
             self.run(duration_s)
             return n
 
+    def air_pulses(self, gripper: str) -> int:
+        """How many air pulses the valve of ``gripper`` has made (what the device did)."""
+        with self.lock:
+            return self.grippers[gripper].air_pulses
+
+    def arm_impedance(self, arm: str) -> tuple[list[float], float] | None:
+        """The impedance ``arm``'s controller runs: ``(stiffness N/m (3,), contact force N)``.
+
+        None while it tracks joint positions. What the emulated controller does, for checks
+        that a driver's command reached it.
+        """
+        with self.lock:
+            imp = self.arms[arm].impedance
+            if imp is None:
+                return None
+            return [float(v) for v in imp.stiffness_n_m], float(imp.contact_force_n)
+
     # -- cameras ----------------------------------------------------------------------------
 
     def capture(self, camera: str) -> tuple[np.ndarray, float]:

@@ -1,8 +1,10 @@
 """The Gripper contract: every Gripper implementation must pass these tests.
 
 Subclass ``GripperContract`` and provide ``make_gripper`` (a factory returning an unconfigured
-Gripper) and ``place_object`` (a callable ``place_object(gripper, present: bool)`` that puts a
-ply between the fingers or takes it away).
+Gripper), ``place_object`` (a callable ``place_object(gripper, present: bool)`` that puts a
+ply between the fingers or takes it away) and ``pulses_made`` (a callable
+``pulses_made(gripper) -> int``: how many air pulses the device side has made, read from the
+device or its simulator, never from the driver).
 """
 
 from __future__ import annotations
@@ -56,8 +58,16 @@ class GripperContract:
         with pytest.raises(LimitViolation, match="air pulse"):
             active.air_pulse(duration_s)
 
-    def test_air_pulse_within_limits(self, active):
+    def test_air_pulse_within_limits_reaches_the_valve(self, active, pulses_made):
+        before = pulses_made(active)
         active.air_pulse(0.05)
+        assert pulses_made(active) == before + 1
+
+    def test_a_refused_air_pulse_never_reaches_the_valve(self, active, pulses_made):
+        before = pulses_made(active)
+        with pytest.raises(LimitViolation):
+            active.air_pulse(10.0)
+        assert pulses_made(active) == before
 
     def test_deactivate_keeps_the_ply(self, active, place_object):
         place_object(active, True)

@@ -1,8 +1,10 @@
 """The Robot contract: every Robot implementation must pass these tests.
 
 Subclass ``RobotContract`` in a test module and provide a ``make_robot`` fixture returning a
-factory ``make_robot(limits=None) -> Robot`` (unconfigured). Set ``position_tolerance_rad``
-to what the implementation tracks to.
+factory ``make_robot(limits=None) -> Robot`` (unconfigured) and a ``controller_impedance``
+fixture returning ``controller_impedance(robot) -> (stiffness (3,), force) | None``: the
+impedance the controller itself runs (read from the device or its emulator, never from the
+driver). Set ``position_tolerance_rad`` to what the implementation tracks to.
 """
 
 from __future__ import annotations
@@ -108,10 +110,15 @@ class RobotContract:
     def q_unchecked(self, robot: Robot) -> np.ndarray:
         return robot._joint_state().positions_rad.copy()
 
-    def test_stop_is_allowed_when_active_and_inactive(self, active):
-        active.stop()
+    def test_stop_while_inactive_is_allowed_and_moves_nothing(self, active):
+        # Braking while moving and stopping at rest when active: the stop tests below.
+        q0 = self.q(active)
         active.deactivate()
         active.stop()
+        assert active.state is State.INACTIVE
+        self.let_time_pass(active, 0.2)
+        np.testing.assert_allclose(self.q(active), q0, atol=self.position_tolerance_rad)
+        assert not active.motion_status().moving
 
     # -- limits, refused before motion -----------------------------------------------------
 
@@ -216,12 +223,17 @@ class RobotContract:
             active.set_impedance(ImpedanceCommand(stiffness, force))
         assert active.impedance is None
 
-    def test_impedance_round_trip(self, active):
+    def test_impedance_reaches_the_controller_and_back(self, active, controller_impedance):
+        assert controller_impedance(active) is None
         cmd = ImpedanceCommand([3000.0, 3000.0, 2000.0], 20.0)
         active.set_impedance(cmd)
         assert active.impedance is cmd
+        stiffness, force = controller_impedance(active)
+        np.testing.assert_allclose(stiffness, [3000.0, 3000.0, 2000.0])
+        assert force == pytest.approx(20.0)
         active.set_impedance(None)
         assert active.impedance is None
+        assert controller_impedance(active) is None
 
     # -- measurements --------------------------------------------------------------------
 

@@ -21,6 +21,14 @@ class TestMemoryRobot(RobotContract):
     def let_time_pass(self, robot, seconds):
         robot.advance(seconds)
 
+    @pytest.fixture
+    def controller_impedance(self):
+        def read(robot):
+            c = robot.impedance_hook
+            return None if c is None else (c.stiffness_n_m, c.contact_force_n)
+
+        return read
+
     def test_refused_commands_never_reach_the_driver(self, active):
         q0 = active.joint_state().positions_rad
         with pytest.raises(LimitViolation):
@@ -45,6 +53,10 @@ class TestMemoryGripper(GripperContract):
             gripper.object_present = present
 
         return place
+
+    @pytest.fixture
+    def pulses_made(self):
+        return lambda gripper: len(gripper.pulses)
 
 
 class TestMemoryHeater(HeaterContract):

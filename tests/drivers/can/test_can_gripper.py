@@ -58,6 +58,10 @@ class TestCanGripperContract(GripperContract):
 
         return place
 
+    @pytest.fixture
+    def pulses_made(self, sim):
+        return lambda gripper: len(sim.air_pulses)
+
 
 def test_fingers_report_moving_until_they_arrive(gripper, sim):
     sim.finger_travel_s = 0.2

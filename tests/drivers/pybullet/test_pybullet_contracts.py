@@ -37,6 +37,10 @@ class TestPyBulletRobot(RobotContract):
     def let_time_pass(self, robot, seconds):
         self.world.run(seconds)
 
+    @pytest.fixture
+    def controller_impedance(self, world):
+        return lambda robot: world.arm_impedance(robot.arm.name)
+
 
 class TestPyBulletGripper(GripperContract):
     @pytest.fixture
@@ -56,6 +60,10 @@ class TestPyBulletGripper(GripperContract):
                 ply.positions[nodes[:, 0], nodes[:, 1]] = T_mold_tcp[:3, 3]
 
         return place
+
+    @pytest.fixture
+    def pulses_made(self, world):
+        return lambda gripper: world.grippers[gripper.name].air_pulses
 
 
 class TestPyBulletHeater(HeaterContract):

@@ -86,6 +86,10 @@ class TestRemoteRobot(RobotContract):
     def let_time_pass(self, robot, seconds):
         self.clock.sleep(seconds)
 
+    @pytest.fixture
+    def controller_impedance(self, cell):
+        return lambda robot: cell.emulator.call("arm_impedance", "drape_robot")
+
 
 class TestRemoteGripper(GripperContract):
     @pytest.fixture
@@ -115,6 +119,10 @@ class TestRemoteGripper(GripperContract):
         yield place
         emu.inject(flt.GraspSlip("gripper_left"))
         emu.inject(flt.MoldMisplacement())
+
+    @pytest.fixture
+    def pulses_made(self, cell):
+        return lambda gripper: cell.emulator.call("air_pulses", "gripper_left")
 
 
 class TestRemoteHeater(HeaterContract):
