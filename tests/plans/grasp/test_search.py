@@ -83,8 +83,11 @@ def test_random_initial_path_is_a_valid_sequence(small):
 def test_plan_is_reproducible_and_classified(small):
     a = plan_grasps(small, time_limit_s=30.0, workers=1)
     b = plan_grasps(small, time_limit_s=30.0, workers=1)
-    assert [g.gp for g in a.robots[0]] == [g.gp for g in b.robots[0]]
-    np.testing.assert_allclose([g.location for g in a.robots[1]], [g.location for g in b.robots[1]])
+    # The same plan file, every stage of both robots and the combined plan, but timings.
+    ja, jb = a.to_json(small), b.to_json(small)
+    assert ja["robots_plan"] == jb["robots_plan"]
+    assert ja["combined"] == jb["combined"]
+    assert ja["problems"] == jb["problems"]
     assert a.robots[0][0].action == "grasp"
     allowed = {"hold", "reposition", "regrasp", "release", "released"}
     assert {g.action for r in a.robots for g in r[1:]} <= allowed
@@ -218,11 +221,14 @@ def test_link_strain_is_measured_and_priced_beyond_the_limit(small):
     loose = GraspProblem(p.result, p.field, settings=GraspSettings(
         max_height_m=0.06, step_m=0.01, y_range_m=0.06, max_link_strain=10.0))  # fmt: skip
     base = loose.price(0, 3, state).cost
-    if ev.max_strain > p.settings.max_link_strain:
-        excess = ev.max_strain / p.settings.max_link_strain - 1.0
-        assert ev.cost == pytest.approx(base + STRAIN_PENALTY * excess)
-    else:
-        assert ev.cost == pytest.approx(base)
+    # Pulled that far the flap is over the limit, so the penalty is what this prices.
+    assert ev.max_strain > p.settings.max_link_strain
+    excess = ev.max_strain / p.settings.max_link_strain - 1.0
+    assert ev.cost == pytest.approx(base + STRAIN_PENALTY * excess)
+    # Held where it does not stretch, the same stage costs exactly the unbounded price.
+    calm = p.solve(0, 3, [(gp, (0.0, 0.0))])
+    assert p.price(0, 3, calm).max_strain <= p.settings.max_link_strain
+    assert p.price(0, 3, calm).cost == pytest.approx(loose.price(0, 3, calm).cost)
 
 
 def test_letting_go_is_final_and_costs_nothing_to_do(small):
