@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from plans.hermite import hermite
+
 
 def sample_hermite(
     times_s: np.ndarray, q: np.ndarray, qd: np.ndarray, dt_s: float
@@ -25,16 +27,7 @@ def sample_hermite(
         or just past the end time (clamped to the end sample): the reference for each step.
     """
     t = np.asarray(times_s, dtype=float)
-    q, qd = np.asarray(q, dtype=float), np.asarray(qd, dtype=float)
     m = max(1, int(np.ceil((t[-1] - t[0]) / dt_s - 1e-9)))
     tk = np.minimum(t[0] + dt_s * np.arange(1, m + 1), t[-1])
-    i = np.clip(np.searchsorted(t, tk, side="right") - 1, 0, len(t) - 2)
-    h = (t[i + 1] - t[i])[:, None]
-    s = ((tk - t[i])[:, None]) / h
-    s2, s3 = s * s, s * s * s
-    p0, p1, v0, v1 = q[i], q[i + 1], qd[i] * h, qd[i + 1] * h
-    q_ref = (2 * s3 - 3 * s2 + 1) * p0 + (s3 - 2 * s2 + s) * v0 + (-2 * s3 + 3 * s2) * p1
-    q_ref = q_ref + (s3 - s2) * v1
-    dq = (6 * s2 - 6 * s) * p0 + (3 * s2 - 4 * s + 1) * v0 + (-6 * s2 + 6 * s) * p1
-    qd_ref = (dq + (3 * s2 - 2 * s) * v1) / h
+    q_ref, qd_ref, _, _ = hermite(t, q, qd, tk)
     return q_ref, qd_ref

@@ -19,6 +19,7 @@ from cell.hal.device import Device, State
 from cell.hal.errors import CommandRejected, HalError, InvalidValue, LimitViolation, MotionError
 from cell.hal.limits import N_JOINTS, RobotLimits
 from cell.hal.trajectory import ImpedanceCommand, JointState, JointTrajectory, Wrench
+from plans.hermite import hermite as curve
 
 #: Sub-steps per trajectory segment at which the interpolated motion is checked: the cubic
 #: between samples can overshoot a bound that every sample respects.
@@ -76,20 +77,11 @@ def hermite(traj: JointTrajectory, substeps: int = CHECK_SUBSTEPS) -> tuple[np.n
     Returns:
         ``(t, q, qd)``: times (m,), positions (m, 7), velocities (m, 7), m = (n-1)*substeps+1.
     """
-    t0, t1 = traj.times_s[:-1, None], traj.times_s[1:, None]
-    h = (t1 - t0)[:, :, None]
-    p0, p1 = traj.positions_rad[:-1, None], traj.positions_rad[1:, None]
-    v0, v1 = traj.velocities_rad_s[:-1, None] * h, traj.velocities_rad_s[1:, None] * h
-    s = np.linspace(0.0, 1.0, substeps, endpoint=False)[None, :, None]
-    s2, s3 = s * s, s * s * s
-    q = (2 * s3 - 3 * s2 + 1) * p0 + (s3 - 2 * s2 + s) * v0 + (-2 * s3 + 3 * s2) * p1
-    q = q + (s3 - s2) * v1
-    dq = (6 * s2 - 6 * s) * p0 + (3 * s2 - 4 * s + 1) * v0 + (-6 * s2 + 6 * s) * p1
-    dq = (dq + (3 * s2 - 2 * s) * v1) / h
-    t = (t0 + (t1 - t0) * s[:, :, 0]).reshape(-1)
-    q = np.vstack([q.reshape(-1, N_JOINTS), traj.positions_rad[-1:]])
-    dq = np.vstack([dq.reshape(-1, N_JOINTS), traj.velocities_rad_s[-1:]])
-    return np.append(t, traj.times_s[-1]), q, dq
+    t_k = traj.times_s
+    s = np.linspace(0.0, 1.0, substeps, endpoint=False)
+    t = np.append((t_k[:-1, None] + np.diff(t_k)[:, None] * s[None]).reshape(-1), t_k[-1])
+    q, qd, _, _ = curve(t_k, traj.positions_rad, traj.velocities_rad_s, t)
+    return t, q, qd
 
 
 class Robot(Device):
@@ -204,9 +196,7 @@ class Robot(Device):
             )
         if status is MotionStatus.FAULT:
             fault = self.fault
-            raise fault if fault is not None else HalError(
-                f"robot {self.name!r}: motion failed"
-            )
+            raise fault if fault is not None else HalError(f"robot {self.name!r}: motion failed")
         return status
 
     def execute(self, trajectory: JointTrajectory) -> None:

@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from plans.hermite import hermite
 from plans.motion.legs import Piece
+
+__all__ = ["hermite", "reconstruction_error", "timeline_knots"]
 
 #: Knot spacing of moving pieces (s). Standing still needs its two ends only.
 KNOT_S = 0.01
@@ -60,30 +63,6 @@ def timeline_knots(
         qs.append(q)
         qds.append(qd)
     return np.concatenate(ts), np.concatenate(qs), np.concatenate(qds)
-
-
-def hermite(
-    t_k: np.ndarray, q_k: np.ndarray, qd_k: np.ndarray, t: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The cubic Hermite interpolation of knots at times ``t`` (m,): q, qd, qdd, qddd (m, d).
-
-    The same curve :func:`sim.trajectory.sample_hermite` follows; times outside the knots
-    are clamped to the ends.
-    """
-    t_k, q_k, qd_k = np.asarray(t_k, float), np.asarray(q_k, float), np.asarray(qd_k, float)
-    t = np.clip(np.asarray(t, float), t_k[0], t_k[-1])
-    i = np.clip(np.searchsorted(t_k, t, side="right") - 1, 0, len(t_k) - 2)
-    h = (t_k[i + 1] - t_k[i])[:, None]
-    s = (t - t_k[i])[:, None] / h
-    p0, p1, v0, v1 = q_k[i], q_k[i + 1], qd_k[i] * h, qd_k[i + 1] * h
-    s2, s3 = s * s, s * s * s
-    q = (2 * s3 - 3 * s2 + 1) * p0 + (s3 - 2 * s2 + s) * v0 + (-2 * s3 + 3 * s2) * p1 \
-        + (s3 - s2) * v1  # fmt: skip
-    dq = (6 * s2 - 6 * s) * p0 + (3 * s2 - 4 * s + 1) * v0 + (-6 * s2 + 6 * s) * p1 \
-        + (3 * s2 - 2 * s) * v1  # fmt: skip
-    ddq = (12 * s - 6) * p0 + (6 * s - 4) * v0 + (6 - 12 * s) * p1 + (6 * s - 2) * v1
-    dddq = 12 * p0 + 6 * v0 - 12 * p1 + 6 * v1
-    return q, dq / h, ddq / h**2, np.broadcast_to(dddq / h**3, q.shape)
 
 
 def reconstruction_error(

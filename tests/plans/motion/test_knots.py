@@ -1,6 +1,7 @@
 import numpy as np
 
-from plans.motion.knots import hermite, reconstruction_error, timeline_knots
+from plans.hermite import hermite
+from plans.motion.knots import reconstruction_error, timeline_knots
 from plans.motion.legs import dwell, leg
 from plans.motion.limits import MotionLimits
 
