@@ -28,6 +28,7 @@ from cell.hal.limits import (
     RobotLimits,
 )
 from plans.errors import LayupError
+from plans.robot.se3 import rpy
 
 KINDS = ("robot", "gripper", "heater", "camera")
 ROBOT_ROLES = ("draping", "grasping")
@@ -394,14 +395,8 @@ class _Parser:
         else:
             r, p_ = 0.0, 0.0
             y = math.radians(self.number(f"{key}.yaw_deg", m.get("yaw_deg", 0.0), -360, 360, "deg"))
-        cr, sr, cp, sp, cy, sy = (math.cos(r), math.sin(r), math.cos(p_), math.sin(p_),
-                                  math.cos(y), math.sin(y))  # fmt: skip
         T = np.eye(4)
-        T[:3, :3] = [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
+        T[:3, :3] = rpy(r, p_, y)
         T[:3, 3] = xyz
         return check_pose(key, T)
 

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from plans.robot.se3 import rpy
+
 # Joint origins (xyz m, rpy rad) of the iiwa 14 in its base frame, joint axes all local z;
 # the same chain as the PyBullet model (kuka_iiwa/model.urdf), which the tests check against.
 _HALF_PI = np.pi / 2
@@ -24,18 +26,7 @@ _JOINTS = (
 FLANGE_OFFSET_M = 0.045
 
 
-def _rpy(r: float, p: float, y: float) -> np.ndarray:
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
-
-
-_ORIGINS = tuple((np.array(xyz), _rpy(*rpy)) for xyz, rpy in _JOINTS)
+_ORIGINS = tuple((np.array(xyz), rpy(*angles)) for xyz, angles in _JOINTS)
 
 
 def flange_positions(q_rad: np.ndarray) -> np.ndarray:

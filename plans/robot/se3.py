@@ -43,6 +43,14 @@ def rot_z(angle: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """Return the 3x3 rotation of roll-pitch-yaw angles (rad).
+
+    ``rot_z(yaw) rot_y(pitch) rot_x(roll)``: the URDF and ROS convention (fixed axes x, y, z).
+    """
+    return rot_z(yaw) @ rot_y(pitch) @ rot_x(roll)
+
+
 def invert(T: np.ndarray) -> np.ndarray:
     """Invert a rigid transform or a stack of them ``(..., 4, 4)`` without a general inverse."""
     R = T[..., :3, :3]
