@@ -387,9 +387,10 @@ def replan_bundle(
         ev = evs[name]
         if arms:
             rng = np.random.default_rng([0, k])
-            got = keep_clear(ev, evaluators[name], tools[name], arms, keepouts, collide, True, rng)
+            got, failure = keep_clear(ev, evaluators[name], tools[name], arms, keepouts, collide,
+                                      True, rng)  # fmt: skip
             if got is None:
-                refusals.append(_arm_refusal(name, collide.last_failure, list(ROBOTS[:k]),
+                refusals.append(_arm_refusal(name, failure, list(ROBOTS[:k]),
                                              collide.clearance_m))  # fmt: skip
                 break
             ev = evs[name] = got

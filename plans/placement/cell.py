@@ -13,7 +13,8 @@ import math
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -285,6 +286,22 @@ def check_capacity(task: Task, cmap: CapabilityMap) -> None:
         )
 
 
+class Usable(NamedTuple):
+    """Whether an arm can work beside the others (:meth:`ArmCollision.usable`).
+
+    Attributes:
+        ok: every stage passes.
+        clear: per configuration, whether it keeps the clearance in every stage it is used.
+        worst: the clearance that decided, m.
+        failure: the first stage that failed and its deciding clearance (m), or None.
+    """
+
+    ok: bool
+    clear: np.ndarray
+    worst: float
+    failure: tuple[int, float] | None
+
+
 class ArmCollision:
     """Sphere-sphere clearance between arms placed in the cell, stage by stage."""
 
@@ -342,15 +359,12 @@ class ArmCollision:
         a: tuple[np.ndarray, np.ndarray, np.ndarray],
         others: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
         exhaustive: bool,
-    ) -> tuple[bool, np.ndarray, float]:
+    ) -> Usable:
         """Whether arm ``a`` can work beside ``others`` at every stage.
 
         ``exhaustive``: every configuration of ``a`` must keep the clearance (a grasp plan
         fixes them). Otherwise ``a``'s configurations are alternatives (grasp locations the
         planner may choose): each stage needs at least one clear of every other arm.
-
-        Returns:
-            ``(ok, clear (n,) bool per configuration, the clearance that decided (m))``.
         """
         ca, _, sa = a
         lo, hi = int(sa.min()), int(sa.max())
@@ -358,8 +372,7 @@ class ArmCollision:
         clear = np.ones(len(ca), dtype=bool)
         worst = math.inf
         ok = True
-        # The first stage that failed and its deciding clearance (m), for reports.
-        self.last_failure = None
+        failure = None
         for st in stages:
             used = (sa[:, 0] <= st) & (sa[:, 1] >= st)
             if not used.any():
@@ -376,10 +389,10 @@ class ArmCollision:
                 decided = float(c[used].max())
                 passed = bool(good[used].any())
             worst = min(worst, decided)
-            if not passed and self.last_failure is None:
-                self.last_failure = (int(st), decided)
+            if not passed and failure is None:
+                failure = (int(st), decided)
             ok &= passed
-        return ok, clear, worst
+        return Usable(ok, clear, worst, failure)
 
 
 def tool_arm_clearance(
@@ -551,27 +564,27 @@ def keep_clear(
     collide: ArmCollision,
     exhaustive: bool,
     rng: np.random.Generator,
-) -> Evaluation | None:
+) -> tuple[Evaluation | None, tuple[int, float] | None]:
     """``ev`` if its arm keeps clear of ``arms`` at every stage, else a repaired copy or None.
 
     A grasping robot's locations may be re-solved with the elbow elsewhere
-    (:func:`clear_arms`, against ``keepouts``: the same arms); a stroke cannot. On None,
-    ``collide.last_failure`` holds the first failing stage and its clearance.
+    (:func:`clear_arms`, against ``keepouts``: the same arms); a stroke cannot.
+
+    Returns:
+        ``(evaluation or None, the first failing stage and its clearance of ev, or None)``.
     """
     task = evaluator.task
     Q, st = _configs(ev, task)
     c, r = collide.mold_spheres(tool, ev.placement.T_mold_robot, Q)
-    ok = collide.usable((c, r, st), arms, exhaustive)[0]
-    failure = collide.last_failure
-    if ok:
-        return ev
+    check = collide.usable((c, r, st), arms, exhaustive)
+    if check.ok:
+        return ev, None
     if not task.continuous:
         # The arm may reach the same grasp with its elbow elsewhere, clear of the rest.
         fixed = clear_arms(ev, evaluator, tool, keepouts, collide, exhaustive, rng)
         if fixed is not None:
-            return fixed
-    collide.last_failure = failure
-    return None
+            return fixed, None
+    return None, check.failure
 
 
 def standing_arm(
@@ -592,7 +605,7 @@ def standing_arm(
     c, r = collide.mold_spheres(tool, ev.placement.T_mold_robot, Q)
     worst = math.inf
     if arms:
-        _, free, worst = collide.usable((c, r, st), arms, exhaustive)
+        _, free, worst, _ = collide.usable((c, r, st), arms, exhaustive)
         # Later arms must keep clear of the configurations this one may actually use.
         c, st = c[free], st[free]
     return (c, r, st), worst
@@ -657,7 +670,7 @@ def place_cell(
     workers: int | None = None,
     keepout_m: float = 0.45,
     arm_clearance_m: float = PLACED_ARM_CLEARANCE_M,
-    grasp_planner: Callable[[ArmKeepout], tuple] | None = None,
+    grasp_planner: Callable[[ArmKeepout, dict[int, float]], tuple] | None = None,
 ) -> CellPlacement:
     """Place the draping robot and both grasping robots around a draped mold.
 
@@ -689,170 +702,239 @@ def place_cell(
     if grasp_plan is not None and grasp_planner is not None:
         raise LayupError("give a grasp plan or a grasp planner, not both")
     t0 = time.perf_counter()
-    field = mold.distance_field()
-    fp = mold.footprint
-    box = (fp.u_min, fp.u_max, fp.v_min, fp.v_max)
-    roller, gripper = placement_roller(), Gripper()
-    tasks = {"drape": drape_task(result.paths, field, roller, speed_mps, force_n)}
+    cp = _CellPlanner(mold, result, cmap, time_limit_s, seed, speed_mps, force_n, workers,
+                      keepout_m, arm_clearance_m)  # fmt: skip
+    tasks = {"drape": cp.drape}
     dropped: dict[str, int] = {}
     if grasp_planner is None:
-        grasp_tasks, dropped = grasping_tasks(result, field, gripper, grasp_plan)
+        grasp_tasks, dropped = grasping_tasks(result, cp.field, cp.gripper, grasp_plan)
         tasks |= grasp_tasks
     for t in tasks.values():
         check_capacity(t, cmap)
-    sides = choose_sides(tasks["drape"], cmap, field, box, seed)
-    prep_s = time.perf_counter() - t0
-    collide = ArmCollision(arm_clearance_m)
-    placed: list[RobotPlacement] = []
-    clear = math.inf
-    arms: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-    # The same arms as keep-outs (their cell grids are built once, on first use).
-    keepouts: list[ArmKeepout] = []
-    planned = None
+    sides = choose_sides(tasks["drape"], cmap, cp.field, cp.box, seed)
+    cp.prep_s += time.perf_counter() - t0
     # With a grasp planner, the grasping robots may be placed again after a failure: in the
     # other layout of a front/back split, then with the grasps planned around a wider
     # keep-out (GRASP_PLANNING_MARGINS_M). The draping robot stands as placed; the grasps are
     # planned once per margin and layout (each robot holds the ply on its side).
-    attempts = [(sides, None)]
+    attempts = [_Attempt(sides, None)]
     if grasp_planner is not None:
         attempts = [
-            (lay, m) for m in GRASP_PLANNING_MARGINS_M for lay in layouts_after(sides, result)
+            _Attempt(lay, m)
+            for m in GRASP_PLANNING_MARGINS_M
+            for lay in layouts_after(sides, result)
         ]
-    plans: dict[tuple, tuple | InfeasibleError] = {}
+    drape = cp.place("drape", 0, tasks["drape"], attempts[0].sides, _Placed(), grasp_plan)
     failures: list[str] = []
     first = ""
-    names = ("drape", "grasp1", "grasp2")
-    attempt = k = 0
-    while k < len(names):
-        name = names[k]
-        sides, margin = attempts[attempt]
+    for n, attempt in enumerate(attempts):
+        placed, planned, plan_json, name = drape, None, grasp_plan, "grasp1"
         try:
-            if name not in tasks:
-                # The draping robot stands: plan the grasps around its arm, then place for
-                # them. The planner asks a margin on top, as it does of the mold
-                # (PLANNING_MARGIN_M). A plan that fails is not asked again for another layout.
-                # Each grasping robot holds the ply on its own side of it.
-                bearings = {0: sides["grasp1"], 1: sides["grasp2"]}
-                key = (margin, bearings[0], bearings[1])
-                if key not in plans:
-                    keepout = ArmKeepout(*arms[0], arm_clearance_m + margin)
-                    try:
-                        plans[key] = grasp_planner(keepout, bearings)
-                    except InfeasibleError as exc:
-                        plans[key] = exc
-                if isinstance(plans[key], InfeasibleError):
-                    raise plans[key]
-                planned = plans[key]
-                grasp_plan = planned[1].to_json(planned[0])
-                t_tasks = time.perf_counter()
-                grasp_tasks, dropped = grasping_tasks(result, field, gripper, grasp_plan,
-                                                      keepouts[0])  # fmt: skip
-                for t in grasp_tasks.values():
-                    check_capacity(t, cmap)
-                tasks |= grasp_tasks
-                prep_s += time.perf_counter() - t_tasks
-            task = tasks[name]
-            tool = roller if name == "drape" else gripper
-            feasible = FeasibleSet(
-                box,
-                sector=(sides[name], SECTOR_HALF_WIDTH),
-                keepout=tuple(
-                    (p.evaluation.placement.x_m, p.evaluation.placement.y_m) for p in placed
-                ),
-                keepout_m=keepout_m,
-            )
-            evaluator = ExactEvaluator(task, tool, field, seed=seed + k, cmap=cmap)
-            if arms and grasp_plan is not None:
-                # A planned location whose gripper comes too close to an arm placed earlier at
-                # every tilt of its cone fails wherever this robot stands: say so now.
-                best, slack = tool_arm_clearance(task, tool, arms)
-                bad = np.flatnonzero(best + slack < arm_clearance_m)
-                if len(bad):
-                    others = ", ".join(p.name for p in placed)
-                    where = "; ".join(
-                        f"location {i + 1} (stage {task.waypoint_stages[i][0]}): "
-                        + (f"{best[i] * 1e3:.0f} mm" if best[i] >= 0.0 else "overlapping")
-                        for i in bad[:4]
-                    )
-                    raise InfeasibleError(
-                        f"{name}: at {len(bad)} of {task.n_waypoints} planned grasp locations "
-                        f"the gripper comes closer to the {others} arm than "
-                        f"{arm_clearance_m * 1e3:.0f} mm in that stage at every tilt of its "
-                        f"approach cone, wherever the robot stands ({where}); the grasp plan "
-                        "must hold the ply elsewhere there"
-                    )
-
-            exhaustive = grasp_plan is not None
-            rejected: list[tuple[int, float]] = []
-
-            def accept(
-                ev: Evaluation,
-                task=task,
-                tool=tool,
-                exhaustive=exhaustive,
-                rejected=rejected,
-                evaluator=evaluator,
-                k=k,
-                keepouts=tuple(keepouts),
-            ) -> bool | Evaluation:
-                if not arms:
-                    return True
-                rng = np.random.default_rng([seed, k, len(rejected)])
-                got = keep_clear(ev, evaluator, tool, arms, keepouts, collide, exhaustive, rng)
-                if got is ev:
-                    return True
-                if got is not None:
-                    return got
-                if collide.last_failure is not None:
-                    rejected.append(collide.last_failure)
-                return False
-
-            search = anytime_search(
-                evaluator,
-                layer1_sampler(Layer1(task, cmap, field=field), feasible),
-                time_limit_s,
-                seed=seed + 101 * k,
-                workers=workers,
-                accept=accept,
-            )
-            if not search.accepted:
-                msg = infeasible_message(name, search, task, time_limit_s)
-                if rejected:
-                    msg = (
-                        arm_rejection_message(name, rejected, placed, arm_clearance_m) + "; " + msg
-                    )
-                raise InfeasibleError(msg)
-            ev = search.best
-            arm, worst = standing_arm(ev, task, tool, arms, collide, exhaustive)
-            clear = min(clear, worst)
-            arms.append(arm)
-            keepouts.append(ArmKeepout(*arm, arm_clearance_m))
-            placed.append(
-                RobotPlacement(name, task, ev, search, "roller" if name == "drape" else "gripper")
-            )
+            if grasp_planner is not None:
+                planned, plan_json, attempt_tasks, dropped = cp.plan_grasps(
+                    grasp_planner, drape, attempt
+                )
+            else:
+                attempt_tasks = tasks
+            for k, name in ((1, "grasp1"), (2, "grasp2")):
+                placed = cp.place(name, k, attempt_tasks[name], attempt.sides, placed, plan_json)
         except InfeasibleError as exc:
-            failed = f"{_attempt_label(attempts[attempt])}: {name} has no verified placement"
-            if name == "drape" or attempt + 1 >= len(attempts):
+            failed = f"{attempt.label}: {name} has no verified placement"
+            if n + 1 >= len(attempts):
                 if failures:
                     # The first attempt's reason (default layout and margin) in full.
                     tried = "; ".join([*failures[1:], failed])
                     raise InfeasibleError(f"{first} (placed again, failed too: {tried})") from None
                 raise
             if not failures:
-                first = f"{exc} [{_attempt_label(attempts[0])}]"
+                first = f"{exc} [{attempts[0].label}]"
             failures.append(failed)
-            log.info("%s; trying %s", failures[-1], _attempt_label(attempts[attempt + 1]))
-            attempt += 1
-            del placed[1:], arms[1:], keepouts[1:]
-            clear = math.inf
-            for n in ("grasp1", "grasp2"):
-                tasks.pop(n, None)
-            k = 1
+            log.info("%s; trying %s", failed, attempts[n + 1].label)
             continue
-        k += 1
-    xy = [p.evaluation.placement.xy for p in placed]
-    base = min(float(np.linalg.norm(xy[i] - xy[j])) for i in range(3) for j in range(i + 1, 3))
-    layout = dict(sides) if margin is None else {**sides, "keepout_margin_m": margin}
-    return CellPlacement(
-        tuple(placed), clear, base, prep_s, dropped, planned, layout, tuple(failures)
-    )
+        xy = [p.evaluation.placement.xy for p in placed.robots]
+        base = min(float(np.linalg.norm(xy[i] - xy[j])) for i in range(3) for j in range(i + 1, 3))
+        layout = dict(attempt.sides)
+        if attempt.margin is not None:
+            layout["keepout_margin_m"] = attempt.margin
+        return CellPlacement(tuple(placed.robots), placed.clear, base, cp.prep_s, dropped,
+                             planned, layout, tuple(failures))  # fmt: skip
+    raise AssertionError("unreachable: the last attempt returns or raises")
+
+
+@dataclass(frozen=True)
+class _Attempt:
+    """One way to place the grasping robots: their sides, and the grasp plan's margin.
+
+    ``margin`` is what the grasp planner keeps from the draping arm on top of the arm
+    clearance (m); None when the grasps are given, not planned.
+    """
+
+    sides: dict[str, float]
+    margin: float | None
+
+    @property
+    def label(self) -> str:
+        return _attempt_label((self.sides, self.margin))
+
+
+@dataclass(frozen=True)
+class _Placed:
+    """The robots placed so far, as the next one sees them: placements, arms, keep-outs."""
+
+    robots: tuple[RobotPlacement, ...] = ()
+    arms: tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...] = ()
+    keepouts: tuple[ArmKeepout, ...] = ()
+    #: Smallest clearance between the placed arms at any stage (m).
+    clear: float = math.inf
+
+
+class _KeepClear:
+    """The anytime search's acceptance test: the arm keeps clear of the arms placed before.
+
+    A candidate whose grasping arm comes too close may be repaired (:func:`keep_clear`);
+    the stages that failed are kept in ``rejected`` for the refusal's message.
+    """
+
+    def __init__(self, cp: _CellPlanner, evaluator: ExactEvaluator, tool, placed: _Placed,
+                 exhaustive: bool, k: int) -> None:  # fmt: skip
+        self.cp, self.evaluator, self.tool = cp, evaluator, tool
+        self.placed, self.exhaustive, self.k = placed, exhaustive, k
+        self.rejected: list[tuple[int, float]] = []
+
+    def __call__(self, ev: Evaluation) -> bool | Evaluation:
+        if not self.placed.arms:
+            return True
+        rng = np.random.default_rng([self.cp.seed, self.k, len(self.rejected)])
+        got, failure = keep_clear(ev, self.evaluator, self.tool, list(self.placed.arms),
+                                  self.placed.keepouts, self.cp.collide, self.exhaustive,
+                                  rng)  # fmt: skip
+        if got is ev:
+            return True
+        if got is not None:
+            return got
+        if failure is not None:
+            self.rejected.append(failure)
+        return False
+
+
+@dataclass
+class _CellPlanner:
+    """What placing each robot of one cell shares: the mold, the map, the settings."""
+
+    mold: object
+    result: object
+    cmap: CapabilityMap
+    time_limit_s: float
+    seed: int
+    speed_mps: float
+    force_n: float
+    workers: int | None
+    keepout_m: float
+    arm_clearance_m: float
+    prep_s: float = 0.0
+    plans: dict[tuple, tuple | InfeasibleError] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.field = self.mold.distance_field()
+        fp = self.mold.footprint
+        self.box = (fp.u_min, fp.u_max, fp.v_min, fp.v_max)
+        self.roller, self.gripper = placement_roller(), Gripper()
+        self.drape = drape_task(self.result.paths, self.field, self.roller, self.speed_mps,
+                                self.force_n)  # fmt: skip
+        self.collide = ArmCollision(self.arm_clearance_m)
+
+    def plan_grasps(self, grasp_planner, drape: _Placed, attempt: _Attempt):
+        """Plan the grasps around the standing draping arm.
+
+        Returns ``((problem, plan), grasp.json dict, the grasping tasks, dropped locations)``.
+
+        The planner asks ``attempt.margin`` on top of the arm clearance, as it does of the
+        mold (PLANNING_MARGIN_M), and each grasping robot holds the ply on its own side. A
+        plan that failed is not asked again for another layout with the same bearings.
+        """
+        bearings = {0: attempt.sides["grasp1"], 1: attempt.sides["grasp2"]}
+        key = (attempt.margin, bearings[0], bearings[1])
+        if key not in self.plans:
+            keepout = ArmKeepout(*drape.arms[0], self.arm_clearance_m + attempt.margin)
+            try:
+                self.plans[key] = grasp_planner(keepout, bearings)
+            except InfeasibleError as exc:
+                self.plans[key] = exc
+        planned = self.plans[key]
+        if isinstance(planned, InfeasibleError):
+            raise planned
+        t0 = time.perf_counter()
+        plan_json = planned[1].to_json(planned[0])
+        tasks, dropped = grasping_tasks(self.result, self.field, self.gripper, plan_json,
+                                        drape.keepouts[0])  # fmt: skip
+        for t in tasks.values():
+            check_capacity(t, self.cmap)
+        self.prep_s += time.perf_counter() - t0
+        return planned, plan_json, tasks, dropped
+
+    def place(self, name: str, k: int, task: Task, sides: dict[str, float], placed: _Placed,
+              grasp_plan) -> _Placed:  # fmt: skip
+        """Place robot ``name`` (the ``k``-th) beside ``placed``; the cell with it.
+
+        Raises:
+            InfeasibleError: no verified placement keeps clear of the arms placed before.
+        """
+        tool = self.roller if name == "drape" else self.gripper
+        feasible = FeasibleSet(
+            self.box,
+            sector=(sides[name], SECTOR_HALF_WIDTH),
+            keepout=tuple(
+                (p.evaluation.placement.x_m, p.evaluation.placement.y_m) for p in placed.robots
+            ),  # fmt: skip
+            keepout_m=self.keepout_m,
+        )
+        evaluator = ExactEvaluator(task, tool, self.field, seed=self.seed + k, cmap=self.cmap)
+        if placed.arms and grasp_plan is not None:
+            self._check_locations(name, task, tool, placed)
+        exhaustive = grasp_plan is not None
+        accept = _KeepClear(self, evaluator, tool, placed, exhaustive, k)
+        search = anytime_search(
+            evaluator,
+            layer1_sampler(Layer1(task, self.cmap, field=self.field), feasible),
+            self.time_limit_s,
+            seed=self.seed + 101 * k,
+            workers=self.workers,
+            accept=accept,
+        )
+        if not search.accepted:
+            msg = infeasible_message(name, search, task, self.time_limit_s)
+            if accept.rejected:
+                msg = arm_rejection_message(name, accept.rejected, list(placed.robots),
+                                            self.arm_clearance_m) + "; " + msg  # fmt: skip
+            raise InfeasibleError(msg)
+        ev = search.best
+        arm, worst = standing_arm(ev, task, tool, list(placed.arms), self.collide, exhaustive)
+        kind = "roller" if name == "drape" else "gripper"
+        return _Placed(
+            (*placed.robots, RobotPlacement(name, task, ev, search, kind)),
+            (*placed.arms, arm),
+            (*placed.keepouts, ArmKeepout(*arm, self.arm_clearance_m)),
+            min(placed.clear, worst),
+        )
+
+    def _check_locations(self, name: str, task: Task, tool, placed: _Placed) -> None:
+        """Refuse planned grasp locations too close to a placed arm at every tilt of the cone.
+
+        Such a location fails wherever this robot stands: say so before any search.
+        """
+        best, slack = tool_arm_clearance(task, tool, list(placed.arms))
+        bad = np.flatnonzero(best + slack < self.arm_clearance_m)
+        if not len(bad):
+            return
+        others = ", ".join(p.name for p in placed.robots)
+        where = "; ".join(
+            f"location {i + 1} (stage {task.waypoint_stages[i][0]}): "
+            + (f"{best[i] * 1e3:.0f} mm" if best[i] >= 0.0 else "overlapping")
+            for i in bad[:4]
+        )
+        raise InfeasibleError(
+            f"{name}: at {len(bad)} of {task.n_waypoints} planned grasp locations the gripper "
+            f"comes closer to the {others} arm than {self.arm_clearance_m * 1e3:.0f} mm in that "
+            f"stage at every tilt of its approach cone, wherever the robot stands ({where}); "
+            "the grasp plan must hold the ply elsewhere there"
+        )
