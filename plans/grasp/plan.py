@@ -18,7 +18,7 @@ import numpy as np
 
 from plans.grasp.approach import ArmKeepout
 from plans.grasp.problem import RELEASE, ROBOT_NAMES, GraspProblem, StageEval
-from plans.grasp.search import Evaluator, NodeResult, RobotSearch, plan_robot
+from plans.grasp.search import Evaluator, NodeResult, RobotSearch, Worker, plan_robot
 
 log = logging.getLogger(__name__)
 
@@ -405,11 +405,11 @@ def plan_grasps(
         t1 = time.perf_counter()
         stages = list(range(1, problem.n_stages + 1))
         nominal = {s.robot: {n.stage: n for n in s.path.nodes} for s in searches}
-        calls = [(st, "combined", (st, _candidates(searches, nominal, st))) for st in stages]
+        calls = [(st, Worker.combined, (st, _candidates(searches, nominal, st))) for st in stages]
         refined = ev.map(calls)
         states = ev.map(
             [
-                (st, "combined_state", (st, holds))
+                (st, Worker.combined_state, (st, holds))
                 for st, (holds, _, _) in zip(stages, refined, strict=True)
             ]
         )

@@ -15,8 +15,10 @@ import math
 import multiprocessing as mp
 import os
 import time
+from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -88,8 +90,12 @@ class Path:
 
 
 # --- work done on a worker ---------------------------------------------------------------------
-class _Worker:
-    """Runs simulations and keeps the last solved state per (robot, stage, grasp point)."""
+class Worker:
+    """Runs simulations and keeps the last solved state per (robot, stage, grasp point).
+
+    One lives in each worker process of an :class:`Evaluator` (or in this one, with one
+    worker); :meth:`Evaluator.map` calls its methods.
+    """
 
     def __init__(self, problem: GraspProblem):
         self.p = problem
@@ -371,23 +377,23 @@ class _Worker:
         return cur, ev, self.solves - s0
 
     def combined_state(self, stage: int, holds: list[tuple[int, YZ]]) -> np.ndarray:
+        """The combined plan's ply in ``stage`` for ``holds``, (rows, cols, 3), warm-started."""
         state = self.p.solve(None, stage, holds, warm=self._warm(None, stage, None))
         return state.positions
 
 
-_PROBLEM: GraspProblem | None = None
-_WORKER: _Worker | None = None
+#: The worker of this process (each pool process has its own, made by ``_init_worker``).
+_WORKER: Worker | None = None
 
 
-def _init_worker() -> None:
+def _init_worker(problem: GraspProblem) -> None:
     global _WORKER
-    assert _PROBLEM is not None
-    _WORKER = _Worker(_PROBLEM)
+    _WORKER = Worker(problem)
 
 
-def _call(method: str, args: tuple):
+def _call(method: Callable[..., Any], args: tuple) -> Any:
     assert _WORKER is not None
-    return getattr(_WORKER, method)(*args)
+    return method(_WORKER, *args)
 
 
 class Evaluator:
@@ -404,29 +410,33 @@ class Evaluator:
         n = workers if workers is not None else min(2, os.cpu_count() or 1)
         self.n = max(1, int(n))
         self.problem = problem
-        self._local: _Worker | None = None
+        self._local: Worker | None = None
         self._pools: list[ProcessPoolExecutor] = []
         if self.n == 1 or "fork" not in mp.get_all_start_methods():
             self.n = 1
-            self._local = _Worker(problem)
+            self._local = Worker(problem)
         else:
-            global _PROBLEM
-            _PROBLEM = problem  # inherited by the forked workers, never pickled
-            _kernel.warm_up()  # and so is the solver's machine code
+            _kernel.warm_up()  # the forked workers inherit the solver's machine code
             ctx = mp.get_context("fork")
+            # A forked worker inherits its initializer's arguments: the problem is never
+            # pickled.
             self._pools = [
-                ProcessPoolExecutor(1, mp_context=ctx, initializer=_init_worker)
+                ProcessPoolExecutor(
+                    1, mp_context=ctx, initializer=_init_worker, initargs=(problem,)
+                )  # fmt: skip
                 for _ in range(self.n)
             ]
 
-    def map(self, calls: list[tuple[int, str, tuple]], any_worker: bool = False) -> list:
-        """Run ``(routing key, method, args)`` calls; results in the same order.
+    def map(
+        self, calls: list[tuple[int, Callable[..., Any], tuple]], any_worker: bool = False
+    ) -> list:
+        """Run ``(routing key, Worker method, args)`` calls; results in the same order.
 
         With ``any_worker`` the keys are ignored: each call goes, in order, to the first
         worker that is free (put the longest calls first).
         """
         if self._local is not None:
-            return [getattr(self._local, m)(*a) for _, m, a in calls]
+            return [m(self._local, *a) for _, m, a in calls]
         if not any_worker:
             futures = [self._pools[s % self.n].submit(_call, m, a) for s, m, a in calls]
             return [f.result() for f in futures]
@@ -548,7 +558,8 @@ def _probe_all(
         for gp in problem.nodes_of(robot, st):
             chains.setdefault(gp, []).append(st)
     order = sorted(chains, key=lambda g: (-len(chains[g]), -1 if g is RELEASE else g))
-    out = ev.map([(0, "probe", (robot, gp, chains[gp], heights)) for gp in order], any_worker=True)
+    out = ev.map([(0, Worker.probe, (robot, gp, chains[gp], heights)) for gp in order],
+                 any_worker=True)  # fmt: skip
     by_gp = {gp: r[0] for gp, r in zip(order, out, strict=True)}
     seeds = {(st, gp): r[1][st] for gp, r in zip(order, out, strict=True) for st in r[1]}
     probes = {st: [by_gp[gp][st] for gp in problem.nodes_of(robot, st)] for st in stages}
@@ -589,7 +600,8 @@ def plan_robot(
 
     def search(picks: dict[int, Probe]) -> list[NodeResult]:
         calls = [
-            (0, "search", (robot, s, pr.gp, pr.yz, seeds[(s, pr.gp)])) for s, pr in picks.items()
+            (0, Worker.search, (robot, s, pr.gp, pr.yz, seeds[(s, pr.gp)]))
+            for s, pr in picks.items()
         ]
         return evaluator.map(calls, any_worker=True)
 
@@ -819,7 +831,7 @@ def brute_force(problem: GraspProblem, robot: int, evaluator: Evaluator) -> Robo
     stages = list(range(1, problem.n_stages + 1))
     probes, seeds, n_probe_solves, n_probe_unconv = _probe_all(problem, evaluator, robot)
     calls = [
-        (0, "search", (robot, s, pr.gp, pr.yz, seeds[(s, pr.gp)]))
+        (0, Worker.search, (robot, s, pr.gp, pr.yz, seeds[(s, pr.gp)]))
         for s in stages
         for pr in probes[s]
     ]
@@ -855,12 +867,15 @@ def random_initial_path(
     """
     stages = list(range(1, problem.n_stages + 1))
     picks = {
-        s: int(rng.choice([g for g in problem.nodes_of(robot, s) if g != RELEASE]))
-        for s in stages
+        s: int(rng.choice([g for g in problem.nodes_of(robot, s) if g != RELEASE])) for s in stages
     }
     s_ = problem.settings
     calls = [
-        (gp, "search", (robot, s, gp, problem.heuristic_start(robot, s, gp, s_.max_height_m / 2.0)))
+        (
+            gp,
+            Worker.search,
+            (robot, s, gp, problem.heuristic_start(robot, s, gp, s_.max_height_m / 2.0)),
+        )
         for s, gp in picks.items()
     ]
     results = evaluator.map(calls)

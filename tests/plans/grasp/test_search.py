@@ -9,7 +9,7 @@ from plans.grasp.plan import classify, pickups, plan_grasps, slides
 from plans.grasp.problem import RELEASE, STRAIN_PENALTY, GraspProblem, GraspSettings
 from plans.grasp.search import (
     Evaluator,
-    _Worker,
+    Worker,
     best_path,
     brute_force,
     path_cost,
@@ -197,7 +197,7 @@ def test_a_node_searches_the_same_on_a_worker_that_did_not_probe_it(small):
     heights = [f * small.settings.max_height_m for f in small.settings.probe_fractions]
     gp = small.nodes_of(0, 2)[0]
     stages = [st for st in range(1, small.n_stages + 1) if gp in small.nodes_of(0, st)]
-    prober, other = _Worker(small), _Worker(small)
+    prober, other = Worker(small), Worker(small)
     probes, seeds, solves, _ = prober.probe(0, gp, stages, heights)
     assert solves > 0 and set(seeds) == set(stages)
     st = stages[-1]
