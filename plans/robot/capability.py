@@ -240,9 +240,21 @@ class ArmBounds:
     @classmethod
     def from_json(cls, d: dict) -> ArmBounds:
         """Inverse of :meth:`to_json`."""
-        return cls(np.asarray(d["shoulder"], dtype=float), *(float(d[k]) for k in (
-            "upper_m", "fore_m", "wrist_offset_m", "q2_max_rad", "q4_max_rad", "q6_max_rad",
-            "tol")))
+        return cls(
+            np.asarray(d["shoulder"], dtype=float),
+            *(
+                float(d[k])
+                for k in (
+                    "upper_m",
+                    "fore_m",
+                    "wrist_offset_m",
+                    "q2_max_rad",
+                    "q4_max_rad",
+                    "q6_max_rad",
+                    "tol",
+                )
+            ),
+        )
 
     @property
     def shell_m(self) -> tuple[float, float]:
@@ -940,106 +952,29 @@ def build_capability_map(
         raise LayupError("n_samples and chunk must be >= 1 and voxel_m positive")
     if pool not in ("none", "faces", "all"):
         raise LayupError(f"pool must be 'none', 'faces' or 'all', got {pool!r}")
-    bins = bins or OrientationBins()
-    report = progress or (lambda stage, frac: None)
-    reach = 0.42 + 0.40 + 0.126 + 0.05  # shoulder to flange, plus a voxel of slack
-    grid = VoxelGrid.around(np.array([0.0, 0.0, 0.36]), reach, voxel_m)
-    V = grid.size
-    n_stats = min(n_stats, n_samples)
-    n_chunks = int(np.ceil(n_samples / chunk))
-
-    def chunk_q(k: int) -> np.ndarray:
-        return sample_chunk(robot, n_samples, seed, chunk, k)
-
-    acc = _Accumulator(V)
-    occupied_cells = np.zeros((V, bins.n_cells), dtype=bool)
-
-    def orient_pass(Q: np.ndarray) -> None:
-        T = robot.fk_batch(Q)
-        v = grid.index(T[:, :3, 3])
-        keep = v >= 0
-        acc.add_orientations(v[keep], np.swapaxes(T[keep, :3, :3], 1, 2))
-        occupied_cells[v[keep], bins.cells(T[keep, :3, :3])] = True
-
-    done = 0
-    for k in range(n_chunks):
-        Q = chunk_q(k)
-        if done < n_stats:
-            acc.add_stats(_sample_stats(robot, Q[: n_stats - done], grid))
-            done += min(len(Q), n_stats - done)
-        orient_pass(Q)
-        report("sampling", (k + 1) / n_chunks)
-
-    rng = np.random.default_rng([seed, _SALT_IK])
-    counts = acc.count.reshape(grid.shape)
-    near = _neighbour_mean(counts).ravel()
-    sparse = np.flatnonzero((acc.count > 0) & (acc.count < 0.25 * near))
-    sparse = sparse[np.argsort(acc.count[sparse] - near[sparse])][:fill_voxels]
-    report("uniformity fill", 0.0)
-    extra = [_ik_samples(robot, grid, sparse, ik_per_voxel, rng)]
-    report("uniformity fill", 1.0)
-    empty_next = np.flatnonzero((acc.count == 0) & (near > 0))
-    boundary = empty_next[np.argsort(-near[empty_next])][:boundary_voxels]
-    report("boundary", 0.0)
-    extra.append(_ik_samples(robot, grid, boundary, ik_per_voxel, rng))
-    report("boundary", 1.0)
-    Q_extra = np.concatenate(extra)
-    if len(Q_extra):
-        acc.add_stats(_sample_stats(robot, Q_extra, grid))
-        orient_pass(Q_extra)
-
-    axis = acc.principal_axes()
-    thin = (acc.count > 0) & (acc.count < densify_below)
-    seeds: list[np.ndarray] = []
-
-    def angle_pass(Q: np.ndarray, collect: bool) -> None:
-        T = robot.fk_batch(Q)
-        v = grid.index(T[:, :3, 3])
-        acc.add_angles(v, np.swapaxes(T[:, :3, :3], 1, 2), axis)
-        # Voxels reached only outside the Jacobian subset get their statistics here.
-        missing = (v >= 0) & (acc.stats_count[np.maximum(v, 0)] == 0)
-        if missing.any():
-            acc.add_stats(_sample_stats(robot, Q[missing], grid))
-        if collect:
-            seeds.append(Q[(v >= 0) & thin[np.maximum(v, 0)]])
-
-    for k in range(n_chunks + 1):
-        Q = chunk_q(k) if k < n_chunks else Q_extra
-        if len(Q):
-            angle_pass(Q, collect=densify > 0)
-        report("orientation cones", min(k + 1, n_chunks) / n_chunks)
-    if densify > 0 and seeds:
-        # Thinly sampled voxels (the workspace's edges) are densified by small joint-space
-        # perturbations of the samples that reached them: cheap, and exactly where uniform
-        # sampling leaves orientations unseen. Their cones are taken about the axes above.
-        Q_seed = np.concatenate(seeds)
-        Q_seed = Q_seed[rng.permutation(len(Q_seed))[: max(1, densify // 4)]]
-        lim = robot.limits
-        for start in range(0, densify, chunk):
-            m = min(chunk, densify - start)
-            base = Q_seed[rng.integers(0, len(Q_seed), m)]
-            Q = np.clip(base + rng.normal(0.0, 0.05, base.shape), lim.q_min, lim.q_max)
-            T = robot.fk_batch(Q)
-            v = grid.index(T[:, :3, 3])
-            keep = v >= 0
-            acc.count += np.bincount(v[keep], minlength=V)
-            occupied_cells[v[keep], bins.cells(T[keep, :3, :3])] = True
-            angle_pass(Q, collect=False)
-            report("edge densification", min(start + m, densify) / densify)
+    b = _MapBuild(robot, bins or OrientationBins(), n_samples, min(n_stats, n_samples), voxel_m,
+                  seed, chunk, progress or (lambda stage, frac: None))  # fmt: skip
+    b.sample()
+    sparse, boundary, Q_extra = b.fill_and_probe(fill_voxels, boundary_voxels, ik_per_voxel)
+    axis = b.acc.principal_axes()
+    seeds = b.cones(axis, Q_extra, densify_below if densify > 0 else 0)
+    if densify > 0 and len(seeds):
+        b.densify(axis, seeds, densify)
+    acc, grid = b.acc, b.grid
     occupied = acc.count > 0
     beta = np.where(occupied[:, None, None], acc.beta, 0.0)
     stats_n = np.maximum(acc.stats_count, 1)
     manip = np.where(acc.stats_count > 0, acc.sigma_sum / stats_n, 0.0)
     axis, beta, occupied_cells, manip, speed, force = _pool(
-        grid, acc.count, axis, beta, occupied_cells, manip, acc.speed, acc.force, pool, dilate
+        grid, acc.count, axis, beta, b.occupied_cells, manip, acc.speed, acc.force, pool, dilate
     )
-    occupied_cells = _dilate_directions(occupied_cells, bins, dilate_directions)
+    occupied_cells = _dilate_directions(occupied_cells, b.bins, dilate_directions)
     meta = {
         "robot": "kuka_lbr_iiwa_14_r820",
         "T_link7_flange": robot.T_link7_flange.tolist(),
         "q_max_rad": robot.limits.q_max.tolist(),
         "n_samples": n_samples,
-        "n_stats": n_stats,
+        "n_stats": b.n_stats,
         "n_ik_samples": int(len(Q_extra)),
         "seed": seed,
         "pool": pool,
@@ -1051,7 +986,7 @@ def build_capability_map(
     }
     return CapabilityMap(
         grid,
-        bins,
+        b.bins,
         acc.count.astype(np.int32),
         manip.astype(np.float32),
         axis.astype(np.float32),
@@ -1064,6 +999,119 @@ def build_capability_map(
         meta,
         ArmBounds.of(robot),
     )
+
+
+class _MapBuild:
+    """The stages of :func:`build_capability_map`, on one accumulator and one grid.
+
+    The joint samples are drawn again chunk by chunk in each pass (the same draws: the
+    chunks are seeded), so memory stays at one chunk; the IK samples and the thin voxels'
+    seeds are passed from stage to stage explicitly.
+    """
+
+    def __init__(self, robot: Iiwa14, bins: OrientationBins, n_samples: int, n_stats: int,
+                 voxel_m: float, seed: int, chunk: int, report: Progress) -> None:  # fmt: skip
+        self.robot, self.bins, self.n_samples, self.n_stats = robot, bins, n_samples, n_stats
+        self.seed, self.chunk, self.report = seed, chunk, report
+        reach = 0.42 + 0.40 + 0.126 + 0.05  # shoulder to flange, plus a voxel of slack
+        self.grid = VoxelGrid.around(np.array([0.0, 0.0, 0.36]), reach, voxel_m)
+        self.n_chunks = int(np.ceil(n_samples / chunk))
+        self.acc = _Accumulator(self.grid.size)
+        self.occupied_cells = np.zeros((self.grid.size, bins.n_cells), dtype=bool)
+        self.rng = np.random.default_rng([seed, _SALT_IK])
+
+    def chunk_q(self, k: int) -> np.ndarray:
+        """The ``k``-th chunk of the uniform joint samples."""
+        return sample_chunk(self.robot, self.n_samples, self.seed, self.chunk, k)
+
+    def _orientations(self, Q: np.ndarray) -> None:
+        T = self.robot.fk_batch(Q)
+        v = self.grid.index(T[:, :3, 3])
+        keep = v >= 0
+        self.acc.add_orientations(v[keep], np.swapaxes(T[keep, :3, :3], 1, 2))
+        self.occupied_cells[v[keep], self.bins.cells(T[keep, :3, :3])] = True
+
+    def sample(self) -> None:
+        """Random joint sampling: orientation summaries, and Jacobian statistics for some."""
+        done = 0
+        for k in range(self.n_chunks):
+            Q = self.chunk_q(k)
+            if done < self.n_stats:
+                self.acc.add_stats(_sample_stats(self.robot, Q[: self.n_stats - done], self.grid))
+                done += min(len(Q), self.n_stats - done)
+            self._orientations(Q)
+            self.report("sampling", (k + 1) / self.n_chunks)
+
+    def fill_and_probe(self, fill_voxels: int, boundary_voxels: int, ik_per_voxel: int):
+        """IK samples in sparse voxels (uniformity fill) and empty ones beside reached ones.
+
+        Returns ``(sparse voxels, probed boundary voxels, the IK samples (n, 7))``.
+        """
+        acc, grid = self.acc, self.grid
+        near = _neighbour_mean(acc.count.reshape(grid.shape)).ravel()
+        sparse = np.flatnonzero((acc.count > 0) & (acc.count < 0.25 * near))
+        sparse = sparse[np.argsort(acc.count[sparse] - near[sparse])][:fill_voxels]
+        self.report("uniformity fill", 0.0)
+        extra = [_ik_samples(self.robot, grid, sparse, ik_per_voxel, self.rng)]
+        self.report("uniformity fill", 1.0)
+        empty_next = np.flatnonzero((acc.count == 0) & (near > 0))
+        boundary = empty_next[np.argsort(-near[empty_next])][:boundary_voxels]
+        self.report("boundary", 0.0)
+        extra.append(_ik_samples(self.robot, grid, boundary, ik_per_voxel, self.rng))
+        self.report("boundary", 1.0)
+        Q_extra = np.concatenate(extra)
+        if len(Q_extra):
+            acc.add_stats(_sample_stats(self.robot, Q_extra, grid))
+            self._orientations(Q_extra)
+        return sparse, boundary, Q_extra
+
+    def _angles(self, Q: np.ndarray, axis: np.ndarray) -> np.ndarray:
+        """Cone angles about ``axis`` of samples ``Q``; returns their voxels (-1 outside)."""
+        T = self.robot.fk_batch(Q)
+        v = self.grid.index(T[:, :3, 3])
+        self.acc.add_angles(v, np.swapaxes(T[:, :3, :3], 1, 2), axis)
+        # Voxels reached only outside the Jacobian subset get their statistics here.
+        missing = (v >= 0) & (self.acc.stats_count[np.maximum(v, 0)] == 0)
+        if missing.any():
+            self.acc.add_stats(_sample_stats(self.robot, Q[missing], self.grid))
+        return v
+
+    def cones(self, axis: np.ndarray, Q_extra: np.ndarray, thin_below: int) -> np.ndarray:
+        """The orientation cones about ``axis`` over every sample.
+
+        Returns the samples that reached voxels with fewer than ``thin_below`` samples (the
+        seeds of :meth:`densify`; none when it is 0).
+        """
+        thin = (self.acc.count > 0) & (self.acc.count < thin_below)
+        seeds = []
+        for k in range(self.n_chunks + 1):
+            Q = self.chunk_q(k) if k < self.n_chunks else Q_extra
+            if len(Q):
+                v = self._angles(Q, axis)
+                if thin_below > 0:
+                    seeds.append(Q[(v >= 0) & thin[np.maximum(v, 0)]])
+            self.report("orientation cones", min(k + 1, self.n_chunks) / self.n_chunks)
+        return np.concatenate(seeds) if seeds else np.zeros((0, 7))
+
+    def densify(self, axis: np.ndarray, seeds: np.ndarray, n: int) -> None:
+        """Thinly sampled voxels (the workspace's edges), densified by small perturbations.
+
+        ``n`` samples, each a seed moved by 0.05 rad per joint: cheap, and exactly where
+        uniform sampling leaves orientations unseen. Their cones are taken about ``axis``.
+        """
+        rng, lim = self.rng, self.robot.limits
+        seeds = seeds[rng.permutation(len(seeds))[: max(1, n // 4)]]
+        for start in range(0, n, self.chunk):
+            m = min(self.chunk, n - start)
+            base = seeds[rng.integers(0, len(seeds), m)]
+            Q = np.clip(base + rng.normal(0.0, 0.05, base.shape), lim.q_min, lim.q_max)
+            T = self.robot.fk_batch(Q)
+            v = self.grid.index(T[:, :3, 3])
+            keep = v >= 0
+            self.acc.count += np.bincount(v[keep], minlength=self.grid.size)
+            self.occupied_cells[v[keep], self.bins.cells(T[keep, :3, :3])] = True
+            self._angles(Q, axis)
+            self.report("edge densification", min(start + m, n) / n)
 
 
 def default_cache_path() -> Path:
