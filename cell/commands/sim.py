@@ -1,6 +1,9 @@
-"""``layup sim``: a scripted smoke scenario on the emulated cell, through the HAL fakes.
+"""``layup sim``: a self-test of the emulator and its HAL fakes, not an execution.
 
-Rolls at 20 N, grasps, lifts, releases by air jet, heats, captures; wiring only, no control law.
+Rolls at 20 N, grasps, lifts, releases by air jet, heats, captures, through the HAL fakes on
+the PyBullet emulator. It reads the emulator's own state to script and measure that (the ply's
+true nodes, the physics' roller force), which execution never may: running a plan on a cell
+is ``layup run``.
 """
 
 from __future__ import annotations
@@ -26,6 +29,16 @@ STIFFNESS_N_M = (3000.0, 3000.0, 2000.0)
 ROLL_SPEED_MPS = 0.03
 #: Height of the fingertips above the mold when taking a ply corner lying on it, m.
 FINGER_CLEARANCE_M = 0.015
+#: Heater set-point of the self-test, degC (the paper's air temperature).
+HEATER_SETPOINT_C = 45.0
+#: Approach of a stroke: this far back from its first waypoint along the pressing axis, m.
+APPROACH_M = 0.04
+#: Height over the ply corner the gripper comes down from, m.
+ABOVE_CORNER_M = 0.06
+#: Air pulse that blows the ply off the opened fingers, s.
+AIR_PULSE_S = 0.2
+#: Strokes at least this share of the longest one count as long (tried first).
+LONG_STROKE_SHARE = 0.8
 #: Half a turn about x: turns a frame whose z leaves the surface into one whose z enters it.
 R_FLIP = rot_x(np.pi)[:3, :3]
 
@@ -134,12 +147,14 @@ def run_smoke(config: CellConfig, mold: str = "D", seconds: float = 3.0, seed: i
             d.activate()
         wall0, sim0 = time.perf_counter(), world.time_s
         heater = next(d for d in devices.values() if d.kind == "heater")
-        heater.set_setpoint(45.0)
+        heater.set_setpoint(HEATER_SETPOINT_C)
         heater.enable()
         forces, tacked0 = _roll(world, devices[drape_name], seconds)
         grasped, lift, released = _grasp_corner(world, devices[grip_spec.mounted_on],
                                                 devices[grip_spec.name])  # fmt: skip
-        world.run_until(lambda: abs(heater.temperature_c() - 45.0) < 0.1, timeout_s=20.0)
+        world.run_until(
+            lambda: abs(heater.temperature_c() - HEATER_SETPOINT_C) < 0.1, timeout_s=20.0
+        )
         camera = next(d for d in devices.values() if d.kind == "camera")
         frame = camera.capture()
         wall = time.perf_counter() - wall0
@@ -172,7 +187,7 @@ def candidate_paths(world, T_world_robot: np.ndarray) -> list:
     base = T_world_robot[:3, 3]
     dist = np.array([np.linalg.norm((T[:3, :3] @ p.positions.mean(0) + T[:3, 3] - base)[:2])
                      for p in paths])  # fmt: skip
-    long = lengths >= 0.8 * lengths.max()
+    long = lengths >= LONG_STROKE_SHARE * lengths.max()
     order = sorted(range(len(paths)), key=lambda i: (not long[i], dist[i]))
     return [paths[i] for i in order]
 
@@ -211,7 +226,7 @@ def roll_plan(world, robot: Robot):
         R = np.einsum("ij,njk->nik", T_wm[:3, :3], path.rotations)
         R = _pressing_frames(world, path, R)
         try:
-            q_above = planner.solve(_pose(R[0], P[0] - 0.04 * R[0][:, 2]), q)
+            q_above = planner.solve(_pose(R[0], P[0] - APPROACH_M * R[0][:, 2]), q)
             Q, guess = [], q_above
             for i in range(len(P)):
                 guess = planner.solve(_pose(R[i], P[i]), guess)
@@ -286,7 +301,7 @@ def _grasp_corner(world, robot: Robot, gripper) -> tuple[int, float, int]:
     # Fingers point down, closing across the edge.
     R_down = rot_x(np.pi)[:3, :3]
     q = robot.joint_state().positions_rad
-    q_above = planner.solve(_pose(R_down, target + [0, 0, 0.06]), q)
+    q_above = planner.solve(_pose(R_down, target + [0, 0, ABOVE_CORNER_M]), q)
     _move_to(robot, q_above)
     # The ply settles on while the arm approaches: aim at where the corner is now.
     target = ply.positions_world(world.T_world_mold).reshape(*ply.shape, 3)[corner].copy()
@@ -307,7 +322,7 @@ def _grasp_corner(world, robot: Robot, gripper) -> tuple[int, float, int]:
     lift = float(ply.positions[nodes[:, 0], nodes[:, 1], 2].mean() - z0) if grasped else 0.0
     gripper.open_fingers()
     before = len(ply.held_nodes(gripper.name))
-    gripper.air_pulse(0.2)
+    gripper.air_pulse(AIR_PULSE_S)
     released = before - len(ply.held_nodes(gripper.name))
     return grasped, lift, released
 
@@ -346,10 +361,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add ``layup sim``."""
     p = sub.add_parser(
         "sim",
-        help="run a scripted smoke scenario on the emulated cell",
-        description="Roll a drape path at 20 N under impedance control, grasp a ply corner, lift "
-        "and release it with the air jet, heat to 45 C and take a camera frame, all through the "
-        "HAL fakes on the PyBullet emulator; print what was measured.",
+        help="self-test of the emulator and its HAL fakes (not an execution: see layup run)",
+        description="A self-test of the emulator: roll a drape path at 20 N under impedance "
+        "control, grasp a ply corner, lift and release it with the air jet, heat to 45 C and take "
+        "a camera frame, all through the HAL fakes on the PyBullet emulator, scripted and "
+        "measured from the emulator's own state; print what was measured. Running a plan on a "
+        "cell is 'layup run'.",
     )
     p.add_argument("--mold", default="D", metavar="NAME", help="built-in mold (default D)")
     p.add_argument("--seconds", type=float, default=3.0, metavar="S",
