@@ -63,6 +63,9 @@ SECTOR_HALF_WIDTH = np.deg2rad(30.0)
 GRASP_PLANNING_MARGINS_M = (PLANNING_MARGIN_M, 0.02)
 #: Smallest clearance (m) between the spheres of two placed arms at any stage, by default.
 PLACED_ARM_CLEARANCE_M = 0.02
+#: Spheres of two arms farther apart than their radii, the clearance and this are not
+#: measured: they are clear, and the clearance reported is inf where nothing is nearer (m).
+NEAR_SLACK_M = 0.05
 
 
 def _attempt_label(attempt: tuple[dict[str, float], float | None]) -> str:
@@ -341,7 +344,7 @@ class ArmCollision:
         ib = np.flatnonzero((sb[:, 0] <= stage) & (sb[:, 1] >= stage))
         if not len(ia) or not len(ib):
             return out
-        reach = float(ra.max() + rb.max()) + self.clearance_m + 0.05
+        reach = float(ra.max() + rb.max()) + self.clearance_m + NEAR_SLACK_M
         pb = cb[ib].reshape(-1, 3)
         rad_b = np.tile(rb, len(ib))
         tree = cKDTree(pb)
