@@ -243,6 +243,14 @@ def classify(seq: list[tuple[int, np.ndarray]]) -> list[str]:
     return acts
 
 
+def _regrasps(acts: list[list[str]]):
+    """``(stage index, robot)`` of every regrasp, in stage order (index 0 is stage 1)."""
+    for k in range(1, len(acts[0])):
+        for r in (0, 1):
+            if acts[r][k] == "regrasp":
+                yield k, r
+
+
 def _edge_run(problem: GraspProblem, gp_from: int, gp_to: int) -> list[tuple] | None:
     """The edge nodes from one grasp point's first node to the other's last, in order.
 
@@ -287,39 +295,36 @@ def slides(
         acts: Per robot, the action into each stage (:func:`classify`).
     """
     out: dict[tuple[int, int], np.ndarray] = {}
-    for k in range(1, len(holds)):
+    for k, r in _regrasps(acts):
         st = k + 1
-        for r in (0, 1):
-            if acts[r][k] != "regrasp":
-                continue
-            run = _edge_run(problem, holds[k - 1][r][0], holds[k][r][0])
-            if run is None or any(problem.stage[n] < st for pair in run for n in pair):
-                continue
-            fixed = problem.fixed_mask(None, st).copy()
-            targets = problem.nodes.copy()
-            other = 1 - r
-            if acts[other][k] not in ("release", "released") and holds[k - 1][other][0] != RELEASE:
-                gp, yz = holds[k - 1][other]
-                (a, b), (pa, pb) = problem.grasp_points[gp].nodes, problem.grasp_targets(gp, yz)
-                fixed[a] = fixed[b] = True
-                targets[a], targets[b] = pa, pb
-            (a, b), (pa, pb) = run[0], problem.grasp_targets(*holds[k - 1][r])
-            state = None
-            centres = [0.5 * (pa + pb)]
-            for pair in run[1:]:
-                if state is None:
-                    f, t = fixed.copy(), targets.copy()
-                    f[a] = f[b] = True
-                    t[a], t[b] = pa, pb
-                    state = problem.solver.solve(f, t)
-                x = state.positions
+        run = _edge_run(problem, holds[k - 1][r][0], holds[k][r][0])
+        if run is None or any(problem.stage[n] < st for pair in run for n in pair):
+            continue
+        fixed = problem.fixed_mask(None, st).copy()
+        targets = problem.nodes.copy()
+        other = 1 - r
+        if acts[other][k] not in ("release", "released") and holds[k - 1][other][0] != RELEASE:
+            gp, yz = holds[k - 1][other]
+            (a, b), (pa, pb) = problem.grasp_points[gp].nodes, problem.grasp_targets(gp, yz)
+            fixed[a] = fixed[b] = True
+            targets[a], targets[b] = pa, pb
+        (a, b), (pa, pb) = run[0], problem.grasp_targets(*holds[k - 1][r])
+        state = None
+        centres = [0.5 * (pa + pb)]
+        for pair in run[1:]:
+            if state is None:
                 f, t = fixed.copy(), targets.copy()
-                for n in pair:
-                    f[n] = True
-                    t[n] = x[n]
-                centres.append(0.5 * (x[pair[0]] + x[pair[1]]))
-                state = problem.solver.solve(f, t, warm=state)
-            out[(r, st)] = np.array(centres)
+                f[a] = f[b] = True
+                t[a], t[b] = pa, pb
+                state = problem.solver.solve(f, t)
+            x = state.positions
+            f, t = fixed.copy(), targets.copy()
+            for n in pair:
+                f[n] = True
+                t[n] = x[n]
+            centres.append(0.5 * (x[pair[0]] + x[pair[1]]))
+            state = problem.solver.solve(f, t, warm=state)
+        out[(r, st)] = np.array(centres)
     return out
 
 
@@ -340,15 +345,12 @@ def pickups(
         acts: Per robot, the action into each stage (:func:`classify`).
     """
     out: dict[tuple[int, int], np.ndarray] = {}
-    for k in range(1, len(holds)):
-        for r in (0, 1):
-            if acts[r][k] != "regrasp":
-                continue
-            other = 1 - r
-            lets_go = acts[other][k] in ("regrasp", "release", "released")
-            state = problem.solve(None, k + 1, [] if lets_go else [holds[k - 1][other]])
-            a, b = problem.grasp_points[holds[k][r][0]].nodes
-            out[(r, k + 1)] = 0.5 * (state.positions[a] + state.positions[b])
+    for k, r in _regrasps(acts):
+        other = 1 - r
+        lets_go = acts[other][k] in ("regrasp", "release", "released")
+        state = problem.solve(None, k + 1, [] if lets_go else [holds[k - 1][other]])
+        a, b = problem.grasp_points[holds[k][r][0]].nodes
+        out[(r, k + 1)] = 0.5 * (state.positions[a] + state.positions[b])
     return out
 
 
