@@ -48,37 +48,46 @@ devices:
     T_world_robot: {xyz_m: [0.7, 0.55, 0.0], yaw_deg: -140}
     options: {host: 172.31.1.149, port: 30200}
 
-  # Grippers and heater on one SocketCAN bus. Bring it up first:
+  # Grippers and heater are CANopen devices on one SocketCAN bus (docs/canopen.md): the
+  # grippers are pneumatic parallel grippers with an air-jet valve on a CiA 401 I/O node, the
+  # heater a CiA 404 temperature controller. Bring the bus up at the devices' bit rate first:
   #     sudo ip link set can0 up type can bitrate 500000
-  # Each device needs its own node id (1..63), set on the device.
+  # Each device needs its own node id (1..127), set on the device (switches or LSS). `eds:` is
+  # the device's EDS file from its vendor (a path); the names below are the profiles' EDS files
+  # shipped in drivers/canopen/eds/, which the simulators use too.
   gripper_left:
     kind: gripper
-    driver: can.gripper
+    driver: canopen.gripper
     mounted_on: grasp_robot_left
     limits:
       max_air_pulse_s: 0.5          # a longer jet lifts the ply off the mold
       motion_timeout_s: 1.5
     options:
-      interface: socketcan
+      interface: socketcan          # or pcan, kvaser, ixxat, ... (python-can interfaces)
       channel: can0
+      bitrate: 500000               # used by interfaces that set it; SocketCAN takes it from ip
       node_id: 0x11
-      heartbeat_period_s: 0.5       # a silent device is reported within this
-      response_timeout_s: 0.1       # acknowledgement timeout of each command
+      eds: layup-gripper-cia401.eds # or /etc/layup/eds/your-valve-terminal.eds
+      heartbeat_consumer_s: 0.5     # a device silent this long is reported lost
+      response_timeout_s: 0.1       # SDO answer and PDO confirmation timeout
+      connect_timeout_s: 2.0        # boot-up after NMT reset, then OPERATIONAL
 
   gripper_right:
     kind: gripper
-    driver: can.gripper
+    driver: canopen.gripper
     mounted_on: grasp_robot_right
     limits: {max_air_pulse_s: 0.5, motion_timeout_s: 1.5}
-    options: {interface: socketcan, channel: can0, node_id: 0x12, heartbeat_period_s: 0.5}
+    options: {interface: socketcan, channel: can0, bitrate: 500000, node_id: 0x12,
+              eds: layup-gripper-cia401.eds, heartbeat_consumer_s: 0.5}
 
   heater:
     kind: heater
-    driver: can.heater
+    driver: canopen.heater
     limits:
       min_setpoint_c: 15
       max_setpoint_c: 60            # prepreg resin cures quickly above this
-    options: {interface: socketcan, channel: can0, node_id: 0x10, heartbeat_period_s: 0.5}
+    options: {interface: socketcan, channel: can0, bitrate: 500000, node_id: 0x10,
+              eds: layup-heater-cia404.eds, heartbeat_consumer_s: 0.5}
 
   camera:
     kind: camera

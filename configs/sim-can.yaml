@@ -1,7 +1,8 @@
-# The emulated cell with the real CAN drivers for the heater and both grippers. Those talk
-# the layup frame protocol (docs/can-protocol.md) on python-can's virtual bus, where
-# `simulate: true` starts the device simulators in-process: the drivers run exactly the code
-# they run on hardware. Robots and camera are PyBullet fakes.
+# The emulated cell with the real CANopen drivers for the heater (CiA 404) and both grippers
+# (CiA 401). They talk CANopen on python-can's virtual bus, where `simulate: true` starts the
+# device simulators in-process (canopen LocalNodes with the same EDS files): the drivers run
+# exactly the code they run on hardware. Robots and camera are PyBullet fakes.
+# docs/canopen.md lists the objects used; configs/cell.example.yaml shows a real bus.
 version: 1
 name: sim-can
 
@@ -35,37 +36,40 @@ devices:
 
   gripper_left:
     kind: gripper
-    driver: can.gripper
+    driver: canopen.gripper
     mounted_on: grasp_robot_left
     limits: {max_air_pulse_s: 1.0, motion_timeout_s: 2.0}
     options:
       interface: virtual
       channel: layup-sim-can
       node_id: 0x11
-      heartbeat_period_s: 0.2
+      eds: layup-gripper-cia401.eds     # shipped in drivers/canopen/eds/
+      heartbeat_consumer_s: 0.2
       simulate: true
 
   gripper_right:
     kind: gripper
-    driver: can.gripper
+    driver: canopen.gripper
     mounted_on: grasp_robot_right
     limits: {max_air_pulse_s: 1.0, motion_timeout_s: 2.0}
     options:
       interface: virtual
       channel: layup-sim-can
       node_id: 0x12
-      heartbeat_period_s: 0.2
+      eds: layup-gripper-cia401.eds
+      heartbeat_consumer_s: 0.2
       simulate: true
 
   heater:
     kind: heater
-    driver: can.heater
+    driver: canopen.heater
     limits: {min_setpoint_c: 15, max_setpoint_c: 60}
     options:
       interface: virtual
       channel: layup-sim-can
       node_id: 0x10
-      heartbeat_period_s: 0.2
+      eds: layup-heater-cia404.eds
+      heartbeat_consumer_s: 0.2
       simulate: true
       simulator: {time_constant_s: 8.0, ambient_c: 21.0}
 

@@ -18,6 +18,7 @@ GROUP = "layup.drivers"
 #: package providing it is not installed (or not yet written), not a typo.
 PROJECT_FAMILIES = {
     "can": "drivers/can: pip install -e .",
+    "canopen": "drivers/canopen: pip install -e .",
     "pybullet": "drivers/pybullet: pip install -e .",
 }
 

@@ -70,7 +70,7 @@ def test_sim_can_checks_the_can_devices_against_their_simulators(capsys, without
         assert rows[name]["ok"], rows[name]["detail"]
         assert "simulated" in rows[name]["detail"]
     assert set(rows["heater"]) == {"name", "kind", "driver", "ok", "detail"}
-    assert rows["heater"]["kind"] == "heater" and rows["heater"]["driver"] == "can.heater"
+    assert rows["heater"]["kind"] == "heater" and rows["heater"]["driver"] == "canopen.heater"
     # Until the PyBullet drivers are installed their rows say so, and the check fails.
     for name in ("drape_robot", "camera"):
         assert not rows[name]["ok"] and "not installed" in rows[name]["detail"]

@@ -65,7 +65,7 @@ def test_shipped_configs_load(name):
 def test_sim_can_uses_can_drivers_for_heater_and_grippers():
     cfg = load_config(CONFIGS / "sim-can.yaml")
     for spec in cfg.of_kind("gripper") + cfg.of_kind("heater"):
-        assert spec.driver.startswith("can.")
+        assert spec.driver.startswith("canopen.")
         assert spec.options["interface"] == "virtual" and spec.options["simulate"] is True
     assert all(
         d.driver.startswith("pybullet.") for d in load_config(CONFIGS / "sim.yaml").devices.values()
