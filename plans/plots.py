@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib
 
@@ -19,6 +20,10 @@ from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
 
 from plans.drape.result import DrapeResult  # noqa: E402
 from plans.mold import Mold  # noqa: E402
+
+if TYPE_CHECKING:
+    from plans.grasp.problem import GraspProblem
+
 
 _ROBOT_COLOURS = ("tab:orange", "tab:purple")
 
@@ -149,7 +154,7 @@ def plot_drape(mold: Mold, result: DrapeResult, path: str | Path) -> None:
     plt.close(fig)
 
 
-def plot_grasp_strip(mold: Mold, problem, plan, path: str | Path) -> None:
+def plot_grasp_strip(mold: Mold, problem: GraspProblem, plan, path: str | Path) -> None:
     """Write the stage strip of a grasp plan, like the paper's Fig. 19.
 
     One panel per stage with the shared ply under the final grasps: conformed particles blue,
@@ -204,7 +209,7 @@ def plot_grasp_strip(mold: Mold, problem, plan, path: str | Path) -> None:
     plt.close(fig)
 
 
-def plot_grasp_energy(problem, plan, path: str | Path) -> None:
+def plot_grasp_energy(problem: GraspProblem, plan, path: str | Path) -> None:
     """Write the energy-versus-stage plot of a grasp plan (each robot's and the shared ply)."""
     fig, ax = plt.subplots(1, 2, figsize=(11, 4), dpi=100)
     stages = [c.stage for c in plan.combined]

@@ -13,12 +13,17 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path as FsPath
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from plans.grasp.approach import ArmKeepout
 from plans.grasp.problem import RELEASE, ROBOT_NAMES, GraspProblem, StageEval
 from plans.grasp.search import Evaluator, NodeResult, RobotSearch, Worker, plan_robot
+
+if TYPE_CHECKING:
+    from plans.drape.result import DrapeResult
+
 
 log = logging.getLogger(__name__)
 
@@ -483,7 +488,7 @@ def plan_grasps(
 
 
 def grasp_planner(
-    result,
+    result: DrapeResult,
     mold_field,
     material=None,
     time_limit_s: float = 60.0,

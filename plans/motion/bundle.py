@@ -11,6 +11,7 @@ import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -19,6 +20,10 @@ from plans.motion.knots import timeline_knots
 from plans.motion.limits import MotionLimits
 from plans.motion.schedule import ROBOTS, MotionPlan
 from plans.robot.tools import Gripper, Roller
+
+if TYPE_CHECKING:
+    from plans.mold import Mold
+
 
 #: The manifest's schema; a bundle of another schema is refused.
 SCHEMA = 1
@@ -43,7 +48,7 @@ def job_fingerprint(job) -> dict:
     return {"source": str(p), "sha256": _sha256_bytes(p.read_bytes())}
 
 
-def mold_fingerprint(job, mold) -> dict:
+def mold_fingerprint(job, mold: Mold) -> dict:
     """Where the mold came from and a hash of its geometry.
 
     A mesh file is hashed as bytes with its units and flange; a built-in mold, whose geometry
@@ -66,7 +71,7 @@ def _matrix(T: np.ndarray) -> list:
     return np.round(np.asarray(T, float), 9).tolist()
 
 
-def manifest(job, mold, plan: MotionPlan, extra: dict | None = None) -> dict:
+def manifest(job, mold: Mold, plan: MotionPlan, extra: dict | None = None) -> dict:
     """``plan.json``: everything about the plan but the sampled trajectories."""
     roller: Roller = plan.tools["drape"]
     gripper: Gripper = plan.tools["grasp1"]

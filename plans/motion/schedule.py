@@ -12,6 +12,7 @@ import logging
 import math
 import zlib
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
@@ -26,6 +27,12 @@ from plans.placement.tasks import placement_roller
 from plans.robot.ik import IkTarget
 from plans.robot.model import Iiwa14
 from plans.robot.tools import Gripper
+
+if TYPE_CHECKING:
+    from plans.drape.result import DrapeResult
+    from plans.mold import Mold
+    from plans.placement.cell import CellPlacement
+
 
 log = logging.getLogger(__name__)
 
@@ -494,9 +501,9 @@ def _park_pose(arm: _Arm, result, T_flange_tcp: np.ndarray, top_m: float, q_gues
 
 
 def plan_motion(
-    mold,
-    result,
-    cell,
+    mold: Mold,
+    result: DrapeResult,
+    cell: CellPlacement,
     grasp_json: dict,
     speed_cap_mps: float,
     limits: MotionLimits | None = None,

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -18,6 +19,11 @@ from plans.motion.limits import MotionLimits
 from plans.placement.exact import placement_spheres
 from plans.robot.model import Iiwa14
 from plans.robot.tools import Roller
+
+if TYPE_CHECKING:
+    from plans.distance import DistanceField
+    from plans.mold import Mold
+
 
 #: Sample period of the checks (s).
 DT_S = 1e-3
@@ -96,7 +102,7 @@ def check_robot(
     limits: MotionLimits,
     leg_windows: list[tuple[float, float]],
     spheres,
-    field,
+    field: DistanceField,
     T_mold_robot: np.ndarray,
     free_windows: list[tuple[float, float]],
 ) -> RobotCheck:
@@ -254,7 +260,9 @@ def arm_arm_clearance(
     return best, where
 
 
-def check_plan(bundle_knots, schedule, T_mold_robot, tools, limits, speed_cap_mps, mold, paths):
+def check_plan(
+    bundle_knots, schedule, T_mold_robot, tools, limits, speed_cap_mps, mold: Mold, paths
+):
     """Every check on a planned cell; a JSON-friendly dict of the figures (SI, ratios).
 
     Args:

@@ -14,7 +14,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -36,6 +36,13 @@ from plans.robot.capability import CapabilityMap
 from plans.robot.model import Iiwa14
 from plans.robot.tcp_assignment import flange_poses
 from plans.robot.tools import Gripper
+
+if TYPE_CHECKING:
+    from plans.distance import DistanceField
+    from plans.drape.result import DrapeResult
+    from plans.mold import Mold
+    from plans.robot.tools import Tool
+
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +82,7 @@ def _attempt_label(attempt: tuple[dict[str, float], float | None]) -> str:
     return where if margin is None else f"{where}, keep-out margin {margin * 1e3:.0f} mm"
 
 
-def layouts_after(sides: dict[str, float], result) -> list[dict[str, float]]:
+def layouts_after(sides: dict[str, float], result: DrapeResult) -> list[dict[str, float]]:
     """The layouts to try, ``sides`` first, for the grasping robots' partition of ``result``.
 
     A ply split front/back (its grasping robots' grasp points centred apart along y more than
@@ -96,7 +103,9 @@ def layouts_after(sides: dict[str, float], result) -> list[dict[str, float]]:
     return [sides, end]
 
 
-def choose_sides(task: Task, cmap: CapabilityMap, field, box, seed: int = 0) -> dict[str, float]:
+def choose_sides(
+    task: Task, cmap: CapabilityMap, field: DistanceField, box, seed: int = 0
+) -> dict[str, float]:
     """The layout (:data:`SIDES` or :data:`SIDES_MIRRORED`) for the draping robot's task.
 
     The mirrored layout is taken only when its sector's best layer-1 sample has fewer
@@ -221,7 +230,7 @@ def infeasible_message(name: str, search: SearchResult, task: Task, limit_s: flo
 
 
 def unreachable_grasp_message(
-    name: str, task: Task, locs, bad: np.ndarray, field, shown: int = 4
+    name: str, task: Task, locs, bad: np.ndarray, field: DistanceField, shown: int = 4
 ) -> str:
     """One line naming grasp locations that no approach orientation reaches without collision."""
     cc = task.cone_clearance
@@ -313,7 +322,7 @@ class ArmCollision:
         self._models: dict[str, object] = {}
 
     def mold_spheres(
-        self, tool, T_mold_robot: np.ndarray, Q: np.ndarray
+        self, tool: Tool, T_mold_robot: np.ndarray, Q: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """Sphere centres (n, m, 3) in the mold frame and radii (m,) of an arm at every row of Q."""
         key = type(tool).__name__
@@ -399,7 +408,10 @@ class ArmCollision:
 
 
 def tool_arm_clearance(
-    task: Task, tool, arms: list[tuple[np.ndarray, np.ndarray, np.ndarray]], n_tilts: int = 101
+    task: Task,
+    tool: Tool,
+    arms: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    n_tilts: int = 101,
 ) -> tuple[np.ndarray, float]:
     """Per grasp location, the best clearance (m) of the tool to the arms placed earlier.
 
@@ -456,7 +468,7 @@ REPAIR_MARGIN_M = 0.01
 def clear_arms(
     ev: Evaluation,
     evaluator: ExactEvaluator,
-    tool,
+    tool: Tool,
     others: Sequence[ArmKeepout],
     collide: ArmCollision,
     exhaustive: bool,
@@ -561,7 +573,7 @@ def clear_arms(
 def keep_clear(
     ev: Evaluation,
     evaluator: ExactEvaluator,
-    tool,
+    tool: Tool,
     arms: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
     keepouts: Sequence[ArmKeepout],
     collide: ArmCollision,
@@ -593,7 +605,7 @@ def keep_clear(
 def standing_arm(
     ev: Evaluation,
     task: Task,
-    tool,
+    tool: Tool,
     arms: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
     collide: ArmCollision,
     exhaustive: bool,
@@ -624,7 +636,13 @@ def _configs(ev: Evaluation, task: Task) -> tuple[np.ndarray, np.ndarray]:
     return Q[ok], task.waypoint_stages[ok]
 
 
-def grasping_tasks(result, field, gripper, grasp_plan, keepout: ArmKeepout | None = None):
+def grasping_tasks(
+    result: DrapeResult,
+    field: DistanceField,
+    gripper,
+    grasp_plan,
+    keepout: ArmKeepout | None = None,
+):
     """Both grasping robots' tasks: ``(tasks, dropped locations per robot)``.
 
     ``keepout``: the arms placed before, which the grasp tasks' orientations keep clear of
@@ -662,8 +680,8 @@ def grasping_tasks(result, field, gripper, grasp_plan, keepout: ArmKeepout | Non
 
 
 def place_cell(
-    mold,
-    result,
+    mold: Mold,
+    result: DrapeResult,
     cmap: CapabilityMap,
     time_limit_s: float = 30.0,
     seed: int = 0,

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -36,6 +37,10 @@ from plans.robot.spheres import (
 )
 from plans.robot.tcp_assignment import assign_tcps, flange_poses
 
+if TYPE_CHECKING:
+    from plans.robot.tools import Tool
+
+
 _SEED_TABLE = 6000
 _SALT_TABLE = 0x7AB1E
 # Node cost of a TCP orientation the capability map rejects at the placement: above any sum
@@ -53,7 +58,7 @@ def _solved(res) -> int:
     return sum(r.success for r in res.results)
 
 
-def placement_spheres(robot: Iiwa14, tool) -> SphereModel:
+def placement_spheres(robot: Iiwa14, tool: Tool) -> SphereModel:
     """Arm and tool spheres without the base link's.
 
     The base is bolted to the table (z = 0, solid in the mold's field), so its own spheres
@@ -191,8 +196,7 @@ class ExactEvaluator:
             T_wp = self.task.T_mold_waypoints[path]
             tcps = self.task.T_flange_tcp[path]
         return [
-            IkTarget(T_rm @ T, tcp, self.task.cone_rad)
-            for T, tcp in zip(T_wp, tcps, strict=True)
+            IkTarget(T_rm @ T, tcp, self.task.cone_rad) for T, tcp in zip(T_wp, tcps, strict=True)
         ]
 
     def guided_targets(
@@ -224,8 +228,13 @@ class ExactEvaluator:
         edge = np.clip((SHELL_MARGIN_M - margin) / SHELL_MARGIN_M, 0.0, 1.0)
         penalty = _UNREACHED_COST * ~reached + _EDGE_COST * edge
         a = assign_tcps(
-            T_wp, T_c, tilts, field=self.field, tool_spheres=task.tool_spheres,
-            clearance_m=task.clearance_m, node_penalty=penalty,
+            T_wp,
+            T_c,
+            tilts,
+            field=self.field,
+            tool_spheres=task.tool_spheres,
+            clearance_m=task.clearance_m,
+            node_penalty=penalty,
         )
         if np.allclose(a.T_flange_tcp, T_own):
             return None

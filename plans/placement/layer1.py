@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -18,6 +19,9 @@ from plans.placement.exact import SHELL_MARGIN_M
 from plans.placement.tasks import Task
 from plans.placement.types import Placement
 from plans.robot.capability import CapabilityMap
+
+if TYPE_CHECKING:
+    from plans.distance import DistanceField
 
 
 @dataclass(frozen=True)
@@ -161,7 +165,7 @@ _ARM_OPTIONS = 6
 
 
 def arm_clear(
-    cmap: CapabilityMap, field, T_mold_robot: np.ndarray, T_base_flange: np.ndarray
+    cmap: CapabilityMap, field: DistanceField, T_mold_robot: np.ndarray, T_base_flange: np.ndarray
 ) -> np.ndarray:
     """Whether some elbow swivel keeps the upper arm and forearm off the mold, per pose (n,).
 
@@ -199,10 +203,8 @@ def arm_clear(
     e2 = np.cross(u, e1)
     psi = np.linspace(0.0, 2.0 * np.pi, _SWIVELS, endpoint=False)
     C = S + u * x[:, None]
-    E = (
-        C[:, None]
-        + rho[:, None, None]
-        * (np.cos(psi)[None, :, None] * e1[:, None] + np.sin(psi)[None, :, None] * e2[:, None])
+    E = C[:, None] + rho[:, None, None] * (
+        np.cos(psi)[None, :, None] * e1[:, None] + np.sin(psi)[None, :, None] * e2[:, None]
     )  # (n, s, 3)
     upper = E - S
     cos_q2 = upper[..., 2] / a
@@ -284,7 +286,11 @@ class Layer1:
         """The same scorer over every waypoint and more cone orientations (for final ranks)."""
         if self._fine is None:
             self._fine = Layer1(
-                self.task, self.cmap, max_waypoints=10**9, max_options=12, max_any=12,
+                self.task,
+                self.cmap,
+                max_waypoints=10**9,
+                max_options=12,
+                max_any=12,
                 field=self.field,
             )
         return self._fine

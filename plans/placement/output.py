@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib
 
@@ -18,6 +19,11 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Circle, Rectangle  # noqa: E402
 
 from plans.placement.cell import CellPlacement  # noqa: E402
+
+if TYPE_CHECKING:
+    from plans.drape.result import DrapeResult
+    from plans.mold import Mold
+
 
 REACH_M = 0.82  # iiwa 14 R820: reach of the flange from axis 2
 SHOULDER_M = 0.36
@@ -30,8 +36,7 @@ def save_placements(cell: CellPlacement, path: str | Path) -> None:
         "frame": "mold frame (mold at the origin, z up, table top at z = 0), metres",
         **cell.summary(),
         "T_mold_robot": {
-            r.name: np.round(r.evaluation.placement.T_mold_robot, 9).tolist()
-            for r in cell.robots
+            r.name: np.round(r.evaluation.placement.T_mold_robot, 9).tolist() for r in cell.robots
         },
     }
     Path(path).write_text(json.dumps(out, indent=1))
@@ -59,7 +64,7 @@ def save_joint_paths(cell: CellPlacement, path: str | Path) -> None:
         np.savez_compressed(f, **arrays)
 
 
-def plot_layout(mold, result, cell: CellPlacement, path: str | Path) -> None:
+def plot_layout(mold: Mold, result: DrapeResult, cell: CellPlacement, path: str | Path) -> None:
     """Top view of the cell: mold footprint, drape paths, bases with reach and yaw, grasps."""
     fig, ax = plt.subplots(figsize=(8, 8))
     fp = mold.footprint

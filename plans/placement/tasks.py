@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -27,6 +28,10 @@ from plans.robot.se3 import rot_y, rot_z
 from plans.robot.spheres import DistanceField, with_wrist
 from plans.robot.tcp_assignment import assign_tcps, flange_poses
 from plans.robot.tools import Gripper, Roller
+
+if TYPE_CHECKING:
+    from plans.drape.result import DrapeResult
+
 
 ROBOT_NAMES = ("drape", "grasp1", "grasp2")
 _R_HALF_TURN_Z = rot_z(np.pi)
@@ -214,9 +219,7 @@ def drape_task(
             tl.append(a.T_flange_tcp)
             # Layer 1 screens the orientations layer 2 will try: the assigned TCP turned
             # across its tolerance cone (Fig. 30), not TCPs layer 2 never uses.
-            oo, vv = cone_options(
-                Tw, a.T_flange_tcp[:, None], tilts, field, spheres, clearance_m
-            )
+            oo, vv = cone_options(Tw, a.T_flange_tcp[:, None], tilts, field, spheres, clearance_m)
             o.append(oo)
             v.append(vv)
             oo, vv = cone_options(Tw, T_spread, tilts_spread, field, spheres, clearance_m)
@@ -307,7 +310,7 @@ def _edge_frame(nodes: np.ndarray, gp) -> tuple[np.ndarray, np.ndarray]:
 
 
 def grasp_locations(
-    result,
+    result: DrapeResult,
     robot: int,
     grasp_plan: str | Path | dict | None = None,
     heights_m: tuple[float, ...] = (0.05, 0.12, 0.20),
@@ -435,9 +438,7 @@ def grasp_task(
         shifts = shifts[np.argsort(np.linalg.norm(shifts, axis=1), kind="stable")]
         T_n = np.repeat(T_wp[:, None], len(shifts), axis=1).copy()
         T_n[:, :, :3, 3] += shifts[None]
-        o, v = cone_options(
-            T_n.reshape(-1, 4, 4), T_tcp[None], tilts, field, spheres, clearance_m
-        )
+        o, v = cone_options(T_n.reshape(-1, 4, 4), T_tcp[None], tilts, field, spheres, clearance_m)
         m = len(shifts) * len(tilts)
         opts = o.reshape(len(T_wp), len(shifts), len(tilts), 4, 4).reshape(len(T_wp), m, 4, 4)
         valid = v.reshape(len(T_wp), m)
