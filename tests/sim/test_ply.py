@@ -206,3 +206,22 @@ def test_open_fingers_pushed_across_the_edge_carry_it(drape):
     c = ply.positions[3:5, 16].mean(axis=0)
     assert (c - T[:3, 3]) @ T[:3, 1] == pytest.approx(0.03 - ply.gap_half_m, abs=2e-3)
     assert abs(ply.positions[3:5, 16, 2].mean() - before) > 5e-3
+
+
+def test_a_jaw_sliding_off_the_edge_s_end_lets_it_go(drape):
+    ply, T = _held_edge(drape)
+    ply.open_fingers("g")
+    ply.air_jet("g")
+    link = drape[0].ply.link_m
+    # Towards row 0: the end node stays between the fingers while the jaw covers it ...
+    for step in np.arange(0.002, 3.5 * link + 1e-9, 0.002):
+        moved = T.copy()
+        moved[:3, 3] -= step * T[:3, 0]
+        ply.update(np.eye(4), {"g": moved})
+    assert "g" in ply.gaps and ply.gaps["g"].s == pytest.approx(0.0, abs=0.3)
+    # ... and once the jaw is past it by more than half its width, the edge is out.
+    for step in np.arange(0.002, 0.03, 0.002):
+        past = moved.copy()
+        past[:3, 3] -= step * T[:3, 0]
+        ply.update(np.eye(4), {"g": past})
+    assert "g" not in ply.gaps
