@@ -89,11 +89,12 @@ def run(args: argparse.Namespace) -> int:
     from plans.grasp.plan import grasp_planner
     from plans.placement.cell import place_cell
     from plans.placement.output import plot_layout, save_joint_paths, save_placements
+    from plans.placement.reach import check_mold_reach
     from plans.robot.capability import default_cache_path, load_or_build
     from plans.robot.model import Iiwa14
 
     job = job_from_args(args)
-    mold, result = drape_job(job)
+    mold, result = drape_job(job, reach_check=check_mold_reach)
     path = default_cache_path()
     cmap = load_or_build(path, Iiwa14(), progress=None if path.exists() else _progress)
     cell = place_cell(

@@ -72,6 +72,7 @@ def plan_cell(job, time_limit_s: float = 30.0, grasp_time_limit_s: float = GRASP
     from plans.motion.bundle import plan_knots
     from plans.motion.schedule import plan_motion
     from plans.placement.cell import place_cell
+    from plans.placement.reach import check_mold_reach
     from plans.robot.capability import default_cache_path, load_or_build
     from plans.robot.model import Iiwa14
 
@@ -79,7 +80,7 @@ def plan_cell(job, time_limit_s: float = 30.0, grasp_time_limit_s: float = GRASP
     times = {}
     t = time.perf_counter()
     say("draping")
-    mold, result = drape_job(job)
+    mold, result = drape_job(job, reach_check=check_mold_reach)
     times["drape_s"] = time.perf_counter() - t
     cmap = load_or_build(default_cache_path(), Iiwa14())
     t = time.perf_counter()

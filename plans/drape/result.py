@@ -10,6 +10,7 @@ import json
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -191,8 +192,15 @@ def resolve_seed(mold: Mold, seed_xy: tuple[float, float] | None) -> tuple[float
     return (float(p[0]), float(p[1]))
 
 
-def drape_job(job: Job, mold: Mold | None = None) -> tuple[Mold, DrapeResult]:
+def drape_job(
+    job: Job, mold: Mold | None = None, reach_check: Callable | None = None
+) -> tuple[Mold, DrapeResult]:
     """Drape the job's ply on its mold and complete the expert input.
+
+    ``reach_check(mold, points (n, 3), what)``, if given, is called with drape path
+    waypoints in the mold frame as soon as some are known (the ends of the automatic
+    strokes along the rays, before the rest is computed), then with all of them; it raises
+    to refuse targets no robot can reach (:func:`plans.placement.reach.check_reach`).
 
     Raises:
         MoldError: the mold cannot be loaded or is not a height field under the ply.
@@ -230,8 +238,15 @@ def drape_job(job: Job, mold: Mold | None = None) -> tuple[Mold, DrapeResult]:
         paths = stroke_paths(mold, job.expert.drape_paths, job.process)
         automatic_paths = False
     else:
-        paths = auto_drape_paths(mold, drape, expert.stage, expert.geodesic, job.process)
+        ends = (
+            None
+            if reach_check is None
+            else (lambda p: reach_check(mold, p, "drape paths' end points"))
+        )
+        paths = auto_drape_paths(mold, drape, expert.stage, expert.geodesic, job.process, ends)
         automatic_paths = True
+    if reach_check is not None and paths:
+        reach_check(mold, np.concatenate([p.positions for p in paths]), "drape paths")
     gap = surface.gap_surface(p_s.reshape(-1, 3)).reshape(drape.shape)
     over = np.abs(drape.shear) > job.material.locking_angle_rad
     if over.any():
