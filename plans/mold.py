@@ -25,6 +25,9 @@ MESH_SUFFIXES = (".stl", ".obj", ".ply")
 UNITS = {"mm": 1e-3, "m": 1.0}
 # A mold outside these overall sizes after unit scaling is almost surely a units mistake.
 MIN_SIZE_M, MAX_SIZE_M = 0.02, 5.0
+#: Boxes of up to this many voxels get the distance transform of the voxel grid (every
+#: built-in mold does, with room to spare); larger ones the height field's own distance.
+DENSE_MAX_VOXELS = 12_000_000
 
 
 @dataclass
@@ -55,7 +58,7 @@ class Mold:
     source: str = "builtin"
     undercut: tuple[Rect, float, np.ndarray] | None = None
     _mesh: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
-    _fields: dict[float, DistanceField] = field(default_factory=dict, repr=False)
+    _fields: dict[tuple[float, str], DistanceField] = field(default_factory=dict, repr=False)
 
     # --- queries --------------------------------------------------------------------------
     def height(self, xy: np.ndarray) -> np.ndarray:
@@ -74,22 +77,31 @@ class Mold:
         n[~on] = (0.0, 0.0, 1.0)
         return n / np.linalg.norm(n, axis=1, keepdims=True)
 
-    def distance_field(self, resolution: float = 0.005, clearance: float = 0.35) -> DistanceField:
-        """Return the signed distance field of the solid (cached per resolution).
+    def distance_field(
+        self, resolution: float = 0.005, clearance: float = 0.35, method: str = "auto"
+    ) -> DistanceField:
+        """Return the signed distance field of the solid (cached per resolution and method).
 
         Args:
             resolution: Voxel edge, m; at most 5 mm.
             clearance: How far the grid reaches above the mold's top and beyond its sides, m
                 (the grasp planner lifts the ply this high at most). Beyond it the field
                 grows with the distance to the grid.
+            method: ``voxels``: the distance transform of the whole voxel grid;
+                ``height_field``: the height field's own distance, layer by layer
+                (:meth:`DistanceField.from_height_field`, linear in the voxels, several
+                times faster and a fraction of the memory); ``auto``: voxels up to
+                ``DENSE_MAX_VOXELS`` voxels, else the height field. Both are exact within
+                3 voxels of the surface and within a voxel beyond (the height field's
+                closer on average).
         """
         if not 0.0 < resolution <= 0.005 + 1e-12:
             raise ValueError("distance-field resolution must be in (0, 5 mm]")
-        cached = self._fields.get(resolution)
-        if cached is not None:
-            return cached
+        if method not in ("auto", "voxels", "height_field"):
+            raise ValueError(f"unknown distance-field method '{method}'")
         fp = self.footprint
         side = min(clearance, 0.15)
+
         # Voxel centres at whole multiples of the resolution, so that a mold symmetric about
         # an axis is rasterised symmetrically: with an accumulated arange the profile ends of
         # mold B (|y| <= 90 mm) fell a voxel apart on its two sides.
@@ -101,19 +113,26 @@ class Mold:
         xs = axis(fp.u_min - side, fp.u_max + side)
         ys = axis(fp.v_min - side, fp.v_max + side)
         zs = np.arange(-2 * resolution, self.height_m + clearance + resolution, resolution)
+        if method == "auto":
+            small = len(xs) * len(ys) * len(zs) <= DENSE_MAX_VOXELS
+            method = "voxels" if small else "height_field"
+        cached = self._fields.get((resolution, method))
+        if cached is not None:
+            return cached
         gx, gy = np.meshgrid(xs, ys, indexing="ij")
         on = fp.contains(gx, gy)
         top = np.where(on, self.solid.eval(gx, gy)[0], 0.0)
-        # The table under the mold is solid too: the ply must not pass under the flange.
-        occupied = (zs[None, None, :] <= top[:, :, None]) | (zs <= 0.0)
-        df = DistanceField.from_occupancy(
-            occupied,
-            np.array([xs[0], ys[0], zs[0]]),
-            resolution,
-            exact=self._signed_distance_fn(0.5 * resolution),
-            floor_z=0.0,
-        )
-        self._fields[resolution] = df
+        origin = np.array([xs[0], ys[0], zs[0]])
+        exact = self._signed_distance_fn(0.5 * resolution)
+        if method == "voxels":
+            # The table under the mold is solid too: the ply must not pass under the flange.
+            occupied = (zs[None, None, :] <= top[:, :, None]) | (zs <= 0.0)
+            df = DistanceField.from_occupancy(occupied, origin, resolution, exact=exact,
+                                              floor_z=0.0)  # fmt: skip
+        else:
+            df = DistanceField.from_height_field(top, origin, resolution, len(zs), exact,
+                                                 floor_z=0.0)  # fmt: skip
+        self._fields[(resolution, method)] = df
         return df
 
     def _signed_distance_fn(self, step: float):
@@ -189,7 +208,7 @@ class Mold:
 
         def fn(p: np.ndarray) -> np.ndarray:
             p = np.asarray(p, dtype=float).reshape(-1, 3)
-            dist, j = tree.query(p)
+            dist, j = tree.query(p, workers=-1)
             rel = p - samples[j]
             along = np.sum(rel * normals[j], axis=1)
             lateral = np.linalg.norm(rel - along[:, None] * normals[j], axis=1)

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.interpolate import PchipInterpolator, RectBivariateSpline
 
+from plans._spline import tensor_spline
+
 # (u, v) arrays of shape (n,) -> (w, dw/du, dw/dv), each (n,)
 HeightFn = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
 
@@ -63,6 +65,15 @@ class GridHeightField(HeightField):
         # kx=ky=3 with s=0 interpolates the samples and gives continuous slopes, which the
         # drape's root finding and the normals need; bilinear slopes jump at every cell.
         self._spline = RectBivariateSpline(self.u, self.v, w.T, kx=3, ky=3, s=0)
+        # The slopes' own splines, built once (asking the spline for a derivative builds its
+        # coefficients over the whole grid on every call), all evaluated by a compiled
+        # routine that gives FITPACK's values bit for bit in time independent of the grid.
+        du = self._spline.partial_derivative(1, 0)
+        dv = self._spline.partial_derivative(0, 1)
+        self._tcks = [
+            (*(np.ascontiguousarray(a, dtype=float) for a in sp.tck), *sp.degrees)
+            for sp in (self._spline, du, dv)
+        ]
 
     def eval(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Return ``(w, dw/du, dw/dv)``; points outside the grid are clamped to its edge."""
@@ -71,9 +82,7 @@ class GridHeightField(HeightField):
         shape = np.broadcast(u, v).shape
         uc = np.clip(np.broadcast_to(u, shape).ravel(), self.u[0], self.u[-1])
         vc = np.clip(np.broadcast_to(v, shape).ravel(), self.v[0], self.v[-1])
-        w = self._spline.ev(uc, vc)
-        wu = self._spline.ev(uc, vc, dx=1)
-        wv = self._spline.ev(uc, vc, dy=1)
+        w, wu, wv = (tensor_spline(*tck, uc, vc) for tck in self._tcks)
         return w.reshape(shape), wu.reshape(shape), wv.reshape(shape)
 
 

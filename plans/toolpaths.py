@@ -9,6 +9,7 @@ along the direction of travel and y along the roller's axis.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -175,12 +176,30 @@ def _bilinear_grid(values: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarr
     )
 
 
+def _nearest_distance(nodes: np.ndarray, traces: list[np.ndarray], chunk: int = 2_000_000):
+    """Distance (n,) from each of ``nodes (n, 3)`` to the nearest point of ``traces``.
+
+    The plain pairwise formula, in blocks of traces points (memory), so that the result does
+    not depend on the blocking; inf for no trace points.
+    """
+    d = np.full(len(nodes), np.inf)
+    if not traces:
+        return d
+    pts = np.concatenate(traces)
+    step = max(1, chunk // max(len(nodes), 1))
+    for a in range(0, len(pts), step):
+        blk = pts[a : a + step]
+        d = np.minimum(d, np.sqrt(((nodes[:, None, :] - blk[None, :, :]) ** 2).sum(-1)).min(1))
+    return d
+
+
 def auto_drape_paths(
     mold: Mold,
     drape: KinematicDrape,
     stage: np.ndarray,
     geodesic_m: np.ndarray,
     process: Process,
+    check_ends: Callable[[np.ndarray], None] | None = None,
 ) -> tuple[DrapePath, ...]:
     """Strokes that cover every stage, rolling out from the seed as a technician does.
 
@@ -190,6 +209,10 @@ def auto_drape_paths(
     neighbouring strokes one roller width apart at its outer edge; any node still farther
     than half a roller width from every stroke of its stage (where the ply's edge clips the
     stage) gets a stroke through it, so the roller passes over every node of every stage.
+
+    ``check_ends``, if given, is called with the mold-frame end points ``(n, 3)`` of the
+    strokes along the evenly spaced rays (a subset of the waypoints) before the coverage
+    strokes and the geodesics are computed; it may raise to stop early (the reach check).
     """
     rows, cols = drape.shape
     rs, cs = drape.seed_node
@@ -222,33 +245,46 @@ def auto_drape_paths(
                 t_in, t_out = max(0.0, t_in - grow), min(t_max, t_out + grow)
             if t_out - t_in < 0.25:
                 continue
-            ends = _bilinear_grid(nodes_s, np.array([rs + t_in * dr, rs + t_out * dr]),
-                                  np.array([cs + t_in * dc, cs + t_out * dc]))
+            ends = _bilinear_grid(
+                nodes_s,
+                np.array([rs + t_in * dr, rs + t_out * dr]),
+                np.array([cs + t_in * dc, cs + t_out * dc]),
+            )
             # The ray mapped through the net is close to the stroke's geodesic: good enough
             # to decide coverage before the exact curves are solved, all at once, at the end.
             tt = np.linspace(t_in, t_out, max(2, int((t_out - t_in) * 4) + 1))
             trace = _bilinear_grid(drape.nodes, rs + tt * dr, cs + tt * dc)
-            out.append((surface.project_surface(ends), trace))
+            out.append((ends, trace))  # the ends are put on the skin all at once, below
         return out
 
     geo = geodesic_m
     rr_all, cc_all = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
-    planned: list[tuple[int, np.ndarray]] = []  # (stage, end points in the surface frame)
+    # The rays of every stage first: their end points are waypoints of the final paths (the
+    # geodesics keep their ends), which ``check_ends`` may refuse before the costlier rest.
+    first: list[list[tuple[np.ndarray, np.ndarray]]] = []
     for s in range(1, n_stages + 1):
         members = stage == s
         r_out = float(geo[members].max())
-        n_dir = max(4, int(math.ceil(2.0 * math.pi * max(r_out, half_width)
-                                     / process.roller_width_m)))
+        n_dir = max(
+            4, int(math.ceil(2.0 * math.pi * max(r_out, half_width) / process.roller_width_m))
+        )
         strokes = []
         for theta in np.arange(n_dir) * (2.0 * math.pi / n_dir):
             strokes.extend(ray_strokes(float(theta), s))
+        first.append(strokes)
+    if check_ends is not None:
+        ends_s = [e for strokes in first for e, _ in strokes]
+        if ends_s:
+            check_ends(surface.to_mold(surface.project_surface(np.concatenate(ends_s))))
+    planned: list[tuple[int, np.ndarray]] = []  # (stage, end points in the surface frame)
+    for s in range(1, n_stages + 1):
+        members = stage == s
+        strokes = first[s - 1]
         nodes = drape.nodes[members]
+        # Each node's distance to the nearest trace point, kept up to date as strokes are
+        # added (the minimum over the union is the minimum of the two minima).
+        d = _nearest_distance(nodes, [tr for _, tr in strokes])
         for _ in range(int(members.sum()) + 1):  # each pass covers the node it aims at
-            pts = np.concatenate([tr for _, tr in strokes]) if strokes else np.zeros((0, 3))
-            if len(pts):
-                d = np.sqrt(((nodes[:, None, :] - pts[None, :, :]) ** 2).sum(-1)).min(1)
-            else:
-                d = np.full(len(nodes), np.inf)
             far = d > half_width
             if not far.any():
                 break
@@ -264,13 +300,14 @@ def auto_drape_paths(
                     f"cannot route a drape path over node (row {r}, col {c}) of stage {s}"
                 )
             strokes.extend(extra)
+            d = np.minimum(d, _nearest_distance(nodes, [tr for _, tr in extra]))
         planned.extend((s, ends) for ends, _ in strokes)
-    curves = geodesics(
-        surface,
-        np.array([e[0] for _, e in planned]),
-        np.array([e[1] for _, e in planned]),
-        process.waypoint_spacing_m,
-    )
+    # Projection is pointwise (a fixed number of Gauss-Newton steps), so one call for all
+    # strokes gives each the ends it would get alone.
+    if not planned:
+        return ()
+    ends_all = surface.project_surface(np.concatenate([e for _, e in planned]))
+    curves = geodesics(surface, ends_all[0::2], ends_all[1::2], process.waypoint_spacing_m)
     return tuple(
         DrapePath(s, *frames_along(surface, c)) for (s, _), c in zip(planned, curves, strict=True)
     )
