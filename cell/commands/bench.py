@@ -19,6 +19,7 @@ BENCH_MODULES: tuple[str, ...] = (
     "cell.bench.motion",
     "cell.bench.run",
     "cell.bench.register",
+    "cell.bench.large",
 )
 
 
