@@ -15,7 +15,6 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 from plans.errors import InfeasibleError, LayupError
 from plans.motion.legs import Piece, dwell, leg
@@ -662,20 +661,17 @@ def plan_motion(
     def slide(name: str, stage: int, way: _Way) -> None:
         """Regrasp along the edge: open, slide the open fingers to the new point, close.
 
-        The fingers follow the grasp plan's slide (``slide_m``), a straight leg wherever it
-        runs within :data:`SLIDE_CHORD_M` of a line, turning from the old location's attitude
-        to the new one's (both have the jaw along the edge) in proportion to the way done;
-        then the new point is carried to its location.
+        The fingers keep the old location's attitude (the jaw along the edge) and follow the
+        grasp plan's slide (``slide_m``), a straight leg wherever it runs within
+        :data:`SLIDE_CHORD_M` of a line; then the new point is carried to its location.
         """
         per_stage, _, T_tcp = plans[name]
         q, T_old = per_stage[held[name]][0], per_stage[held[name]][1]
         gripper(name, stage, "open", GRIPPER_OPEN_S, "regrasp")
         gripper(name, stage, "air_jet", AIR_JET_S, "regrasp")
         path = slides[name][stage]
-        turn = Slerp([0.0, 1.0], Rotation.from_matrix([T_old[:3, :3], per_stage[stage][1][:3, :3]]))
         for i in _chord_points(path, SLIDE_CHORD_M)[1:]:
             T = T_old.copy()
-            T[:3, :3] = turn(i / (len(path) - 1)).as_matrix()
             T[:3, 3] = path[i]
             what = f"the regrasp slide of stage {stage} ({i} links along the edge)"
             try:
