@@ -9,11 +9,11 @@ from __future__ import annotations
 import threading
 from typing import Any
 
-from cell.hal.errors import CommandRejected, DeviceTimeout, DriverOptionError
+from cell.hal.errors import CommandRejected, DeviceTimeout
 from cell.hal.gripper import Gripper, GripState
 from cell.hal.limits import GripperLimits
-from drivers.canopen.node import COMMON_ENTRIES, CanOpenNode
-from drivers.canopen.options import Entry, NodeOptions, load_eds, resolve_eds
+from drivers.canopen.node import COMMON_ENTRIES, open_node
+from drivers.canopen.options import Entry, NodeOptions
 
 PROFILE = 401
 INPUTS = Entry(0x6000, 1, "read input 8-bit: finger and valve sensors")
@@ -98,20 +98,9 @@ class CanOpenGripper(Gripper):
             simulate=simulate,
             simulator=simulator or {},
         )
-        path = resolve_eds(eds)
-        od = load_eds(path, node_id, NEEDED, "canopen.gripper")
-
-        def make_simulator() -> Any:
-            from drivers.canopen.simulator import GripperSimulator
-
-            try:
-                return GripperSimulator(
-                    node_id, channel=channel, interface=interface, eds=path, **dict(opts.simulator)
-                )
-            except TypeError as exc:
-                raise DriverOptionError("simulator", f"bad simulator option: {exc}") from exc
-
-        self.node = CanOpenNode(name, opts, od, PROFILE, self._enter_error, make_simulator)
+        self.node = open_node(
+            name, opts, NEEDED, "canopen.gripper", PROFILE, _simulator, self._enter_error
+        )
         self._outputs = 0
         self._pulse_request = 0
         # One command at a time: the RPDO image (fingers, pulse) is shared by all of them.
@@ -202,3 +191,9 @@ class CanOpenGripper(Gripper):
             f"{self.node.describe()}; {super()._self_test()}, air valve {valve}; "
             f"heartbeat consumer {self.node.options.heartbeat_consumer_s:g} s"
         )
+
+
+def _simulator() -> type:
+    from drivers.canopen.simulator import GripperSimulator
+
+    return GripperSimulator

@@ -9,11 +9,11 @@ from __future__ import annotations
 import threading
 from typing import Any
 
-from cell.hal.errors import CommandRejected, DeviceTimeout, DriverOptionError
+from cell.hal.errors import CommandRejected, DeviceTimeout
 from cell.hal.heater import Heater
 from cell.hal.limits import HeaterLimits
-from drivers.canopen.node import COMMON_ENTRIES, CanOpenNode
-from drivers.canopen.options import Entry, NodeOptions, load_eds, resolve_eds
+from drivers.canopen.node import COMMON_ENTRIES, open_node
+from drivers.canopen.options import Entry, NodeOptions
 
 PROFILE = 404
 PV = Entry(0x7130, 1, "AI input PV (air temperature)")
@@ -78,20 +78,9 @@ class CanOpenHeater(Heater):
             simulate=simulate,
             simulator=simulator or {},
         )
-        path = resolve_eds(eds)
-        od = load_eds(path, node_id, NEEDED, "canopen.heater")
-
-        def make_simulator() -> Any:
-            from drivers.canopen.simulator import HeaterSimulator
-
-            try:
-                return HeaterSimulator(
-                    node_id, channel=channel, interface=interface, eds=path, **dict(opts.simulator)
-                )
-            except TypeError as exc:
-                raise DriverOptionError("simulator", f"bad simulator option: {exc}") from exc
-
-        self.node = CanOpenNode(name, opts, od, PROFILE, self._enter_error, make_simulator)
+        self.node = open_node(
+            name, opts, NEEDED, "canopen.heater", PROFILE, _simulator, self._enter_error
+        )
         self._scale = 0.1
         self._command = (0, 0)  # set-point (device units), control byte
         # One command at a time: each is sent and confirmed before the next is built.
@@ -169,3 +158,9 @@ class CanOpenHeater(Heater):
             f"{self.node.describe()}; {super()._self_test()}; error register 0x{register:02X}; "
             f"heartbeat consumer {self.node.options.heartbeat_consumer_s:g} s"
         )
+
+
+def _simulator() -> type:
+    from drivers.canopen.simulator import HeaterSimulator
+
+    return HeaterSimulator

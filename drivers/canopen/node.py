@@ -18,8 +18,15 @@ import canopen
 from canopen.objectdictionary import ObjectDictionary, ODVariable
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from cell.hal.errors import BusError, CommandRejected, DeviceFault, DeviceTimeout, HalError
-from drivers.canopen.options import Entry, NodeOptions
+from cell.hal.errors import (
+    BusError,
+    CommandRejected,
+    DeviceFault,
+    DeviceTimeout,
+    DriverOptionError,
+    HalError,
+)
+from drivers.canopen.options import Entry, NodeOptions, load_eds, resolve_eds
 
 log = logging.getLogger(__name__)
 
@@ -610,3 +617,30 @@ class CanOpenNode:
         if self.simulator is not None:
             where += " (simulated)"
         return where
+
+
+def open_node(
+    label: str,
+    opts: NodeOptions,
+    needed: tuple[Entry, ...],
+    driver: str,
+    profile: int,
+    simulator: Callable[[], type],
+    on_fault: Callable[[HalError], None],
+) -> CanOpenNode:
+    """A driver's node: its EDS found, read and checked for ``needed``; its simulator on demand.
+
+    ``simulator`` returns the simulator class (imported only when a simulated bus is asked
+    for); a simulator option it does not take is the config's ``simulator`` option's error.
+    """
+    path = resolve_eds(opts.eds)
+    od = load_eds(path, opts.node_id, needed, driver)
+
+    def make_simulator() -> Any:
+        try:
+            return simulator()(opts.node_id, channel=opts.channel, interface=opts.interface,
+                               eds=path, **dict(opts.simulator))  # fmt: skip
+        except TypeError as exc:
+            raise DriverOptionError("simulator", f"bad simulator option: {exc}") from exc
+
+    return CanOpenNode(label, opts, od, profile, on_fault, make_simulator)
