@@ -162,8 +162,9 @@ class MotionPlan:
         T_mold_robot: per robot, its base in the mold frame (4, 4).
         tools: per robot, its tool object.
         phase_s: planning time of the motion (s).
-        lifts_skipped: strokes after which the roller could not lift along the normal (joints
-            on their limits) and leaves the surface by the next move.
+        lifts_skipped: strokes after which the roller could not lift straight along the normal
+            (joints on their limits, or the lift too near a grasping arm) and leaves the
+            surface by the next move.
         regrasps: how each regrasp is made, ``{robot, stage, how}``: ``slide`` (the open
             fingers slide along the edge, the ply supported) or ``let go`` (open, back out,
             take the new point where it was planned; ``why`` says why it does not slide).
@@ -770,14 +771,15 @@ def plan_motion(
             try:
                 q_lift, T_lift = _off(da, T1, ds.T_flange_tcp[-1], ds.q[-1], LIFT_M,
                                       d.task.cone_rad, f"the lift after stroke {k}")  # fmt: skip
+                short_leg(da, tl, stage, q_lift, drape_way, "transit", f"lift after stroke {k}")
             except InfeasibleError:
                 # A stroke that ends with joints on their limits has no pose straight above
-                # on its branch: the next move leaves the surface from the stroke's end,
-                # checked like every move.
+                # on its branch, and a straight lift may pass too near a grasping arm: the
+                # next move then leaves the surface from the stroke's end, routed and checked
+                # like every move.
                 lifts_skipped.append(k)
                 T_tcp_now, from_surface = T1, True
                 continue
-            short_leg(da, tl, stage, q_lift, drape_way, "transit", f"lift after stroke {k}")
             T_tcp_now = T_lift
         _route(da, tl, stage, q_wait, T_tcp_now, T_wait, first.T_flange_tcp[0], drape_way,
                "transit", f"drape back to the wait pose after stage {stage}",

@@ -12,11 +12,9 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from plans.errors import LayupError
+from plans.robot.iiwa14_spheres import IIWA14_SPHERES
 from plans.robot.model import N_JOINTS, Iiwa14, cross3
 from plans.robot.tools import Tool, ToolSpheres
-
-# Link radii (m) of the iiwa 14 housings, from base to link 7; generous by a few millimetres.
-IIWA14_LINK_RADII_M = (0.10, 0.080, 0.080, 0.075, 0.075, 0.070, 0.065, 0.050)
 
 
 @runtime_checkable
@@ -97,43 +95,42 @@ class SphereSet:
         )
 
 
-def arm_spheres(robot: Iiwa14, radii: tuple[float, ...] = IIWA14_LINK_RADII_M) -> SphereSet:
-    """Cover each link's segment (its origin to the next joint, or to the flange) with spheres."""
-    link, centers, rr = [], [], []
-    ends = [robot._p_place[j] for j in range(N_JOINTS)] + [robot.T_link7_flange[:3, 3]]
-    for i in range(N_JOINTS + 1):
-        end = np.asarray(ends[i], dtype=float)
-        length = float(np.linalg.norm(end))
-        n = max(2, int(np.ceil(length / radii[i])) + 1)
-        for t in np.linspace(0.0, 1.0, n):
-            link.append(i)
-            centers.append(t * end)
-            rr.append(radii[i])
-    return SphereSet(np.array(link), np.array(centers), np.array(rr), np.zeros(len(rr), bool))
+def arm_spheres(robot: Iiwa14) -> SphereSet:
+    """The spheres that contain each link's collision hull (base .. link 7).
+
+    Fitted offline to the hulls PyBullet collides (``tools/fit_arm_spheres.py``): every hull
+    point lies inside a sphere of its link, and a sphere bulges at most ``BULGE_M`` past its
+    hull except into a neighbouring link's housing. A clearance computed with them is thus a
+    lower bound on the emulated arm's, and at most ~30 mm pessimistic.
+    """
+    del robot  # one arm model: the table is the LBR iiwa 14 R820's
+    rows = np.array(IIWA14_SPHERES, dtype=float)
+    link = rows[:, 0].astype(int)
+    return SphereSet(link, rows[:, 1:4], rows[:, 4], np.zeros(len(rows), dtype=bool))
 
 
 def wrist_spheres(robot: Iiwa14, spheres: SphereSet | None = None) -> ToolSpheres:
-    """The arm's spheres that the flange pose alone fixes, in the flange frame.
+    """Spheres, in the flange frame, that contain links 6 and 7 for every configuration.
 
-    Link 7 moves with the flange, and the spheres of link 6 and the wrist centre lie on the
-    joint 7 axis behind it, so these spheres sit in the same place for every configuration
-    that puts the flange at a pose. A TCP choice or cone orientation can therefore be screened
-    against the mold with them before any placement exists (Sec. 7.6, 7.7.1), as with the tool.
-    Returned as non-contact tool spheres (clearance applies).
+    Link 7 moves with the flange. Link 6 turns about joint 7's axis (the flange's z) relative
+    to it, so each link-6 sphere is replaced by one on that axis, at the same height, grown
+    by the sphere's distance from the axis: it then contains the link whatever joint 7's
+    angle. A TCP choice or cone orientation can therefore be screened against the mold with
+    these before any placement exists (Sec. 7.6, 7.7.1), as with the tool. Returned as
+    non-contact tool spheres (clearance applies).
     """
     s = spheres if spheres is not None else arm_spheres(robot)
-    Q = robot.random_configurations(np.random.default_rng(0), 4)
-    Q[0] = 0.0
-    pts = []
-    for q in Q:
-        T_links = robot.fk_links(q)
-        T_f = T_links[N_JOINTS] @ robot.T_link7_flange
-        Ts = T_links[s.link]
-        c = np.einsum("mij,mj->mi", Ts[:, :3, :3], s.centers_link) + Ts[:, :3, 3]
-        pts.append((c - T_f[:3, 3]) @ T_f[:3, :3])
-    pts = np.array(pts)  # (configurations, spheres, 3)
-    rigid = np.abs(pts - pts[0]).max(axis=(0, 2)) < 1e-9
-    return ToolSpheres(pts[0][rigid], s.radii[rigid], np.zeros(int(rigid.sum()), dtype=bool))
+    T_links = robot.fk_links(np.zeros(N_JOINTS))
+    T_flange = T_links[N_JOINTS] @ robot.T_link7_flange
+    wrist = s.link >= N_JOINTS - 1
+    Ts = T_links[s.link[wrist]]
+    c = np.einsum("mij,mj->mi", Ts[:, :3, :3], s.centers_link[wrist]) + Ts[:, :3, 3]
+    c_flange = (c - T_flange[:3, 3]) @ T_flange[:3, :3]
+    off_axis = np.linalg.norm(c_flange[:, :2], axis=1)
+    on_axis = np.column_stack([np.zeros((len(c_flange), 2)), c_flange[:, 2]])
+    centres = np.where((s.link[wrist] == N_JOINTS)[:, None], c_flange, on_axis)
+    radii = s.radii[wrist] + np.where(s.link[wrist] == N_JOINTS, 0.0, off_axis)
+    return ToolSpheres(centres, radii, np.zeros(len(radii), dtype=bool))
 
 
 def with_wrist(tool_spheres: ToolSpheres, robot: Iiwa14) -> ToolSpheres:

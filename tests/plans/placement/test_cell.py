@@ -231,8 +231,9 @@ def test_an_elbow_in_another_arms_way_is_moved_and_the_grasp_still_reached(
     Q = np.array(ev.q[0])
     c, r = col.mold_spheres(Gripper(), T, Q)
     st = task.waypoint_stages
-    # Another arm: a 3 cm sphere on the elbow (sphere 12, links 3-4), in the location's stages.
-    arm = (c[0, 12][None, None], np.array([0.03]), st.copy())
+    # Another arm: a 3 cm sphere on the elbow (link 4's first sphere), in the location's stages.
+    elbow = int(np.flatnonzero(evaluator.spheres.spheres.link == 4)[0])
+    arm = (c[0, elbow][None, None], np.array([0.03]), st.copy())
     assert not col.usable((c, r, st), [arm], exhaustive=True)[0]
     keep = [ArmKeepout(*arm, 0.02)]
     fixed = clear_arms(ev, evaluator, Gripper(), keep, col, True, np.random.default_rng(0))

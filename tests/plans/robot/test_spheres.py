@@ -1,5 +1,4 @@
 import numpy as np
-import pytest
 from robot_test_fields import Ball, HalfSpace
 
 from plans.robot.model import Iiwa14
@@ -55,15 +54,17 @@ def test_wrist_spheres_follow_the_flange_pose_whatever_the_configuration():
 
     robot = Iiwa14()
     w = wrist_spheres(robot)
-    # Links 6 and 7 and the wrist centre: on the flange z axis, behind the flange.
-    assert len(w.radii) >= 4 and np.allclose(w.centers_flange[:, :2], 0.0)
+    # Links 6 and 7 behind the flange; every sphere of theirs inside one of the wrist's.
     assert w.centers_flange[:, 2].min() < -0.12 and not w.contact.any()
     model = SphereModel(robot)
+    s = model.spheres
     for q in robot.random_configurations(np.random.default_rng(3), 5):
         T_f = robot.fk(q)
-        c = model.centers(q)
-        for p in (T_f[:3, :3] @ w.centers_flange.T + T_f[:3, 3:4]).T:
-            assert np.min(np.linalg.norm(c - p, axis=1)) < 1e-9
+        c = model.centers(q)[s.link >= 6]
+        r = s.radii[s.link >= 6]
+        cw = (T_f[:3, :3] @ w.centers_flange.T + T_f[:3, 3:4]).T
+        inner = np.linalg.norm(c[:, None] - cw[None], axis=2) + r[:, None] - w.radii[None]
+        assert np.all(inner.min(axis=1) <= 1e-9)
     both = with_wrist(Roller().spheres(), robot)
     assert len(both.radii) == len(Roller().spheres().radii) + len(w.radii)
 
@@ -80,11 +81,6 @@ def _collision_hull_points(link: int) -> np.ndarray:
     return np.asarray(mesh.convex_hull.vertices)  # PyBullet collides a moving mesh's hull
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the arm's spheres follow each link's axis segment and "
-    "miss the joint housings by up to ~50 mm (issue 16); flip when refitted",
-)
 def test_the_arm_spheres_cover_the_links_the_emulator_collides():
     # Every vertex of links 1-7's collision hulls inside the arm's spheres (1 mm slack), at
     # configurations PyBullet poses: the clearance the planners compute is a lower bound.
