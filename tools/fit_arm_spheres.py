@@ -102,7 +102,14 @@ def fit_link(robot: Iiwa14, hulls: dict, link: int, bulge_m: float, pad_m: float
         k = int(np.argmax(covers[:, left].sum(axis=1)))
         picked.append(k)
         left &= ~covers[k]
-    c, r = G[picked], R[picked]
+    # Greedy picks early spheres whose points later ones cover as well: drop those.
+    chosen = covers[picked]
+    alive = np.ones(len(picked), dtype=bool)
+    for j in np.argsort(chosen.sum(axis=1)):
+        alive[j] = False
+        if not np.all(chosen[alive].any(axis=0)):
+            alive[j] = True
+    c, r = G[picked][alive], R[picked][alive]
     gap = np.linalg.norm(P[:, None] - c[None], axis=2) - r[None]
     owner = np.argmin(gap, axis=1)
     r_tight = np.array(

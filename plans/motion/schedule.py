@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from plans.errors import InfeasibleError, LayupError
 from plans.motion.legs import Piece, dwell, leg
@@ -57,6 +58,10 @@ GRIPPER_OPEN_S = 0.4
 AIR_JET_S = 0.3
 #: Speed at which a held ply is carried to its next location (m/s).
 CARRY_SPEED_MPS = 0.05
+# A carry that cannot go straight in joint space follows the gripper's straight line in
+# steps this long (m, rad): the held edge moves as a person would carry it.
+CARRY_STEP_M = 0.03
+CARRY_STEP_RAD = math.radians(10.0)
 #: Largest distance of a regrasp's slide from the straight legs that make it (m): well within
 #: the open fingers' half gap (20 mm), so the edge stays between them.
 SLIDE_CHORD_M = 0.003
@@ -79,11 +84,14 @@ class Obstacles:
     Args:
         centres: sphere centres (k, 3) (m).
         radii: their radii (k,) (m).
+        owners: the arm each sphere belongs to (k names), for messages.
     """
 
-    def __init__(self, centres: np.ndarray, radii: np.ndarray) -> None:
+    def __init__(self, centres: np.ndarray, radii: np.ndarray, owners=None) -> None:
         self.centres = np.asarray(centres, float).reshape(-1, 3)
         self.radii = np.asarray(radii, float).reshape(-1)
+        names = owners if owners is not None else ["another arm"] * len(self.radii)
+        self.owners = np.asarray(names)
 
 
 @dataclass
@@ -246,6 +254,31 @@ class _Arm:
         gap = (np.sqrt(np.maximum(d2, 0.0)) - obstacles.radii).min(axis=1)
         gap = gap.reshape(p.shape[:2]) - self.spheres.spheres.radii  # within the margin
         return np.minimum(c, gap.min(axis=1) - ARM_CLEARANCE_M)
+
+    def blocker(self, q: np.ndarray, obstacles: Obstacles | None = None,
+                off_surface: bool = False) -> str:  # fmt: skip
+        """What sets the clearance at ``q``: the mold or which standing arm, by which link."""
+        p = self.mold_spheres(q)[0]
+        sp = self.spheres.spheres
+        radii = self.true_radii if off_surface else sp.radii
+        c_mold = np.asarray(self.field.distance(p), dtype=float) - radii
+        k = int(np.argmin(c_mold))
+        best, what = float(c_mold[k]), f"the mold (its link {sp.link[k]})"
+        if obstacles is not None and len(obstacles.radii):
+            gap = np.linalg.norm(p[:, None] - obstacles.centres[None], axis=2)
+            gap = gap - obstacles.radii[None] - sp.radii[:, None] - ARM_CLEARANCE_M
+            i, j = np.unravel_index(int(np.argmin(gap)), gap.shape)
+            if gap[i, j] < best:
+                what = f"{obstacles.owners[j]} (its link {sp.link[i]})"
+        return what
+
+    def line_blocker(self, q0, q1, obstacles: Obstacles | None = None,
+                     off_surface: bool = False) -> str:  # fmt: skip
+        """:meth:`blocker` where the joint-space line from q0 to q1 is least clear."""
+        f = np.linspace(0.0, 1.0, 65)[:, None]
+        Q = q0 + f * (q1 - q0)
+        k = int(np.argmin(self.clearance(Q, obstacles, off_surface)))
+        return f"{self.blocker(Q[k], obstacles, off_surface)}, {f[k, 0]:.0%} of the way"
 
     def mold_spheres(self, Q: np.ndarray) -> np.ndarray:
         """Sphere centres (n, m, 3) in the mold frame at every row of ``Q`` (n, 7)."""
@@ -437,8 +470,8 @@ def _route(
         if c < 0.0:
             raise InfeasibleError(
                 f"{arm.name}: {label} (stage {stage}): its {end} pose is {-c * 1e3:.1f} mm "
-                f"too close to the mold or another arm (needs {ARM_CLEARANCE_M * 1e3:.0f} mm "
-                "from arms)"
+                f"too close to {arm.blocker(q, way.obstacles, not on_surface)} (needs "
+                f"{ARM_CLEARANCE_M * 1e3:.0f} mm from arms)"
             )
     rng = np.random.default_rng([stage, zlib.crc32(label.encode())])
     lim = way.limits
@@ -603,7 +636,8 @@ def plan_motion(
         """The named arms' spheres where their timelines end (they stand still there)."""
         c = [arms[n].mold_spheres(timelines[n].q_end)[0] for n in names]
         r = [arms[n].spheres.spheres.radii for n in names]
-        return Obstacles(np.concatenate(c), np.concatenate(r))
+        owners = [n for n in names for _ in arms[n].spheres.spheres.radii]
+        return Obstacles(np.concatenate(c), np.concatenate(r), owners)
 
     def grasp_way(name: str, also: tuple[str, ...] = ()) -> _Way:
         """A grasping robot moves while the draping robot (and ``also``) stand still."""
@@ -616,7 +650,8 @@ def plan_motion(
         if not ok:
             raise InfeasibleError(
                 f"{arm.name}: {label} (stage {stage}) comes {-c * 1e3:.1f} mm too close to "
-                f"the mold or another arm (needs {ARM_CLEARANCE_M * 1e3:.0f} mm from arms)"
+                f"{arm.line_blocker(tl.q_end, q_to, way.obstacles)} (needs "
+                f"{ARM_CLEARANCE_M * 1e3:.0f} mm from arms)"
             )
         tl.add(stage, leg(tl.q_end, q_to, limits, action, label))
 
@@ -656,7 +691,11 @@ def plan_motion(
                 per_stage[stage] = (q_b, T_loc, q_back, T_back)
         except InfeasibleError:
             pass
-        _carry(arms[name], timelines[name], stage, q_a, q_b, T_tcp, limits, way)
+        q_end = _carry(arms[name], timelines[name], stage, q_a, q_b, T_tcp, limits, way)
+        if q_end is not q_b:  # the straight-line carry kept its own branch
+            q_back, T_back = _off(arms[name], T_loc, T_tcp, q_end, RETREAT_M, g_cone[name],
+                                  "backing out")  # fmt: skip
+            per_stage[stage] = (q_end, T_loc, q_back, T_back)
         held[name] = stage
 
     def slide(name: str, stage: int, way: _Way) -> None:
@@ -679,30 +718,49 @@ def plan_motion(
                 q_next = arms[name].solve(T, T_tcp, q, what)
             except InfeasibleError:
                 q_next = arms[name].solve(T, T_tcp, q, what, g_cone[name])
-            _carry(arms[name], timelines[name], stage, q, q_next, T_tcp, limits, way,
-                   "regrasp", f"{name} sliding along the ply edge")  # fmt: skip
-            q = q_next
+            q = _carry(arms[name], timelines[name], stage, q, q_next, T_tcp, limits, way,
+                       "regrasp", f"{name} sliding along the ply edge")  # fmt: skip
         gripper(name, stage, "close", GRIPPER_CLOSE_S, "regrasp")
         carry_to(name, stage, q, way)
 
-    def try_slide(name: str, stage: int, way: _Way) -> bool:
-        """Slide the regrasp if the arm can; else undo what was added and say why."""
+    def attempt(name: str, step) -> InfeasibleError | None:
+        """Run ``step()``; if it is infeasible, undo what it added and return why."""
         per_stage, tl = plans[name][0], timelines[name]
         mark = (len(tl.pieces), len(events), held[name], dict(per_stage))
         try:
-            slide(name, stage, way)
+            step()
         except InfeasibleError as exc:
             del tl.pieces[mark[0] :]
             del events[mark[1] :]
             held[name] = mark[2]
             per_stage.clear()
             per_stage.update(mark[3])
+            return exc
+        return None
+
+    def try_slide(name: str, stage: int, way: _Way) -> bool:
+        """Slide the regrasp if the arm can; else undo what was added and say why."""
+        exc = attempt(name, lambda: slide(name, stage, way))
+        if exc is not None:
             log.warning("%s: stage %d's regrasp lets go of the ply instead of sliding: %s",
                         name, stage, exc)  # fmt: skip
             regrasps.append({"robot": name, "stage": stage, "how": "let go", "why": str(exc)})
             return False
         regrasps.append({"robot": name, "stage": stage, "how": "slide"})
         return True
+
+    def reposition(name: str, stage: int, way: _Way) -> None:
+        """Carry the held point to the stage's location; if the arm cannot, let go and retake."""
+        q_held = plans[name][0][held[name]][0]
+        exc = attempt(name, lambda: carry_to(name, stage, q_held, way))
+        if exc is None:
+            return
+        log.warning("%s: stage %d's reposition lets go of the ply and takes it again: %s",
+                    name, stage, exc)  # fmt: skip
+        regrasps.append({"robot": name, "stage": stage, "how": "let go",
+                         "why": f"the reposition cannot carry it: {exc}"})  # fmt: skip
+        let_go(name, stage, "regrasp", way)
+        take(name, stage, "regrasp", way)
 
     def stage_actions(name: str, stage: int, also: tuple[str, ...] = ()) -> None:
         """What the grasp plan has grasping robot ``name`` do at the start of ``stage``."""
@@ -720,7 +778,7 @@ def plan_motion(
                                      "why": "the grasp plan has no slide for it"})  # fmt: skip
             take(name, stage, "grasp" if act == "grasp" else "regrasp", way)
         elif act == "reposition":
-            carry_to(name, stage, per_stage[held[name]][0], way)
+            reposition(name, stage, way)
         elif act == "release" and held[name] is not None:
             let_go(name, stage, "release", way)
             tl = timelines[name]
@@ -912,19 +970,62 @@ def _chord_points(path: np.ndarray, tol_m: float) -> list[int]:
 
 
 def _carry(arm: _Arm, tl: Timeline, stage, q_a, q_b, T_tcp, limits, way: _Way,
-           action: str = "reposition", label: str = "") -> None:  # fmt: skip
+           action: str = "reposition", label: str = "") -> np.ndarray:  # fmt: skip
     """Carry the held ply from one location to the next, the TCP at most CARRY_SPEED_MPS.
 
-    The leg is stretched until its fastest sample is that slow.
+    Straight in joint space when that is clear; otherwise the gripper moves along the
+    straight line between the two TCP poses (orientation by slerp), in steps of at most
+    :data:`CARRY_STEP_M` and :data:`CARRY_STEP_RAD`, each step's IK warm-started at the last
+    and each leg checked. Every leg is stretched until its fastest sample is that slow.
+    Returns the configuration it ends at (``q_b``, or the Cartesian path's own end on the
+    branch it kept).
     """
+    what = label or f"carrying the ply to its stage-{stage} location"
+    points = [q_a, q_b]
     ok, c = arm.line_clear(q_a, q_b, way.obstacles)
     if not ok:
-        what = label or f"carrying the ply to its stage-{stage} location"
-        raise InfeasibleError(
-            f"{arm.name}: {what} (stage {stage}) comes {-c * 1e3:.1f} mm too close to the "
-            "mold or another arm"
-        )
-    p = leg(q_a, q_b, limits, action, label or f"{arm.name} reposition for stage {stage}")
+        joint = f"{-c * 1e3:.1f} mm too close to {arm.line_blocker(q_a, q_b, way.obstacles)}"
+        points = _cartesian_carry(arm, q_a, q_b, T_tcp, way, f"{what} (stage {stage})", joint)
+    for a, b in zip(points[:-1], points[1:], strict=True):
+        tl.add(stage, _slow_leg(arm, a, b, T_tcp, limits, action,
+                                label or f"{arm.name} reposition for stage {stage}"))  # fmt: skip
+    return points[-1]
+
+
+def _cartesian_carry(arm: _Arm, q_a, q_b, T_tcp, way: _Way, what: str, joint: str):
+    """Configurations along the TCP's straight line from q_a's pose to q_b's, or raise.
+
+    ``joint`` says why the joint-space line was refused, for the message.
+    """
+    T_a, T_b = arm.tcp_pose(q_a, T_tcp), arm.tcp_pose(q_b, T_tcp)
+    R_ab = Rotation.from_matrix(T_a[:3, :3].T @ T_b[:3, :3]).as_rotvec()
+    n = max(1, math.ceil(max(np.linalg.norm(T_b[:3, 3] - T_a[:3, 3]) / CARRY_STEP_M,
+                             np.linalg.norm(R_ab) / CARRY_STEP_RAD)))  # fmt: skip
+    points, q = [q_a], q_a
+    for i in range(1, n + 1):
+        f = i / n
+        T = np.eye(4)
+        T[:3, :3] = T_a[:3, :3] @ Rotation.from_rotvec(f * R_ab).as_matrix()
+        T[:3, 3] = (1.0 - f) * T_a[:3, 3] + f * T_b[:3, 3]
+        try:
+            q_next = arm.solve(T, T_tcp, q, f"{what}, step {i} of {n} along the straight line")
+        except InfeasibleError as exc:
+            raise InfeasibleError(f"{exc}; straight in joint space it comes {joint}") from None
+        ok, c = arm.line_clear(q, q_next, way.obstacles)
+        if not ok:
+            raise InfeasibleError(
+                f"{arm.name}: {what} comes {joint} straight in joint space, and "
+                f"{-c * 1e3:.1f} mm too close to {arm.line_blocker(q, q_next, way.obstacles)} "
+                f"along the gripper's straight line (step {i} of {n})"
+            )
+        points.append(q_next)
+        q = q_next
+    return points
+
+
+def _slow_leg(arm: _Arm, q_a, q_b, T_tcp, limits, action: str, label: str) -> Piece:
+    """A rest-to-rest leg stretched until the TCP moves at most :data:`CARRY_SPEED_MPS`."""
+    p = leg(q_a, q_b, limits, action, label)
     for _ in range(4):
         if p.duration_s <= 0.0:
             break
@@ -936,4 +1037,4 @@ def _carry(arm: _Arm, tl: Timeline, stage, q_a, q_b, T_tcp, limits, way: _Way,
             break
         p = leg(q_a, q_b, limits, action, p.label,
                 min_duration_s=p.duration_s * v / CARRY_SPEED_MPS * 1.02)  # fmt: skip
-    tl.add(stage, p)
+    return p
