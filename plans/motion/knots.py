@@ -41,9 +41,23 @@ def piece_times(piece: Piece, step_s: float) -> np.ndarray:
                           np.abs(t - switches[np.clip(j, 0, len(switches) - 1)]))  # fmt: skip
         keep = near > MIN_GAP_S
         keep[0] = keep[-1] = True
-        t = np.union1d(t[keep], switches)
-        t = t[np.concatenate([[True], np.diff(t) > 1e-9])]
+        t = _thinned(np.union1d(t[keep], switches), MIN_GAP_S)
     return t
+
+
+def _thinned(t: np.ndarray, gap_s: float) -> np.ndarray:
+    """Sorted knot times with none closer than ``gap_s`` to the one before; both ends kept.
+
+    Two profile switches microseconds apart (a stretched Ruckig leg's near-empty phase) would
+    make a cubic over microseconds, whose jerk is the rounding of its end values, not the
+    motion's; the segment over both keeps the motion within micro-radians.
+    """
+    out = [t[0]]
+    for x in t[1:-1]:
+        if x - out[-1] > gap_s and t[-1] - x > gap_s:
+            out.append(x)
+    out.append(t[-1])
+    return np.array(out)
 
 
 def timeline_knots(

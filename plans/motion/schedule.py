@@ -8,6 +8,7 @@ surface normal, move over and descend, as Ruckig legs checked against the mold.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import zlib
@@ -719,14 +720,14 @@ def plan_motion(
             except InfeasibleError:
                 q_next = arms[name].solve(T, T_tcp, q, what, g_cone[name])
             q = _carry(arms[name], timelines[name], stage, q, q_next, T_tcp, limits, way,
-                       "regrasp", f"{name} sliding along the ply edge")  # fmt: skip
+                       "regrasp", f"{name} sliding along the ply edge", tcp_line=True)  # fmt: skip
         gripper(name, stage, "close", GRIPPER_CLOSE_S, "regrasp")
         carry_to(name, stage, q, way)
 
     def attempt(name: str, step) -> InfeasibleError | None:
         """Run ``step()``; if it is infeasible, undo what it added and return why."""
         per_stage, tl = plans[name][0], timelines[name]
-        mark = (len(tl.pieces), len(events), held[name], dict(per_stage))
+        mark = (len(tl.pieces), len(events), held[name], dict(per_stage), len(regrasps))
         try:
             step()
         except InfeasibleError as exc:
@@ -735,6 +736,7 @@ def plan_motion(
             held[name] = mark[2]
             per_stage.clear()
             per_stage.update(mark[3])
+            del regrasps[mark[4] :]
             return exc
         return None
 
@@ -794,8 +796,12 @@ def plan_motion(
         # Both grasping robots act at once; if they would meet, grasp2 goes after grasp1.
         mark = (len(timelines["grasp2"].pieces), len(events), held["grasp2"],
                 dict(plans["grasp2"][0]), len(regrasps))  # fmt: skip
-        for name in ("grasp1", "grasp2"):
-            stage_actions(name, stage)
+        # grasp1 keeps clear of grasp2 where it stands (it may hold still all stage); only
+        # if that finds no way does it plan as if grasp2 had moved off, which the pair check
+        # below then decides.
+        if attempt("grasp1", functools.partial(stage_actions, "grasp1", stage, ("grasp2",))):
+            stage_actions("grasp1", stage)
+        stage_actions("grasp2", stage)
         if _pair_gap(arms, timelines, t_stage) < ARM_CLEARANCE_M:
             tl2 = timelines["grasp2"]
             del tl2.pieces[mark[0] :]
@@ -808,6 +814,13 @@ def plan_motion(
             tl2.wait_until(timelines["grasp1"].end_s, stage,
                            "hold" if held["grasp2"] is not None else "wait")  # fmt: skip
             stage_actions("grasp2", stage, also=("grasp1",))
+            gap = _pair_gap(arms, timelines, t_stage)
+            if gap < ARM_CLEARANCE_M:
+                raise InfeasibleError(
+                    f"stage {stage}: grasp1 and grasp2 come within {gap * 1e3:.1f} mm of each "
+                    f"other (need {ARM_CLEARANCE_M * 1e3:.0f} mm) even one after the other: "
+                    "grasp1's moves have no way round grasp2 where it stands"
+                )
         t_ready = max(timelines[n].end_s for n in ("grasp1", "grasp2"))
         tl = timelines["drape"]
         tl.wait_until(t_ready, stage, "wait")
@@ -970,21 +983,23 @@ def _chord_points(path: np.ndarray, tol_m: float) -> list[int]:
 
 
 def _carry(arm: _Arm, tl: Timeline, stage, q_a, q_b, T_tcp, limits, way: _Way,
-           action: str = "reposition", label: str = "") -> np.ndarray:  # fmt: skip
+           action: str = "reposition", label: str = "",
+           tcp_line: bool = False) -> np.ndarray:  # fmt: skip
     """Carry the held ply from one location to the next, the TCP at most CARRY_SPEED_MPS.
 
-    Straight in joint space when that is clear; otherwise the gripper moves along the
-    straight line between the two TCP poses (orientation by slerp), in steps of at most
-    :data:`CARRY_STEP_M` and :data:`CARRY_STEP_RAD`, each step's IK warm-started at the last
-    and each leg checked. Every leg is stretched until its fastest sample is that slow.
-    Returns the configuration it ends at (``q_b``, or the Cartesian path's own end on the
-    branch it kept).
+    Straight in joint space when that is clear (and not ``tcp_line``); otherwise the
+    gripper moves along the straight line between the two TCP poses (orientation by slerp),
+    in steps of at most :data:`CARRY_STEP_M` and :data:`CARRY_STEP_RAD`, each step's IK
+    warm-started at the last and each leg checked. Every leg is stretched until its fastest
+    sample is that slow. Returns the configuration it ends at (``q_b``, or the Cartesian
+    path's own end on the branch it kept).
     """
     what = label or f"carrying the ply to its stage-{stage} location"
     points = [q_a, q_b]
-    ok, c = arm.line_clear(q_a, q_b, way.obstacles)
-    if not ok:
-        joint = f"{-c * 1e3:.1f} mm too close to {arm.line_blocker(q_a, q_b, way.obstacles)}"
+    if tcp_line:
+        points = _cartesian_carry(arm, q_a, q_b, T_tcp, way, f"{what} (stage {stage})")
+    elif not (clear := arm.line_clear(q_a, q_b, way.obstacles))[0]:
+        joint = f"{-clear[1] * 1e3:.1f} mm too close to {arm.line_blocker(q_a, q_b, way.obstacles)}"
         points = _cartesian_carry(arm, q_a, q_b, T_tcp, way, f"{what} (stage {stage})", joint)
     for a, b in zip(points[:-1], points[1:], strict=True):
         tl.add(stage, _slow_leg(arm, a, b, T_tcp, limits, action,
@@ -992,11 +1007,12 @@ def _carry(arm: _Arm, tl: Timeline, stage, q_a, q_b, T_tcp, limits, way: _Way,
     return points[-1]
 
 
-def _cartesian_carry(arm: _Arm, q_a, q_b, T_tcp, way: _Way, what: str, joint: str):
+def _cartesian_carry(arm: _Arm, q_a, q_b, T_tcp, way: _Way, what: str, joint: str = ""):
     """Configurations along the TCP's straight line from q_a's pose to q_b's, or raise.
 
     ``joint`` says why the joint-space line was refused, for the message.
     """
+    because = f"; straight in joint space it comes {joint}" if joint else ""
     T_a, T_b = arm.tcp_pose(q_a, T_tcp), arm.tcp_pose(q_b, T_tcp)
     R_ab = Rotation.from_matrix(T_a[:3, :3].T @ T_b[:3, :3]).as_rotvec()
     n = max(1, math.ceil(max(np.linalg.norm(T_b[:3, 3] - T_a[:3, 3]) / CARRY_STEP_M,
@@ -1010,13 +1026,13 @@ def _cartesian_carry(arm: _Arm, q_a, q_b, T_tcp, way: _Way, what: str, joint: st
         try:
             q_next = arm.solve(T, T_tcp, q, f"{what}, step {i} of {n} along the straight line")
         except InfeasibleError as exc:
-            raise InfeasibleError(f"{exc}; straight in joint space it comes {joint}") from None
+            raise InfeasibleError(f"{exc}{because}") from None
         ok, c = arm.line_clear(q, q_next, way.obstacles)
         if not ok:
             raise InfeasibleError(
-                f"{arm.name}: {what} comes {joint} straight in joint space, and "
-                f"{-c * 1e3:.1f} mm too close to {arm.line_blocker(q, q_next, way.obstacles)} "
-                f"along the gripper's straight line (step {i} of {n})"
+                f"{arm.name}: {what} comes {-c * 1e3:.1f} mm too close to "
+                f"{arm.line_blocker(q, q_next, way.obstacles)} along the gripper's straight "
+                f"line (step {i} of {n}){because}"
             )
         points.append(q_next)
         q = q_next

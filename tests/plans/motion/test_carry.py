@@ -79,6 +79,7 @@ def test_a_carry_blocked_on_both_ways_names_both():
     robot = Iiwa14()
     q_a, q_b = _ends(robot)
     arm = _WallArm(wall_x=robot.fk(q_a)[0, 3] - 0.05)  # even the start is past the wall
-    with pytest.raises(InfeasibleError, match="straight in joint space.*the wall.*straight line"):
+    both = "the wall along the gripper's straight line.*straight in joint space"
+    with pytest.raises(InfeasibleError, match=both):
         _carry(arm, Timeline("grasp1", q_a), 2, q_a, q_b, T_TCP, MotionLimits.iiwa14(),
                _Way(None, 0.0, None))  # fmt: skip

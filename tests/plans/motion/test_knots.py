@@ -41,3 +41,22 @@ def test_knots_of_a_timeline_are_the_motion():
     mid = 0.5 * (kn[0][1:] + kn[0][:-1])
     _, _, _, j = hermite(*kn, mid)
     assert (np.abs(j) / LIM.qddd_max).max() <= 1.0
+
+
+def test_stretched_legs_knots_keep_the_jerk_limit():
+    # A leg stretched to a longer duration (a slow carry) can have profile switches
+    # microseconds apart; its knots' interpolation must still be the motion, within limits.
+    rng = np.random.default_rng(0)
+    worst_jerk, worst_err = 0.0, 0.0
+    for _ in range(100):
+        a = rng.uniform(-1.0, 1.0, 7)
+        b = a + rng.uniform(-0.3, 0.3, 7)
+        fast = leg(a, b, LIM, "reposition")
+        p = leg(a, b, LIM, "reposition", min_duration_s=fast.duration_s * rng.uniform(1.0, 8.0))
+        pieces = [(0.0, 1, p)]
+        t, q, qd = knots = timeline_knots(pieces)
+        _, _, _, j = hermite(t, q, qd, 0.5 * (t[1:] + t[:-1]))
+        worst_jerk = max(worst_jerk, float((np.abs(j) / LIM.qddd_max).max()))
+        worst_err = max(worst_err, reconstruction_error(pieces, knots))
+    assert worst_jerk <= 1.0
+    assert worst_err < 1e-5
