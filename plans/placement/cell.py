@@ -76,9 +76,11 @@ NEAR_SLACK_M = 0.05
 
 
 def _attempt_label(attempt: tuple[dict[str, float], float | None]) -> str:
-    """``grasp1 at 145 deg, grasp2 at 35 deg, keep-out margin 5 mm`` for failure messages."""
+    """``drape at -90 deg, grasp1 at 145 deg, grasp2 at 35 deg, keep-out margin 5 mm``."""
     sides, margin = attempt
-    where = ", ".join(f"{n} at {np.degrees(sides[n]):.0f} deg" for n in ("grasp1", "grasp2"))
+    where = ", ".join(
+        f"{n} at {np.degrees(sides[n]):.0f} deg" for n in ("drape", "grasp1", "grasp2")
+    )
     return where if margin is None else f"{where}, keep-out margin {margin * 1e3:.0f} mm"
 
 
@@ -736,30 +738,46 @@ def place_cell(
     cp.prep_s += time.perf_counter() - t0
     # With a grasp planner, the grasping robots may be placed again after a failure: in the
     # other layout of a front/back split, then with the grasps planned around a wider
-    # keep-out (GRASP_PLANNING_MARGINS_M). The draping robot stands as placed; the grasps are
-    # planned once per margin and layout (each robot holds the ply on its side).
+    # keep-out (GRASP_PLANNING_MARGINS_M); and if none of those works, all of it again with
+    # the draping robot on the mold's other side (the mirrored layout), where its arm may
+    # leave the grasps room. The grasps are planned once per draping robot, margin and
+    # layout (each robot holds the ply on its side).
     attempts = [_Attempt(sides, None)]
     if grasp_planner is not None:
+        other = SIDES if sides["drape"] == SIDES_MIRRORED["drape"] else SIDES_MIRRORED
         attempts = [
             _Attempt(lay, m)
+            for drape_sides in (sides, other)
             for m in GRASP_PLANNING_MARGINS_M
-            for lay in layouts_after(sides, result)
+            for lay in layouts_after(drape_sides, result)
         ]
-    drape = cp.place("drape", 0, tasks["drape"], attempts[0].sides, _Placed(), grasp_plan)
+    drapes: dict[float, _Placed | InfeasibleError] = {}
     failures: list[str] = []
     first = ""
     for n, attempt in enumerate(attempts):
-        placed, planned, plan_json, name = drape, None, grasp_plan, "grasp1"
+        placed, planned, plan_json, name = None, None, grasp_plan, "drape"
         try:
+            bearing = attempt.sides["drape"]
+            if bearing not in drapes:
+                try:
+                    drapes[bearing] = cp.place("drape", 0, tasks["drape"], attempt.sides,
+                                               _Placed(), grasp_plan)  # fmt: skip
+                except InfeasibleError as exc:
+                    drapes[bearing] = exc
+            if isinstance(drapes[bearing], InfeasibleError):
+                raise drapes[bearing]
+            placed, name = drapes[bearing], "grasp1"
             if grasp_planner is not None:
                 planned, plan_json, attempt_tasks, dropped = cp.plan_grasps(
-                    grasp_planner, drape, attempt
+                    grasp_planner, placed, attempt
                 )
             else:
                 attempt_tasks = tasks
             for k, name in ((1, "grasp1"), (2, "grasp2")):
                 placed = cp.place(name, k, attempt_tasks[name], attempt.sides, placed, plan_json)
         except InfeasibleError as exc:
+            if n == 0 and name == "drape":
+                raise  # where choose_sides put it: the draping robot's own failure, in full
             failed = f"{attempt.label}: {name} has no verified placement"
             if n + 1 >= len(attempts):
                 if failures:
@@ -874,7 +892,7 @@ class _CellPlanner:
         plan that failed is not asked again for another layout with the same bearings.
         """
         bearings = {0: attempt.sides["grasp1"], 1: attempt.sides["grasp2"]}
-        key = (attempt.margin, bearings[0], bearings[1])
+        key = (attempt.sides["drape"], attempt.margin, bearings[0], bearings[1])
         if key not in self.plans:
             keepout = ArmKeepout(*drape.arms[0], self.arm_clearance_m + attempt.margin)
             try:

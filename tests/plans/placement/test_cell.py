@@ -334,21 +334,28 @@ def test_a_front_back_split_also_tries_the_grasping_robot_at_the_end():
     assert swapped == {"drape": SIDES["drape"], "grasp1": np.pi / 2, "grasp2": np.pi}
 
 
-def test_a_grasp_planner_that_fails_is_asked_again_with_a_wider_keepout(cmap, mold_d):
+def test_a_grasp_planner_that_fails_is_asked_again_with_a_wider_keepout_then_mirrored(
+    cmap, mold_d
+):
     job, mold, result = mold_d
     asked = []
 
     def planner(keepout, sides):
-        assert sides == {0: np.deg2rad(145.0), 1: np.deg2rad(35.0)}  # mold D's layout
-        asked.append(keepout.clearance_m)
+        asked.append((round(float(np.degrees(sides[0]))), round(float(np.degrees(sides[1]))),
+                      keepout.clearance_m))  # fmt: skip
         raise InfeasibleError(f"no grasps clear by {keepout.clearance_m * 1e3:.0f} mm")
 
     with pytest.raises(InfeasibleError) as err:
         place_cell(mold, result, cmap, time_limit_s=10.0, seed=0, grasp_planner=planner,
                    speed_mps=job.process.roller_speed_mps, force_n=job.process.drape_force_n)
-    # Once per margin (mold D has one layout), widest last.
-    assert asked == pytest.approx([0.02 + m for m in GRASP_PLANNING_MARGINS_M])
+    # Once per margin (mold D has one layout), widest last; then the same with the draping
+    # robot on the other side and the grasping robots' layout mirrored.
+    margins = [0.02 + m for m in GRASP_PLANNING_MARGINS_M]
+    assert [a[:2] for a in asked] == [(145, 35)] * 2 + [(-145, -35)] * 2
+    assert [a[2] for a in asked] == pytest.approx(margins * 2)
     msg = str(err.value)
-    assert msg.startswith("no grasps clear by 25 mm [grasp1 at 145 deg, grasp2 at 35 deg, keep-out "
-                          "margin 5 mm] (placed again, failed too: grasp1 at 145 deg")  # fmt: skip
-    assert msg.endswith("keep-out margin 20 mm: grasp1 has no verified placement)")
+    assert msg.startswith("no grasps clear by 25 mm [drape at -90 deg, grasp1 at 145 deg, grasp2 "
+                          "at 35 deg, keep-out margin 5 mm] (placed again, failed too: drape at "
+                          "-90 deg, grasp1 at 145 deg")  # fmt: skip
+    assert msg.endswith("drape at 90 deg, grasp1 at -145 deg, grasp2 at -35 deg, keep-out margin "
+                        "20 mm: grasp1 has no verified placement)")  # fmt: skip
