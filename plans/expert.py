@@ -7,6 +7,7 @@ along the ply's long axis, grasp points on each partition's free edges.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -180,6 +181,36 @@ def axis_partition(shape: tuple[int, int], seed_node: tuple[int, int]) -> np.nda
     return np.where(side < 0, GRASP1, np.where(side > 0, GRASP2, ON_LINE)).astype(np.int8)
 
 
+def _turned(fiber_angle_rad: float) -> bool:
+    """Whether the net's columns run closer to the mold's y axis than to its x axis."""
+    return abs(math.sin(fiber_angle_rad)) > abs(math.cos(fiber_angle_rad)) + 1e-9
+
+
+def _turned_partition(drape) -> tuple[np.ndarray, dict[str, tuple[str, ...]]]:
+    """:func:`axis_partition` for a net turned by more than 45 degrees, in the mold's axes.
+
+    The rule is the unturned net's, read in the mold frame: a ply at least as long along the
+    mold's y as along its x is split into its -x half (grasp1) and +x half (grasp2), else into
+    its -y and +y halves; the net's rows then run along the mold's x, so the split is by row.
+    Each robot holds the far edge of its half. Without this a square ply at 90 degrees put
+    the grasping robots' halves before and behind the mold, where the draping robot stands.
+    """
+    rows, cols = drape.shape
+    rs, cs = drape.seed_node
+    rr, cc = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
+    # Turned, the columns (warp) run along the mold's y and the rows along its x.
+    by_row = cols >= rows
+    side = (rr - rs) if by_row else (cc - cs)
+    axis = 0 if by_row else 1  # the mold axis across the split
+    lo = np.where(side < 0, GRASP1, np.where(side > 0, GRASP2, ON_LINE)).astype(np.int8)
+    mean = [float(drape.nodes[..., axis][lo == g].mean()) for g in (GRASP1, GRASP2)]
+    names = ("y_min", "y_max") if by_row else ("x_min", "x_max")
+    if mean[0] > mean[1]:  # the low indices lie on the mold's + side: swap the robots
+        lo = np.where(lo == GRASP1, GRASP2, np.where(lo == GRASP2, GRASP1, lo)).astype(np.int8)
+        names = names[::-1]
+    return lo, {"grasp1": (names[0],), "grasp2": (names[1],)}
+
+
 def line_side(nodes: np.ndarray, line) -> np.ndarray:
     """Signed top-view distance (m) of nodes from a directed line, positive on its left."""
     (ax, ay), (bx, by) = line
@@ -277,6 +308,10 @@ def expert_input(
     edges = spec.grasp_edges
     if spec.partition_line is not None:
         part = line_partition(drape.nodes, spec.partition_line, drape.link_m)
+    elif _turned(drape.fiber_angle_rad):
+        part, auto_edges = _turned_partition(drape)
+        auto.append("partition")
+        edges = auto_edges if edges is None else edges
     else:
         part = axis_partition(drape.shape, drape.seed_node)
         auto.append("partition")

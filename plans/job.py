@@ -32,15 +32,22 @@ class MoldSpec:
     file: Path | None = None
     units: str = "mm"
     flange_m: float = 0.0
+    offset_m: float = 0.0
 
     def load(self):
-        """Return the :class:`plans.mold.Mold`."""
+        """Return the :class:`plans.mold.Mold`, offset by ``offset_m`` (the plies below)."""
         from plans import mold  # mold imports trimesh lazily; keep job parsing light
 
         if self.builtin is not None:
-            return mold.builtin(self.builtin)
-        assert self.file is not None
-        return mold.load_mesh_mold(self.file, self.units, self.flange_m)
+            m = mold.builtin(self.builtin)
+        else:
+            assert self.file is not None
+            m = mold.load_mesh_mold(self.file, self.units, self.flange_m)
+        if self.offset_m > 0.0:
+            from plans.stack import offset_mold
+
+            m = offset_mold(m, self.offset_m)
+        return m
 
 
 @dataclass(frozen=True)
@@ -103,8 +110,34 @@ class ExpertSpec:
 
 
 @dataclass(frozen=True)
+class LaminatePly:
+    """One ply of a laminate.
+
+    Attributes:
+        ply: Its flat rectangle, mesh link and fibre angle (for a polygon outline, the
+            fibre-aligned rectangle of whole links about the seed that covers it).
+        thickness_m: Its cured thickness in the stack, m; the plies above lie on it.
+        outline_xy: A polygon outline in the flat pattern, ``(x, y)`` m about the seed along
+            the mold's axes, or None for the rectangle.
+        expert: Its own expert input, or None for the job's.
+        where: ``file: line N`` of its entry, for messages about it.
+    """
+
+    ply: PlySpec
+    thickness_m: float
+    outline_xy: tuple[tuple[float, float], ...] | None = None
+    expert: ExpertSpec | None = None
+    where: str = ""
+
+
+@dataclass(frozen=True)
 class Job:
-    """Everything the planner needs to know about one ply on one mold."""
+    """Everything the planner needs to know about one ply, or a laminate, on one mold.
+
+    A laminate job lists its ``plies`` (``ply`` is then the first one's); :meth:`ply_job`
+    gives the job of one of them, on the mold offset by the plies below it.
+    ``ply_index`` is set on such a job: which ply of its file it is.
+    """
 
     name: str
     mold: MoldSpec
@@ -114,6 +147,35 @@ class Job:
     process: Process = field(default_factory=Process)
     expert: ExpertSpec = field(default_factory=ExpertSpec)
     source: str | None = None
+    plies: tuple[LaminatePly, ...] = ()
+    ply_index: int | None = None
+
+    @property
+    def is_laminate(self) -> bool:
+        """Whether the job lists plies."""
+        return bool(self.plies)
+
+    def stack_offset_m(self, k: int) -> float:
+        """Thickness of plies ``0 .. k - 1``, m: how far ply ``k``'s surface is off the mold."""
+        return float(sum(p.thickness_m for p in self.plies[:k]))
+
+    def ply_job(self, k: int) -> Job:
+        """The single-ply job of ply ``k`` (from 0), on the mold offset by the plies below.
+
+        It has the ply's rectangle (or its outline's net), fibre angle and expert input.
+        """
+        if not 0 <= k < len(self.plies):
+            raise LayupError(f"job '{self.name}' has no ply {k + 1} (it has {len(self.plies)})")
+        lp = self.plies[k]
+        return dataclasses.replace(
+            self,
+            name=f"{self.name}-ply{k + 1:02d}",
+            mold=dataclasses.replace(self.mold, offset_m=self.stack_offset_m(k)),
+            ply=lp.ply,
+            expert=lp.expert if lp.expert is not None else self.expert,
+            plies=(),
+            ply_index=k,
+        )
 
 
 # --- YAML with line numbers ---------------------------------------------------------------
@@ -273,10 +335,11 @@ def parse_job(text: str, source: str = "<job>", base_dir: Path | None = None) ->
     """
     doc = _Doc(text, source)
     top = _Reader(doc, doc.data, "")
-    top.only({"name", "mold", "ply", "drape", "material", "process", "expert"})
-    for required in ("mold", "ply"):
-        if required not in top.data:
-            raise JobError(f"{source}: missing section '{required}'")
+    top.only({"name", "mold", "ply", "plies", "drape", "material", "process", "expert"})
+    if "mold" not in top.data:
+        raise JobError(f"{source}: missing section 'mold'")
+    if "ply" not in top.data and "plies" not in top.data:
+        raise JobError(f"{source}: missing section 'ply' (or 'plies', for a laminate)")
 
     mold_r = top.sub("mold")
     mold_r.only({"builtin", "file", "units", "flange_mm"})
@@ -307,22 +370,14 @@ def parse_job(text: str, source: str = "<job>", base_dir: Path | None = None) ->
         mold = MoldSpec(file=file, units=units, flange_m=flange)
 
     ply_r = top.sub("ply")
-    ply_r.only({"width_mm", "length_mm", "link_mm", "fiber_angle_deg"})
-    link = ply_r.number("link_mm", 2.0, 200.0)
-    width = ply_r.number("width_mm", 2 * link, 5000.0)
-    length = ply_r.number("length_mm", 2 * link, 5000.0)
-    for k, v in (("width_mm", width), ("length_mm", length)):
-        n = v / link
-        if abs(n - round(n)) > 1e-6 * max(1.0, n):
-            raise ply_r.fail(
-                k,
-                f"'ply.{k}' = {v:g} is not a whole number of links of {link:g} mm "
-                f"({n:.3f}); use {round(n) * link:g}",
-            )
-        if round(n) + 1 > 250:
-            raise ply_r.fail(k, f"'ply.{k}' gives {round(n) + 1} nodes; at most 250 per side")
-    angle = ply_r.number("fiber_angle_deg", -90.0, 90.0, 0.0)
-    ply = PlySpec(width * 1e-3, length * 1e-3, link * 1e-3, math.radians(angle))
+    laminate = "plies" in top.data
+    if laminate:
+        # With plies, 'ply' holds what every ply has unless it says otherwise.
+        ply_r.only(set(_PLY_KEYS))
+        ply = None
+    else:
+        ply_r.only(set(_PLY_KEYS))
+        ply = _parse_ply(ply_r, {})
 
     drape_r = top.sub("drape")
     drape_r.only({"seed_mm"})
@@ -332,7 +387,116 @@ def parse_job(text: str, source: str = "<job>", base_dir: Path | None = None) ->
     process = _dataclass_section(top.sub("process"), Process)
     expert = _parse_expert(top.sub("expert"))
     name = top.string("name", Path(source).stem if source != "<job>" else "job")
-    return Job(name, mold, ply, seed, material, process, expert, source)
+    plies: tuple[LaminatePly, ...] = ()
+    if laminate:
+        plies = _parse_plies(top, ply_r.data, material)
+        ply = plies[0].ply
+    return Job(name, mold, ply, seed, material, process, expert, source, plies)
+
+
+_PLY_KEYS = ("width_mm", "length_mm", "link_mm", "fiber_angle_deg")
+#: The keys of one entry of ``plies``.
+LAMINATE_PLY_KEYS = (*_PLY_KEYS, "polygon_mm", "thickness_mm", "expert")
+#: At most this many plies in one laminate job.
+MAX_PLIES = 200
+
+
+def _parse_ply(r: _Reader, defaults: dict) -> PlySpec:
+    """A rectangular ply from ``r``'s keys, falling back on ``defaults`` (the job's 'ply')."""
+    data = {**defaults, **r.data}
+    lr = _Reader(r.doc, data, r.path)
+    link = lr.number("link_mm", 2.0, 200.0)
+    width = lr.number("width_mm", 2 * link, 5000.0)
+    length = lr.number("length_mm", 2 * link, 5000.0)
+    for k, v in (("width_mm", width), ("length_mm", length)):
+        n = v / link
+        if abs(n - round(n)) > 1e-6 * max(1.0, n):
+            raise lr.fail(
+                k,
+                f"'{lr.key(k)}' = {v:g} is not a whole number of links of {link:g} mm "
+                f"({n:.3f}); use {round(n) * link:g}",
+            )
+        if round(n) + 1 > 250:
+            raise lr.fail(k, f"'{lr.key(k)}' gives {round(n) + 1} nodes; at most 250 per side")
+    angle = lr.number("fiber_angle_deg", -90.0, 90.0, 0.0)
+    return PlySpec(width * 1e-3, length * 1e-3, link * 1e-3, math.radians(angle))
+
+
+def _segments_cross(a, b, c, d) -> bool:
+    """Whether segments ab and cd cross at a point inside both (not at shared ends)."""
+
+    def orient(p, q, r):
+        return (q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0])
+
+    d1, d2 = orient(c, d, a), orient(c, d, b)
+    d3, d4 = orient(a, b, c), orient(a, b, d)
+    return d1 * d2 < 0 and d3 * d4 < 0
+
+
+def _parse_outline(r: _Reader, defaults: dict) -> tuple[PlySpec, tuple]:
+    """A polygon ply: its outline (m) and the fibre-aligned net of whole links covering it."""
+    for k in ("width_mm", "length_mm"):
+        if k in r.data:
+            raise r.fail(k, f"'{r.key(k)}' and '{r.key('polygon_mm')}' exclude each other; "
+                            "give a rectangle or a polygon")  # fmt: skip
+    pts = r.data["polygon_mm"]
+    if not isinstance(pts, list) or len(pts) < 3:
+        raise r.fail("polygon_mm", f"'{r.key('polygon_mm')}' needs at least 3 points [x, y]")
+    poly = tuple(r.point(p, "polygon_mm") for p in pts)
+    n = len(poly)
+    area = 0.5 * sum(
+        poly[i][0] * poly[(i + 1) % n][1] - poly[(i + 1) % n][0] * poly[i][1] for i in range(n)
+    )
+    if abs(area) < 1e-6:  # 1 cm^2
+        raise r.fail("polygon_mm", f"'{r.key('polygon_mm')}' encloses no area")
+    for i in range(n):
+        for j in range(i + 1, n):
+            if j in (i, (i + 1) % n) or i == (j + 1) % n:
+                continue
+            if _segments_cross(poly[i], poly[(i + 1) % n], poly[j], poly[(j + 1) % n]):
+                key = r.key("polygon_mm")
+                raise r.fail(
+                    "polygon_mm",
+                    f"'{key}' crosses itself (edges {i + 1} and {j + 1}); list its corners "
+                    "in order",
+                )
+    data = {**defaults, **r.data}
+    lr = _Reader(r.doc, data, r.path)
+    link = lr.number("link_mm", 2.0, 200.0) * 1e-3
+    angle = math.radians(lr.number("fiber_angle_deg", -90.0, 90.0, 0.0))
+    c, s = math.cos(angle), math.sin(angle)
+    # The net is centred on the seed, so it reaches as far each way as the outline does.
+    half_cols = max(math.ceil(abs(x * c + y * s) / link - 1e-9) for x, y in poly)
+    half_rows = max(math.ceil(abs(-x * s + y * c) / link - 1e-9) for x, y in poly)
+    if 2 * max(half_cols, half_rows) + 1 > 250:
+        raise r.fail("polygon_mm", f"'{r.key('polygon_mm')}' needs more than 250 nodes a "
+                                   "side at this link; use a longer link_mm")  # fmt: skip
+    ply = PlySpec(2 * max(half_cols, 1) * link, 2 * max(half_rows, 1) * link, link, angle)
+    return ply, poly
+
+
+def _parse_plies(top: _Reader, defaults: dict, material: Material) -> tuple[LaminatePly, ...]:
+    items = top.data["plies"]
+    if not isinstance(items, list) or not items:
+        raise top.fail("plies", "'plies' must be a list of plies, e.g. [{fiber_angle_deg: 0}]")
+    if len(items) > MAX_PLIES:
+        raise top.fail("plies", f"'plies' lists {len(items)} plies; at most {MAX_PLIES}")
+    out = []
+    for i, item in enumerate(items):
+        r = _Reader(top.doc, item, f"plies[{i}]")
+        r.only(set(LAMINATE_PLY_KEYS))
+        outline = None
+        if "polygon_mm" in r.data:
+            ply, outline = _parse_outline(r, defaults)
+            where = top.doc.where(r.key("polygon_mm"))
+        else:
+            ply = _parse_ply(r, defaults)
+            k = next((k for k in ("width_mm", "length_mm") if k in r.data), None)
+            where = top.doc.where(r.key(k) if k else r.path)
+        thickness = r.number("thickness_mm", 0.01, 10.0, material.thickness_m * 1e3) * 1e-3
+        expert = _parse_expert(r.sub("expert")) if "expert" in r.data else None
+        out.append(LaminatePly(ply, thickness, outline, expert, where))
+    return tuple(out)
 
 
 def _parse_expert(r: _Reader) -> ExpertSpec:

@@ -136,3 +136,18 @@ def test_equal_share_bands():
     counts = np.bincount(st.ravel())[1:]
     assert counts.max() - counts.min() <= 1
     assert (np.diff(st.ravel()) >= 0).all()
+
+
+@pytest.mark.parametrize("angle_deg", [0, 30, 60, 90, -90, -60])
+def test_the_automatic_partition_gives_grasp1_the_molds_minus_x_half_at_any_fibre_angle(
+    angle_deg,
+):
+    """A square ply's halves are the mold's -x and +x halves however its fibres turn, and each
+    robot holds the far edge of its own half."""
+    drape = drape_net(builtin("D").surface, (0.0, 0.0), 11, 11, 0.015, np.radians(angle_deg))
+    ex = expert_input(drape, ExpertSpec(n_stages=3))
+    x = drape.nodes[..., 0]
+    assert x[ex.partition == GRASP1].mean() < -0.02 < 0.02 < x[ex.partition == GRASP2].mean()
+    for robot, sign in ((0, -1), (1, 1)):
+        gx = np.array([g.position[0] for g in ex.grasp_points_of(robot)])
+        assert len(gx) and np.all(sign * gx > 0.02), (robot, gx)

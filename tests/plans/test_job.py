@@ -1,4 +1,5 @@
 import math
+import re
 import textwrap
 
 import pytest
@@ -205,3 +206,78 @@ def test_material_angles_are_written_in_degrees():
     assert job.material.bend_smoothing_rad == pytest.approx(math.radians(3.0))
     with pytest.raises(JobError, match=r"bend_smoothing_deg = 60 deg is out of range"):
         parse_job(text.replace("3.0", "60"), "job.yaml")
+
+
+# --- laminates ------------------------------------------------------------------------------
+LAMINATE = """
+    mold: {builtin: D}
+    ply: {width_mm: 150, length_mm: 150, link_mm: 15}
+    material: {thickness_mm: 0.3}
+    expert: {stages: 3}
+    plies:
+      - {fiber_angle_deg: 0, thickness_mm: 0.5}
+      - {fiber_angle_deg: 45, width_mm: 120, length_mm: 90, expert: {stages: 2}}
+      - {polygon_mm: [[-60, -60], [60, -60], [0, 70]], fiber_angle_deg: -45}
+"""
+
+
+def test_a_laminate_lists_its_plies_each_on_the_stack_below():
+    job = parse(LAMINATE)
+    assert job.is_laminate and len(job.plies) == 3 and job.ply == job.plies[0].ply
+    first, second, third = (job.ply_job(k) for k in range(3))
+    assert (first.mold.offset_m, second.mold.offset_m) == (0.0, pytest.approx(0.5e-3))
+    # The material's thickness is the default: 0.5 + 0.3 mm below the third ply.
+    assert third.mold.offset_m == pytest.approx(0.8e-3)
+    assert second.ply.fiber_angle_rad == pytest.approx(math.radians(45))
+    assert (second.ply.width_m, second.ply.length_m) == (pytest.approx(0.12), pytest.approx(0.09))
+    assert second.expert.n_stages == 2 and first.expert.n_stages == 3  # its own, or the job's
+    assert not first.is_laminate and first.ply_index == 0 and first.name == "job-ply01"
+    # The polygon's net covers it about the seed, along the fibres, in whole links.
+    assert job.plies[2].outline_xy[2] == (0.0, pytest.approx(0.07))
+    assert third.ply.cols % 2 == 1 and third.ply.rows % 2 == 1
+    assert "line 8" in job.plies[1].where and "line 9" in job.plies[2].where
+
+
+def test_a_single_ply_job_is_not_a_laminate():
+    job = parse("""
+        mold: {builtin: D}
+        ply: {width_mm: 240, length_mm: 180, link_mm: 15}
+    """)
+    assert not job.is_laminate and job.plies == () and job.ply_index is None
+    assert job.mold.offset_m == 0.0
+
+
+@pytest.mark.parametrize(
+    "entry, message",
+    [
+        ("{fiber_angle_deg: 0, colour: red}", "line 4: unknown key 'plies[0].colour'"),
+        ("{fiber_angle_deg: 95}", "line 4: 'plies[0].fiber_angle_deg' = 95 is out of range"),
+        ("{fiber_angle_deg: -91}", "'plies[0].fiber_angle_deg' = -91 is out of range"),
+        ("{thickness_mm: 0}", "'plies[0].thickness_mm' = 0 is out of range"),
+        ("{width_mm: 100}", "'plies[0].width_mm' = 100 is not a whole number of links"),
+        ("{polygon_mm: [[0, 0], [100, 0], [100, 100], [0, -50]]}", "crosses itself"),
+        ("{polygon_mm: [[0, 0], [100, 0]]}", "needs at least 3 points"),
+        ("{polygon_mm: [[0, 0], [50, 0], [50, 50]], width_mm: 150}", "exclude each other"),
+        ("{expert: {stages: 0}}", "'plies[0].expert.stages' = 0 is out of range"),
+    ],
+)  # fmt: skip
+def test_a_bad_ply_is_refused_with_its_key_and_line(entry, message):
+    head = "mold: {builtin: D}\nply: {width_mm: 150, length_mm: 150, link_mm: 15}\n"
+    text = f"{head}plies:\n  - {entry}\n"
+    with pytest.raises(JobError) as err:
+        parse_job(text, "job.yaml")
+    assert message in str(err.value) and "job.yaml: line 4" in str(err.value), err.value
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("mold: {builtin: D}\nplies: []\n", "'plies' must be a list of plies"),
+        ("mold: {builtin: D}\n", "missing section 'ply' (or 'plies', for a laminate)"),
+        ("mold: {builtin: D}\nplies:\n  - {width_mm: 150, length_mm: 150}\n",
+         "missing key 'plies[0].link_mm'"),
+    ],
+)  # fmt: skip
+def test_a_bad_laminate_is_refused(text, message):
+    with pytest.raises(JobError, match=re.escape(message)):
+        parse_job(text, "job.yaml")
