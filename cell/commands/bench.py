@@ -20,6 +20,7 @@ BENCH_MODULES: tuple[str, ...] = (
     "cell.bench.run",
     "cell.bench.register",
     "cell.bench.large",
+    "cell.bench.laminate",
 )
 
 

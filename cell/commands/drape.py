@@ -31,9 +31,11 @@ def run(args: argparse.Namespace) -> int:
     from plans.plots import plot_drape
 
     job = job_from_args(args)
+    out = Path(args.out) if args.out else Path("out") / job.name
+    if job.is_laminate:
+        return _drape_laminate(job, out, args.json)
     log.info("draping job %s", job.name)
     mold, result = drape_job(job)
-    out = Path(args.out) if args.out else Path("out") / job.name
     with staged_output(out) as tmp:
         result.save(tmp / "drape.npz")
         plot_drape(mold, result, tmp / "drape.png")
@@ -42,6 +44,35 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(metrics))
     else:
         print_summary(metrics)
+    return 0
+
+
+def _drape_laminate(job, out: Path, as_json: bool) -> int:
+    """Drape every ply of a laminate on its stack into ``out/ply-NN``."""
+    from cell.commands.laminate import refuse_unplannable
+    from plans.drape.result import drape_job
+    from plans.laminate import check_ply_fits
+    from plans.plots import plot_drape
+
+    molds = [job.ply_job(k).mold.load() for k in range(len(job.plies))]
+    for k, mold in enumerate(molds):
+        check_ply_fits(job, k, mold)
+    refuse_unplannable(job)
+    metrics = []
+    with staged_output(out) as tmp:
+        for k, mold in enumerate(molds):
+            _, result = drape_job(job.ply_job(k), mold=mold)
+            sub = tmp / f"ply-{k + 1:02d}"
+            sub.mkdir()
+            result.save(sub / "drape.npz")
+            plot_drape(mold, result, sub / "drape.png")
+            metrics.append(result.metrics() | {"offset_mm": job.stack_offset_m(k) * 1e3,
+                                               "out": str(out / sub.name)})  # fmt: skip
+    if as_json:
+        print(json.dumps({"plies": metrics}))
+    else:
+        for m in metrics:
+            print_summary(m)
     return 0
 
 

@@ -46,6 +46,19 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="time limit of each grasping robot's grasp search, s (default 60)",
     )
     p.add_argument("--seed", type=int, default=0, metavar="N", help="random seed (default 0)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        metavar="N",
+        help="a laminate's plies planned at once on this machine (default: one per core, "
+        "at most 2)",
+    )
+    p.add_argument(
+        "--cluster",
+        metavar="ADDRESS|auto",
+        help="plan a laminate's plies on a Dask cluster: its scheduler's address "
+        "(tcp://HOST:8786), or auto for a local cluster of --workers processes",
+    )
     p.set_defaults(func=run)
 
 
@@ -65,8 +78,12 @@ class PlannedCell:
 
 
 def plan_cell(job, time_limit_s: float = 30.0, grasp_time_limit_s: float = GRASP_TIME_LIMIT_S,
-              seed: int = 0, log=None) -> PlannedCell:  # fmt: skip
-    """Drape, grasp plan, placement and motion of a job; raises a one-line error if infeasible."""
+              seed: int = 0, log=None, workers: int | None = None) -> PlannedCell:  # fmt: skip
+    """Drape, grasp plan, placement and motion of a job; raises a one-line error if infeasible.
+
+    ``workers``: processes of the placement and grasp searches (default: one per core, at
+    most two); a laminate's plies are planned with one each, side by side.
+    """
     from plans.drape.result import drape_job
     from plans.grasp.plan import grasp_planner
     from plans.motion.bundle import plan_knots
@@ -93,8 +110,9 @@ def plan_cell(job, time_limit_s: float = 30.0, grasp_time_limit_s: float = GRASP
         seed=seed,
         speed_mps=job.process.roller_speed_mps,
         force_n=job.process.drape_force_n,
+        workers=workers,
         grasp_planner=grasp_planner(
-            result, mold.distance_field(), job.material, grasp_time_limit_s
+            result, mold.distance_field(), job.material, grasp_time_limit_s, workers
         ),
     )
     problem, grasp = cell.grasp
@@ -110,8 +128,10 @@ def plan_cell(job, time_limit_s: float = 30.0, grasp_time_limit_s: float = GRASP
     return PlannedCell(job, mold, result, cell, problem, grasp, motion, knots, times)
 
 
-def write_plan(folder: Path, pc: PlannedCell) -> dict:
+def write_plan(folder: Path, pc: PlannedCell, extra: dict | None = None) -> dict:
     """Write the bundle and its pictures into ``folder``; return the manifest.
+
+    ``extra`` goes into the manifest too (a laminate's ply says which it is).
 
     The data files first; then the pictures, half of them in a forked process beside this
     one (matplotlib takes seconds a picture; the two halves take about as long).
@@ -128,7 +148,7 @@ def write_plan(folder: Path, pc: PlannedCell) -> dict:
         pc.job,
         pc.mold,
         pc.motion,
-        {"planning_s": {k: round(v, 3) for k, v in pc.times_s.items()}},
+        {"planning_s": {k: round(v, 3) for k, v in pc.times_s.items()}} | (extra or {}),
     )
     write_bundle(folder, man, pc.knots)
 
@@ -149,7 +169,8 @@ def _side_by_side(first, second) -> None:
     """Run ``first`` in a forked child and ``second`` here; raise if the child failed."""
     import multiprocessing as mp
 
-    if "fork" not in mp.get_all_start_methods():
+    # A daemonic process (a worker of some engines) may not have children.
+    if "fork" not in mp.get_all_start_methods() or mp.current_process().daemon:
         first()
         second()
         return
@@ -214,6 +235,8 @@ def run(args: argparse.Namespace) -> int:
         v = getattr(args, name)
         if not v > 0:
             raise LayupError(f"--{name.replace('_', '-')} must be positive, not {v:g}")
+    if args.workers is not None and args.workers < 1:
+        raise LayupError(f"--workers must be at least 1, not {args.workers}")
     job = job_from_args(args)
     out = Path(args.out) if args.out else Path("out") / job.name
     t0 = time.perf_counter()
@@ -221,6 +244,11 @@ def run(args: argparse.Namespace) -> int:
     def say(msg: str) -> None:
         print(f"plan: {msg}", file=sys.stderr)
 
+    if job.is_laminate:
+        return _run_laminate(args, job, out, say)
+    if args.cluster or args.workers is not None:
+        raise LayupError("--workers and --cluster plan the plies of a laminate job (one with "
+                         "'plies'); this job has one ply")  # fmt: skip
     pc = plan_cell(job, args.time_limit, args.grasp_time_limit, args.seed, log=say)
     with staged_output(out) as tmp:
         man = write_plan(tmp, pc)
@@ -236,6 +264,41 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(summary))
     else:
         _print(summary)
+    return 0
+
+
+def _run_laminate(args: argparse.Namespace, job, out: Path, say) -> int:
+    """Plan every ply of a laminate into ``out``: a bundle per ply and the manifest."""
+    from cell.commands.laminate import default_workers, make_engine, plan_laminate
+
+    workers = args.workers or default_workers(len(job.plies))
+    t0 = time.perf_counter()
+    with staged_output(out) as tmp, make_engine(args.cluster, workers) as engine:
+        man = plan_laminate(job, tmp, engine, args.seed, args.time_limit, args.grasp_time_limit,
+                            say)  # fmt: skip
+    summary = {
+        "out": str(out),
+        "plies": len(man["plies"]),
+        "cycle_time_s": man["cycle_time_s"],
+        "planning": man["planning"]
+        | {"total_s": round(time.perf_counter() - t0, 3)}
+        | (
+            {"cluster": engine.address, "cluster_start_s": round(engine.start_s, 3)}
+            if args.cluster
+            else {}
+        ),
+        "bundles": [p["bundle"] for p in man["plies"]],
+    }
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        p = summary["planning"]
+        print(
+            f"plan: {summary['plies']} plies, layup {summary['cycle_time_s'] / 60:.1f} min in "
+            f"all; planned in {p['total_s']:.1f} s on {p['engine']} ({p['workers']} workers; "
+            f"per ply {', '.join(f'{t:.0f}' for t in p['per_ply_s'])} s)\n"
+            f"written: {out}/laminate.json and {', '.join(summary['bundles'])}"
+        )
     return 0
 
 

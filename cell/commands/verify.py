@@ -13,6 +13,10 @@ import json
 
 from cell.bench.motion import ACC_TOL, JERK_TOL, SPEED_TOL
 
+#: How far past a joint limit a sample may read, rad: the rounding of a TOPP-RA spline through
+#: waypoints on a limit (a few nrad), far below what the HAL allows a controller (2e-4 rad).
+RANGE_TOL_RAD = 1e-6
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``verify`` subcommand."""
@@ -26,7 +30,7 @@ def failures(rep: dict, limits_tol=(SPEED_TOL, ACC_TOL, JERK_TOL)) -> list[str]:
     """What a check report says fails, one phrase each (empty: every target holds)."""
     out = []
     for name, r in rep["robots"].items():
-        if r["range_margin_rad"] < -1e-9:
+        if r["range_margin_rad"] < -RANGE_TOL_RAD:
             out.append(f"{name} leaves its joint range by {-r['range_margin_rad']:.2e} rad")
         for key, tol, what in (("speed_ratio", limits_tol[0], "speed"),
                                ("acc_ratio", limits_tol[1], "acceleration"),
@@ -51,29 +55,49 @@ def failures(rep: dict, limits_tol=(SPEED_TOL, ACC_TOL, JERK_TOL)) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Load the bundle and check it."""
-    from plans.job import builtin_job, load_job
-    from plans.motion.bundle import BundleError, load_bundle
+    """Load the bundle (or every ply's of a laminate) and check it."""
+    from plans.motion.bundle import is_laminate, load_bundle, load_laminate
+
+    if not is_laminate(args.bundle):
+        return _verify(load_bundle(args.bundle), args.bundle, args.json)
+    lam = load_laminate(args.bundle)
+    reports = []
+    for p, b in zip(lam.manifest["plies"], lam.plies, strict=True):
+        if not args.json:
+            print(f"ply {p['index'] + 1} ({p['bundle']}):")
+        reports.append(_verify(b, b.folder, args.json, quiet_json=True))
+    if args.json:
+        print(json.dumps({"plies": reports}))
+    else:
+        print(f"verified: every target holds on all {len(reports)} plies")
+    return 0
+
+
+def _verify(b, name, as_json: bool, quiet_json: bool = False):
+    """Check one ply's bundle; print its table (or JSON); raise if a check fails."""
+    from plans.drape.result import drape_job
+    from plans.motion.bundle import BundleError, bundle_job
     from plans.motion.verify import check_plan
     from plans.placement.tasks import placement_roller
     from plans.robot.tools import Gripper
 
-    b = load_bundle(args.bundle)
     man = b.manifest
-    src = man["job"]["source"]
-    job = builtin_job(src.split(":", 1)[1]) if src.startswith("builtin:") else load_job(src)
-    from plans.drape.result import drape_job
+    _, job = bundle_job(man)
 
     mold, result = drape_job(job)
     tools = {"drape": placement_roller(), "grasp1": Gripper(), "grasp2": Gripper()}
     rep = check_plan(b.knots, man["schedule"], {r: b.T_mold_robot(r) for r in b.knots}, tools,
                      b.limits, man["process"]["roller_speed_mps"], mold, result.paths)  # fmt: skip
     bad = failures(rep)
-    if args.json:
+    if as_json and quiet_json:
+        if bad:
+            raise BundleError(f"'{name}' fails its checks: " + "; ".join(bad))
+        return rep | {"failures": bad}
+    if as_json:
         print(json.dumps(rep | {"failures": bad}))
     else:
-        for name, r in rep["robots"].items():
-            print(f"{name}: speed {r['speed_ratio']:.3f}, acceleration {r['acc_ratio']:.3f}, "
+        for robot, r in rep["robots"].items():
+            print(f"{robot}: speed {r['speed_ratio']:.3f}, acceleration {r['acc_ratio']:.3f}, "
                   f"jerk {r['jerk_ratio']:.3f} of the limits; mold clearance "
                   f"{r['mold_clearance_m'] * 1e3:.1f} mm")  # fmt: skip
         roll = rep["rolling"]
@@ -83,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
               f"{roll['waypoint_miss_m'] * 1e3:.2f} mm; arm-arm clearance "
               f"{rep['arm_clearance_m'] * 1e3:.1f} mm")  # fmt: skip
     if bad:
-        raise BundleError(f"'{args.bundle}' fails its checks: " + "; ".join(bad))
-    if not args.json:
+        raise BundleError(f"'{name}' fails its checks: " + "; ".join(bad))
+    if not as_json and not quiet_json:
         print("verified: every target holds")
     return 0

@@ -27,6 +27,9 @@ if TYPE_CHECKING:
 
 #: The manifest's schema; a bundle of another schema is refused.
 SCHEMA = 1
+#: A laminate's bundle: this manifest in the folder, one single-ply bundle per ply beside it.
+LAMINATE_MANIFEST = "laminate.json"
+LAMINATE_SCHEMA = 1
 ACTIONS = ("roll", "transit", "regrasp", "reposition", "hold", "release", "wait", "grasp")
 
 
@@ -238,19 +241,36 @@ def load_bundle(folder: str | Path, check_sources: bool = True) -> Bundle:
     return Bundle(folder, man, knots, limits)
 
 
-def _check_sources(man: dict, folder: Path, again: str) -> None:
-    """Refuse a bundle whose job file or mold changed since it was planned."""
+def bundle_job(man: dict):
+    """``(the job file's job, the job the bundle was planned for)`` from a manifest.
+
+    They differ for one ply of a laminate (``ply.index`` in the manifest): that ply's job,
+    on the stack below it.
+
+    Raises:
+        BundleError: the job file is gone. LayupError: it no longer loads.
+    """
     from plans.job import builtin_job, load_job
 
     src = man["job"].get("source", "")
+    if src.startswith("builtin:"):
+        job = builtin_job(src.split(":", 1)[1])
+    else:
+        if not Path(src).is_file():
+            raise BundleError(f"the job file '{src}' the bundle was planned from is gone")
+        job = load_job(src)
+    ply = man.get("ply")
+    if isinstance(ply, dict) and isinstance(ply.get("index"), int):
+        return job, job.ply_job(ply["index"])
+    return job, job
+
+
+def _check_sources(man: dict, folder: Path, again: str) -> None:
+    """Refuse a bundle whose job file or mold changed since it was planned."""
+    src = man["job"].get("source", "")
     try:
-        if src.startswith("builtin:"):
-            job = builtin_job(src.split(":", 1)[1])
-        else:
-            if not Path(src).is_file():
-                raise BundleError(f"the job file '{src}' the bundle was planned from is gone")
-            job = load_job(src)
-        now = job_fingerprint(job)
+        whole, job = bundle_job(man)
+        now = job_fingerprint(whole)
     except BundleError:
         raise
     except LayupError as exc:
@@ -269,3 +289,66 @@ def _check_sources(man: dict, folder: Path, again: str) -> None:
             f"the mold '{m['source']}' changed since the bundle was planned (hash mismatch); "
             f"{again}"
         )
+
+
+# --- laminates ----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Laminate:
+    """A laminate's bundle read back: its manifest and each ply's bundle, in laying order."""
+
+    folder: Path
+    manifest: dict
+    plies: tuple[Bundle, ...]
+
+
+def is_laminate(folder: str | Path) -> bool:
+    """Whether ``folder`` holds a laminate's bundle (its manifest) rather than one ply's."""
+    return (Path(folder) / LAMINATE_MANIFEST).is_file()
+
+
+def write_laminate(folder: Path, man: dict) -> dict:
+    """Write the laminate manifest (its plies' bundles are already in ``folder``); return it."""
+    out = {
+        "schema": LAMINATE_SCHEMA,
+        "kind": "laminate",
+        "frame": "mold frame (mold at the origin, z up, table top at z = 0), SI units",
+        **man,
+    }
+    (Path(folder) / LAMINATE_MANIFEST).write_text(json.dumps(out, indent=1))
+    return out
+
+
+def load_laminate(folder: str | Path, check_sources: bool = True) -> Laminate:
+    """Read a laminate's bundle: its manifest, then every ply's bundle (:func:`load_bundle`).
+
+    Raises:
+        BundleError: one line naming what is wrong and what to do.
+    """
+    folder = Path(folder)
+    again = f"plan it again with 'layup plan ... --out {folder}'"
+    path = folder / LAMINATE_MANIFEST
+    if not path.is_file():
+        raise BundleError(f"'{folder}' has no {LAMINATE_MANIFEST}; {again}")
+    try:
+        man = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise BundleError(f"{path}: not readable JSON ({exc}); {again}") from None
+    if not isinstance(man, dict) or man.get("schema") != LAMINATE_SCHEMA:
+        got = man.get("schema") if isinstance(man, dict) else None
+        raise BundleError(
+            f"{path}: unknown schema {got!r}; this layup reads laminate schema "
+            f"{LAMINATE_SCHEMA}: {again}"
+        )
+    plies = man.get("plies")
+    if not isinstance(plies, list) or not plies:
+        raise BundleError(f"{path}: 'plies' must list the plies' bundles; {again}")
+    bundles = []
+    for i, p in enumerate(plies):
+        if not isinstance(p, dict) or p.get("index") != i or not isinstance(p.get("bundle"), str):
+            raise BundleError(f"{path}: ply entry {i} must have index {i} and its bundle; {again}")
+        sub = folder / p["bundle"]
+        b = load_bundle(sub, check_sources)
+        if b.manifest.get("ply", {}).get("index") != i:
+            raise BundleError(f"{sub}/plan.json is not ply {i + 1}'s plan; {again}")
+        bundles.append(b)
+    return Laminate(folder, man, tuple(bundles))
